@@ -1,0 +1,55 @@
+# pcflow set-up and jobs. Every target sets itself up first; set-up is idempotent.
+#   make demo    set up, then run the end-to-end demo (report in outputs/demo)
+#   make test    set up, then run the test suite
+SHELL := /bin/bash
+.SHELLFLAGS := -eu -o pipefail -c
+
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+# The MinkowskiEngine wheel takes minutes to build: keep it outside the clone
+# so every checkout on this machine reuses it.
+WHEEL_CACHE ?= $(HOME)/.cache/pcflow/wheels
+DEB_PACKAGES := libosmesa6 libgl1 libegl1 libusb-1.0-0 libgomp1 libopenblas-dev
+PYTEST_ARGS ?=
+
+.PHONY: setup system-deps python-deps minkowski test demo bench lint clean
+
+setup: system-deps python-deps minkowski
+
+system-deps:
+	@missing="$$(for p in $(DEB_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done)"; \
+	if [ -n "$$missing" ]; then \
+		echo "installing Debian packages: $$missing"; \
+		if [ "$$(id -u)" != 0 ]; then echo "need root (or sudo) for apt-get; install: $$missing" >&2; exit 1; fi; \
+		apt-get update -qq; \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing >/dev/null; \
+	fi
+
+python-deps: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	# torch first and pinned, so no other package can pull a CUDA build in
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[all,dev]'
+	@touch $@
+
+minkowski: python-deps
+	bash scripts/build_minkowski.sh $(PY) $(WHEEL_CACHE)
+
+test: setup
+	$(PY) -m pytest -n 2 --timeout=900 $(PYTEST_ARGS)
+
+demo: setup
+	$(VENV)/bin/pcflow demo
+
+bench: setup
+	$(PY) benchmarks/geometry.py
+
+lint: python-deps
+	$(VENV)/bin/ruff check pcflow backbones viz tests benchmarks
+
+clean:
+	rm -rf $(VENV) outputs .pytest_cache

@@ -1,0 +1,90 @@
+"""Scene flow from rigid-body poses, and flow <-> colour images for display."""
+
+from __future__ import annotations
+
+import torch
+
+from pcflow._checks import check_tensor, check_transforms
+
+__all__ = ["rigid_body_flow", "flow_to_rgb", "rgb_to_flow"]
+
+
+def rigid_body_flow(
+    points: torch.Tensor,
+    body_id: torch.Tensor,
+    poses_t: torch.Tensor,
+    poses_t1: torch.Tensor,
+    T_world_camera: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Per-point scene flow of rigid bodies: ``f = T_{t+1} T_t^-1 x - x``.
+
+    Args:
+        points: ``(P, 3)`` points at time t, in the camera frame of t if
+            ``T_world_camera`` is given, else in the world frame.
+        body_id: ``(P,)`` int64 body of each point, indexing the pose arrays.
+        poses_t, poses_t1: ``(N, 4, 4)`` body-to-world poses at t and t+1.
+        T_world_camera: ``(4, 4)`` camera-to-world pose at time t. The flow is
+            then returned in that camera frame (the pcflow convention); without
+            it, points and flow are in the world frame.
+
+    Returns:
+        ``(P, 3)`` flow, in the frame of ``points``.
+    """
+    check_tensor("points", points, ("P", 3), floating=True)
+    check_tensor("body_id", body_id, (points.shape[0],), dtypes=(torch.int64, torch.int32))
+    check_transforms("poses_t", poses_t)
+    check_transforms("poses_t1", poses_t1)
+    if poses_t.ndim != 3 or poses_t.shape != poses_t1.shape:
+        raise ValueError(f"poses_t and poses_t1 must both have shape (N, 4, 4), got "
+                         f"{tuple(poses_t.shape)} and {tuple(poses_t1.shape)}")
+    n = poses_t.shape[0]
+    if body_id.numel() and (int(body_id.min()) < 0 or int(body_id.max()) >= n):
+        raise ValueError(f"body_id must lie in [0, {n}), got range [{int(body_id.min())}, {int(body_id.max())}]")
+    dtype = torch.float64  # T_{t+1} T_t^-1 composes several transforms: keep it exact
+    motion = poses_t1.to(dtype) @ torch.linalg.inv(poses_t.to(dtype))  # (N, 4, 4) world-frame motion
+    if T_world_camera is not None:
+        check_transforms("T_world_camera", T_world_camera)
+        if T_world_camera.ndim == 3:
+            if T_world_camera.shape[0] != 1:
+                raise ValueError("T_world_camera must be one (4, 4) pose for one frame of points")
+            T_world_camera = T_world_camera[0]
+        T = T_world_camera.to(dtype)
+        motion = torch.linalg.inv(T) @ motion @ T  # the same motion seen from the camera of t
+    M = motion.to(points.device)[body_id.long()]
+    x = points.to(dtype)
+    moved = torch.einsum("pij,pj->pi", M[:, :3, :3], x) + M[:, :3, 3]
+    return (moved - x).to(points.dtype)
+
+
+def flow_to_rgb(flow: torch.Tensor, max_magnitude: float | None = None, channel_dim: int = 1) -> tuple[torch.Tensor, float]:
+    """Flow to a displayable colour image, as in the FlowDreamer figures.
+
+    R, G, B are the x, y, z components divided by the largest flow magnitude
+    (or ``max_magnitude``), mapped from ``[-1, 1]`` to ``[0, 1]``: zero flow is
+    mid-grey, +x is red-ish, +y green-ish, +z blue-ish.
+
+    Args:
+        flow: flow with the 3 components on ``channel_dim``, e.g. ``(B, 3, H, W)``
+            (``channel_dim=1``) or ``(P, 3)`` (``channel_dim=-1``).
+
+    Returns:
+        ``rgb`` of the same shape in ``[0, 1]``, and the magnitude used (the
+        legend: :func:`rgb_to_flow` inverts it).
+    """
+    if flow.ndim == 0 or flow.shape[channel_dim] != 3:
+        raise ValueError(f"flow must have 3 components on dim {channel_dim}, got shape {tuple(flow.shape)}")
+    if not torch.isfinite(flow).all():
+        raise ValueError("flow must be finite")
+    if max_magnitude is None:
+        max_magnitude = float(flow.norm(dim=channel_dim).max()) if flow.numel() else 0.0
+    if max_magnitude < 0:
+        raise ValueError(f"max_magnitude must be >= 0, got {max_magnitude}")
+    scale = max_magnitude if max_magnitude > 0 else 1.0
+    return (0.5 + 0.5 * flow / scale).clamp(0.0, 1.0), max_magnitude
+
+
+def rgb_to_flow(rgb: torch.Tensor, max_magnitude: float) -> torch.Tensor:
+    """Invert :func:`flow_to_rgb` (exact for unclamped colours)."""
+    if max_magnitude < 0:
+        raise ValueError(f"max_magnitude must be >= 0, got {max_magnitude}")
+    return (rgb - 0.5) * 2.0 * max_magnitude

@@ -1,0 +1,225 @@
+"""Batched RGB-D frames with explicit intrinsics and camera poses."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+
+from pcflow._checks import check_tensor, check_transforms
+from pcflow.camera import CameraIntrinsics, pixel_rays
+from pcflow.points import PointCloud
+
+__all__ = ["RGBDFrame"]
+
+Intrinsics = CameraIntrinsics | tuple[CameraIntrinsics, ...]
+
+
+@dataclass
+class RGBDFrame:
+    """A batch of ``B`` RGB-D frames of one image size.
+
+    Attributes:
+        rgb: ``(B, 3, H, W)`` float in ``[0, 1]``.
+        depth: ``(B, 1, H, W)`` float metres along the optical axis; ``0`` marks
+            an invalid pixel. Negative depth is an error; non-finite depth is an
+            error unless the frame is built with ``nonfinite_depth="invalid"``,
+            which turns it into 0.
+        intrinsics: one :class:`CameraIntrinsics` shared by the batch, or a
+            tuple of ``B`` (all of size ``H x W``).
+        T_world_camera: ``(B, 4, 4)`` camera-to-world poses (OpenCV camera
+            frame); identity if not given.
+
+    Example::
+
+        frame = RGBDFrame.from_numpy(rgb_uint8, depth_m, CameraIntrinsics.from_fov(45, 128, 128))
+        cloud = frame.to_points()          # packed PointCloud with colors
+        image, mask = cloud.splat("colors")  # back onto the (B, 3, H, W) grid
+    """
+
+    rgb: torch.Tensor
+    depth: torch.Tensor
+    intrinsics: Intrinsics
+    T_world_camera: torch.Tensor | None = None
+    nonfinite_depth: Literal["raise", "invalid"] = "raise"
+
+    def __post_init__(self) -> None:
+        check_tensor("depth", self.depth, ("B", 1, "H", "W"), floating=True)
+        B, _, H, W = self.depth.shape
+        check_tensor("rgb", self.rgb, (B, 3, H, W), floating=True)
+        if self.rgb.device != self.depth.device:
+            raise ValueError(f"rgb and depth must be on one device, got {self.rgb.device} and {self.depth.device}")
+        if self.nonfinite_depth not in ("raise", "invalid"):
+            raise ValueError(f"nonfinite_depth must be 'raise' or 'invalid', got {self.nonfinite_depth!r}")
+        finite = torch.isfinite(self.depth)
+        if not bool(finite.all()):
+            if self.nonfinite_depth == "raise":
+                bad = int((~finite).sum())
+                raise ValueError(
+                    f"depth has {bad} NaN/inf pixels; mark invalid pixels with 0 or pass nonfinite_depth='invalid'"
+                )
+            self.depth = torch.where(finite, self.depth, torch.zeros_like(self.depth))
+        if bool((self.depth < 0).any()):
+            raise ValueError(f"depth must be >= 0 metres (0 = invalid), got minimum {float(self.depth.min())}")
+        if isinstance(self.intrinsics, CameraIntrinsics):
+            cameras: Sequence[CameraIntrinsics] = [self.intrinsics]
+        elif isinstance(self.intrinsics, (list, tuple)) and all(isinstance(c, CameraIntrinsics) for c in self.intrinsics):
+            self.intrinsics = tuple(self.intrinsics)
+            cameras = self.intrinsics
+            if len(cameras) != B:
+                raise ValueError(f"intrinsics must be one CameraIntrinsics or {B}, got {len(cameras)}")
+        else:
+            raise ValueError(f"intrinsics must be a CameraIntrinsics or a sequence of them, got {type(self.intrinsics).__name__}")
+        for c in cameras:
+            if c.size != (H, W):
+                raise ValueError(f"intrinsics are for {c.width}x{c.height} images but the frame is {W}x{H}")
+        if self.T_world_camera is None:
+            self.T_world_camera = torch.eye(4, dtype=torch.float32, device=self.depth.device).expand(B, 4, 4)
+        else:
+            T = check_transforms("T_world_camera", self.T_world_camera, B)
+            self.T_world_camera = (T if T.ndim == 3 else T[None]).expand(B, 4, 4)
+
+    # ------------------------------------------------------------- builders
+    @classmethod
+    def from_numpy(
+        cls,
+        rgb: np.ndarray,
+        depth: np.ndarray,
+        intrinsics: Intrinsics,
+        T_world_camera: np.ndarray | None = None,
+        depth_scale: float = 1.0,
+        nonfinite_depth: Literal["raise", "invalid"] = "raise",
+    ) -> "RGBDFrame":
+        """From ``(H, W, 3)`` or ``(B, H, W, 3)`` RGB (uint8, or float in [0, 1])
+        and ``(H, W)`` / ``(B, H, W)`` depth; metres = ``depth / depth_scale``
+        (so ``depth_scale=1000`` for uint16 millimetres)."""
+        rgb = np.asarray(rgb)
+        depth = np.asarray(depth)
+        if rgb.ndim == 3:
+            rgb = rgb[None]
+        if depth.ndim == 2:
+            depth = depth[None]
+        if rgb.ndim != 4 or rgb.shape[-1] != 3:
+            raise ValueError(f"rgb must have shape (H, W, 3) or (B, H, W, 3), got {rgb.shape}")
+        if depth.ndim != 3:
+            raise ValueError(f"depth must have shape (H, W) or (B, H, W), got {depth.shape}")
+        if rgb.dtype == np.uint8:
+            rgb_t = torch.from_numpy(rgb).permute(0, 3, 1, 2).float().div_(255.0)
+        elif np.issubdtype(rgb.dtype, np.floating):
+            rgb_t = torch.from_numpy(np.ascontiguousarray(rgb, dtype=np.float32)).permute(0, 3, 1, 2)
+        else:
+            raise ValueError(f"rgb must be uint8 or float, got dtype {rgb.dtype}")
+        if not (np.issubdtype(depth.dtype, np.floating) or np.issubdtype(depth.dtype, np.integer)):
+            raise ValueError(f"depth must be a float or integer array, got dtype {depth.dtype}")
+        if not depth_scale > 0:
+            raise ValueError(f"depth_scale must be > 0, got {depth_scale}")
+        depth_t = torch.from_numpy(depth.astype(np.float32) / np.float32(depth_scale))[:, None]
+        T = None if T_world_camera is None else torch.as_tensor(np.asarray(T_world_camera, dtype=np.float32))
+        return cls(rgb_t.contiguous(), depth_t.contiguous(), intrinsics, T, nonfinite_depth=nonfinite_depth)
+
+    @classmethod
+    def from_open3d(cls, rgbd, intrinsics: CameraIntrinsics) -> "RGBDFrame":
+        """From an ``open3d.geometry.RGBDImage`` (depth in metres, as Open3D's
+        ``create_from_color_and_depth`` leaves it). A grey-scale colour image
+        (``convert_rgb_to_intensity=True``, Open3D's default) becomes grey RGB."""
+        color = np.asarray(rgbd.color)
+        depth = np.asarray(rgbd.depth, dtype=np.float32)
+        if color.ndim == 2:
+            color = np.repeat(color[..., None], 3, axis=-1)
+        if color.dtype != np.uint8:
+            color = color.astype(np.float32)
+        return cls.from_numpy(color, depth, intrinsics)
+
+    # ------------------------------------------------------------ properties
+    @property
+    def batch_size(self) -> int:
+        return self.depth.shape[0]
+
+    @property
+    def height(self) -> int:
+        return self.depth.shape[2]
+
+    @property
+    def width(self) -> int:
+        return self.depth.shape[3]
+
+    @property
+    def device(self) -> torch.device:
+        return self.depth.device
+
+    def camera(self, index: int) -> CameraIntrinsics:
+        """The intrinsics of sample ``index``."""
+        if isinstance(self.intrinsics, CameraIntrinsics):
+            return self.intrinsics
+        return self.intrinsics[index]
+
+    @property
+    def K(self) -> torch.Tensor:
+        """``(B, 3, 3)`` intrinsic matrices."""
+        return torch.stack([self.camera(i).K for i in range(self.batch_size)]).to(self.device, torch.float32)
+
+    @property
+    def valid_mask(self) -> torch.Tensor:
+        """``(B, 1, H, W)`` bool, depth > 0 (non-finite depth was rejected or zeroed)."""
+        return self.depth > 0
+
+    def __len__(self) -> int:
+        return self.batch_size
+
+    def __getitem__(self, index) -> "RGBDFrame":
+        """Sub-batch by int, slice or index tensor (stays batched)."""
+        if isinstance(index, int):
+            index = slice(index, index + 1 if index != -1 else None)
+        if isinstance(self.intrinsics, CameraIntrinsics):
+            intrinsics = self.intrinsics
+        else:
+            idx = range(self.batch_size)[index] if isinstance(index, slice) else torch.as_tensor(index).tolist()
+            intrinsics = tuple(self.intrinsics[i] for i in idx)
+        return RGBDFrame(self.rgb[index], self.depth[index], intrinsics, self.T_world_camera[index])
+
+    def to(self, device) -> "RGBDFrame":
+        return RGBDFrame(self.rgb.to(device), self.depth.to(device), self.intrinsics, self.T_world_camera.to(device))
+
+    # ------------------------------------------------------------- geometry
+    def to_points(self, with_colors: bool = True) -> PointCloud:
+        """Unproject every valid pixel: ``[x y z] = D(u, v) K^-1 [u v 1]``.
+
+        Returns a packed :class:`PointCloud` in the camera frame of each frame,
+        points in row-major pixel order within each cloud, with ``pixel_idx``,
+        ``intrinsics``, ``T_world_camera`` and (by default) ``colors`` ``(P, 3)``.
+        """
+        B, H, W = self.batch_size, self.height, self.width
+        HW = H * W
+        depth = self.depth.reshape(-1)
+        flat = (depth > 0).nonzero().squeeze(1)
+        counts = torch.bincount(flat // HW, minlength=B) if B > 1 else flat.new_tensor([flat.numel()])
+        batch_idx = torch.repeat_interleave(torch.arange(B, device=self.device), counts, output_size=flat.numel())
+        pixel_idx = flat - batch_idx * HW if B > 1 else flat
+        if isinstance(self.intrinsics, CameraIntrinsics):
+            rays = pixel_rays(self.intrinsics, self.device, depth.dtype)[pixel_idx]
+        else:
+            rays = torch.stack([pixel_rays(c, self.device, depth.dtype) for c in self.intrinsics]).view(-1, 3)[flat]
+        positions = rays.mul_(depth[flat, None])
+        attributes = {}
+        if with_colors:
+            attributes["colors"] = self.rgb.reshape(B, 3, HW)[batch_idx, :, pixel_idx]
+        return PointCloud(
+            positions=positions, batch_idx=batch_idx, batch_size=B, pixel_idx=pixel_idx, image_size=(H, W),
+            attributes=attributes, intrinsics=self.intrinsics, T_world_camera=self.T_world_camera,
+        )
+
+    def to_open3d(self, index: int = 0):
+        """Sample ``index`` as an ``open3d.geometry.RGBDImage`` (uint8 colour,
+        float32 metric depth) with its ``PinholeCameraIntrinsic``."""
+        import open3d as o3d
+
+        color = (self.rgb[index].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu().numpy()
+        depth = self.depth[index, 0].float().cpu().numpy()
+        rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+            o3d.geometry.Image(np.ascontiguousarray(color)), o3d.geometry.Image(np.ascontiguousarray(depth)),
+            depth_scale=1.0, depth_trunc=float(np.inf), convert_rgb_to_intensity=False,
+        )
+        return rgbd, self.camera(index).to_open3d()

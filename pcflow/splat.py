@@ -1,0 +1,173 @@
+"""Splatting per-point values back onto image grids.
+
+Two cases:
+
+* :func:`splat_pixels` writes each point into the pixel it came from
+  (``pixel_idx``), exactly. This is how per-point flow predicted on a point
+  cloud reaches the image-space diffusion stage.
+* :func:`splat_zbuffer` projects points into a (possibly different) camera and
+  keeps, per pixel, the nearest point (a z-buffer). This is how depth is
+  propagated in rollouts: move the points by the flow, splat their z.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from pcflow._checks import check_tensor
+from pcflow.camera import CameraIntrinsics
+
+__all__ = ["splat_pixels", "splat_zbuffer", "sample_depth", "intrinsics_matrices"]
+
+
+def _check_indices(values: torch.Tensor, batch_idx: torch.Tensor, batch_size: int) -> None:
+    if values.ndim != 2:
+        raise ValueError(f"values must have shape (P, C), got {tuple(values.shape)}")
+    check_tensor("batch_idx", batch_idx, (values.shape[0],), dtypes=(torch.int64,))
+    if batch_size <= 0:
+        raise ValueError(f"batch_size must be > 0, got {batch_size}")
+
+
+def splat_pixels(
+    values: torch.Tensor,
+    batch_idx: torch.Tensor,
+    pixel_idx: torch.Tensor,
+    batch_size: int,
+    height: int,
+    width: int,
+    fill: float = 0.0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Write per-point values into the pixels the points came from.
+
+    Args:
+        values: ``(P, C)`` per-point values.
+        batch_idx: ``(P,)`` int64 image index of each point.
+        pixel_idx: ``(P,)`` int64 row-major pixel index ``v * width + u``.
+        batch_size, height, width: the image grid ``B x H x W``.
+        fill: value of pixels no point maps to.
+
+    Returns:
+        ``image`` ``(B, C, H, W)`` and ``mask`` ``(B, 1, H, W)`` bool (pixels hit).
+        If two points share a pixel, one of them wins (unspecified which); use
+        :func:`splat_zbuffer` when points can collide.
+    """
+    _check_indices(values, batch_idx, batch_size)
+    check_tensor("pixel_idx", pixel_idx, (values.shape[0],), dtypes=(torch.int64,))
+    B, C, HW = batch_size, values.shape[1], height * width
+    flat = batch_idx * HW + pixel_idx
+    image = torch.full((B, C, HW), fill, dtype=values.dtype, device=values.device)
+    # Writing through a (B*HW, C) view of a channels-first buffer avoids a
+    # transpose copy of the whole image afterwards.
+    image_t = image.view(B, C, HW).transpose(1, 2)  # (B, HW, C) strided view
+    image_t[batch_idx, pixel_idx] = values
+    mask = torch.zeros(B * HW, dtype=torch.bool, device=values.device)
+    mask[flat] = True
+    return image.view(B, C, height, width), mask.view(B, 1, height, width)
+
+
+def intrinsics_matrices(
+    intrinsics: CameraIntrinsics | tuple[CameraIntrinsics, ...], batch_size: int, device, dtype
+) -> torch.Tensor:
+    """``(B, 3, 3)`` K matrices from one shared camera or one camera per sample."""
+    if isinstance(intrinsics, CameraIntrinsics):
+        return intrinsics.K.to(device=device, dtype=dtype).expand(batch_size, 3, 3)
+    if len(intrinsics) != batch_size:
+        raise ValueError(f"intrinsics must be one camera or {batch_size} cameras, got {len(intrinsics)}")
+    return torch.stack([c.K for c in intrinsics]).to(device=device, dtype=dtype)
+
+
+def splat_zbuffer(
+    points: torch.Tensor,
+    values: torch.Tensor,
+    batch_idx: torch.Tensor,
+    batch_size: int,
+    intrinsics: CameraIntrinsics | tuple[CameraIntrinsics, ...],
+    fill: float = 0.0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Project points into a camera and keep the nearest point per pixel.
+
+    A point lands in the pixel whose centre is nearest to its projection
+    (``round(u), round(v)``); points behind the camera or outside the image
+    are dropped. Among points in one pixel the smallest ``z`` wins, ties going
+    to the lowest point index, so the result is deterministic.
+
+    Args:
+        points: ``(P, 3)`` points in the target camera's frame (OpenCV).
+        values: ``(P, C)`` values to splat (e.g. ``points[:, 2:]`` for depth).
+        batch_idx: ``(P,)`` int64 image index of each point.
+        batch_size: number of images ``B``.
+        intrinsics: the target camera, shared or one per image.
+
+    Returns:
+        ``image`` ``(B, C, H, W)``, ``mask`` ``(B, 1, H, W)`` bool (pixels hit),
+        ``depth`` ``(B, 1, H, W)`` z of the winning point (0 where no hit).
+    """
+    check_tensor("points", points, (None, 3), floating=True)
+    _check_indices(values, batch_idx, batch_size)
+    if values.shape[0] != points.shape[0]:
+        raise ValueError(f"values must have {points.shape[0]} rows (one per point), got {values.shape[0]}")
+    camera = intrinsics if isinstance(intrinsics, CameraIntrinsics) else intrinsics[0]
+    if not isinstance(intrinsics, CameraIntrinsics) and any(c.size != camera.size for c in intrinsics):
+        raise ValueError("all intrinsics of a batch must share one image size")
+    H, W, HW, C = camera.height, camera.width, camera.height * camera.width, values.shape[1]
+    K = intrinsics_matrices(intrinsics, batch_size, points.device, points.dtype)[batch_idx]  # (P, 3, 3)
+    z = points[:, 2]
+    in_front = z > 0
+    safe_z = torch.where(in_front, z, torch.ones_like(z))
+    u = torch.round(K[:, 0, 0] * points[:, 0] / safe_z + K[:, 0, 2])
+    v = torch.round(K[:, 1, 1] * points[:, 1] / safe_z + K[:, 1, 2])
+    keep = in_front & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1) & torch.isfinite(z)
+    point_id = keep.nonzero().squeeze(1)
+    flat = batch_idx[point_id] * HW + (v[point_id].long() * W + u[point_id].long())
+    z_kept = z[point_id]
+
+    zbuf = torch.full((batch_size * HW,), float("inf"), dtype=z.dtype, device=z.device)
+    zbuf.scatter_reduce_(0, flat, z_kept, reduce="amin")
+    is_nearest = z_kept == zbuf[flat]
+    winner = torch.full((batch_size * HW,), points.shape[0], dtype=torch.int64, device=z.device)
+    winner.scatter_reduce_(0, flat[is_nearest], point_id[is_nearest], reduce="amin")
+    hit = winner < points.shape[0]
+
+    image = torch.full((batch_size * HW, C), fill, dtype=values.dtype, device=values.device)
+    image[hit] = values[winner[hit]]
+    depth = torch.where(hit, zbuf, torch.zeros_like(zbuf))
+    image = image.view(batch_size, H, W, C).permute(0, 3, 1, 2).contiguous()
+    return image, hit.view(batch_size, 1, H, W), depth.view(batch_size, 1, H, W)
+
+
+def sample_depth(
+    depth: torch.Tensor, uv: torch.Tensor, batch_idx: torch.Tensor, max_gap: float = 0.01
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bilinear lookup of depth images at continuous pixel positions, skipping edges.
+
+    Args:
+        depth: ``(B, 1, H, W)`` depth, 0 = invalid.
+        uv: ``(P, 2)`` continuous pixel coordinates (column, row).
+        batch_idx: ``(P,)`` int64 image of each query.
+        max_gap: a query is valid only if its four neighbouring pixels are all
+            valid and span at most ``max_gap`` metres, so a lookup never blends
+            across a depth discontinuity.
+
+    Returns:
+        ``(P,)`` interpolated depth and ``(P,)`` bool validity.
+    """
+    check_tensor("depth", depth, ("B", 1, "H", "W"), floating=True)
+    check_tensor("uv", uv, ("P", 2), floating=True)
+    check_tensor("batch_idx", batch_idx, (uv.shape[0],), dtypes=(torch.int64,))
+    B, _, H, W = depth.shape
+    u0 = torch.floor(uv[:, 0])
+    v0 = torch.floor(uv[:, 1])
+    inside = torch.isfinite(uv).all(1) & (u0 >= 0) & (v0 >= 0) & (u0 <= W - 2) & (v0 <= H - 2)
+    u0 = torch.where(inside, u0, torch.zeros_like(u0)).long()
+    v0 = torch.where(inside, v0, torch.zeros_like(v0)).long()
+    du = (uv[:, 0] - u0).clamp(0, 1)
+    dv = (uv[:, 1] - v0).clamp(0, 1)
+    flat = depth.reshape(B, H * W)
+    base = v0 * W + u0
+    corners = torch.stack([flat[batch_idx, base], flat[batch_idx, base + 1],
+                           flat[batch_idx, base + W], flat[batch_idx, base + W + 1]], dim=1)
+    weights = torch.stack([(1 - du) * (1 - dv), du * (1 - dv), (1 - du) * dv, du * dv], dim=1)
+    value = (corners * weights.to(corners)).sum(1)
+    span = corners.max(1).values - corners.min(1).values
+    valid = inside & (corners > 0).all(1) & (span <= max_gap)
+    return torch.where(valid, value, torch.zeros_like(value)), valid

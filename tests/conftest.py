@@ -1,0 +1,35 @@
+import numpy as np
+import pytest
+import torch
+
+from pcflow import CameraIntrinsics, RGBDFrame
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)
+
+
+def random_frame(rng, batch=2, height=24, width=32, invalid=0.15, intrinsics=None) -> RGBDFrame:
+    """Random depth in [0.3, 3] m with a fraction of invalid (0) pixels and random colours."""
+    intrinsics = intrinsics or CameraIntrinsics(fx=30.0, fy=28.0, cx=15.2, cy=11.7, width=width, height=height)
+    depth = rng.uniform(0.3, 3.0, (batch, height, width)).astype(np.float32)
+    depth[rng.random(depth.shape) < invalid] = 0.0
+    rgb = rng.integers(0, 256, (batch, height, width, 3), dtype=np.uint8)
+    return RGBDFrame.from_numpy(rgb, depth, intrinsics)
+
+
+def random_rigid(rng, scale=1.0) -> torch.Tensor:
+    """A random (4, 4) float64 rigid transform."""
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    R = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = rng.normal(size=3) * scale
+    return torch.from_numpy(T)

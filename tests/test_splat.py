@@ -1,0 +1,87 @@
+import numpy as np
+import open3d as o3d
+import torch
+from conftest import random_frame
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pcflow import CameraIntrinsics, PointCloud, RGBDFrame, splat_zbuffer
+from pcflow.splat import sample_depth
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000), batch=st.integers(1, 4), height=st.integers(1, 20),
+       width=st.integers(1, 20), invalid=st.floats(0.0, 1.0))
+def test_splat_after_unproject_returns_input(seed, batch, height, width, invalid):
+    rng = np.random.default_rng(seed)
+    cam = CameraIntrinsics(fx=20.0, fy=20.0, cx=width / 2, cy=height / 2, width=width, height=height)
+    frame = random_frame(rng, batch=batch, height=height, width=width, invalid=invalid, intrinsics=cam)
+    cloud = frame.to_points()
+    colors, mask = cloud.splat("colors", fill=-1.0)
+    assert torch.equal(mask, frame.valid_mask)
+    assert torch.equal(colors, torch.where(mask, frame.rgb, torch.full_like(frame.rgb, -1.0)))
+    z, _ = cloud.splat(cloud.positions[:, 2])
+    assert torch.allclose(z, frame.depth, rtol=1e-6)  # project(unproject(D)) == D on valid pixels
+    depth, hit = cloud.render_depth()  # the same through projection and the z-buffer
+    assert torch.equal(hit, frame.valid_mask) and torch.allclose(depth, frame.depth, rtol=1e-6)
+
+
+def naive_zbuffer(points, K, H, W):
+    depth = np.zeros((H, W))
+    for x, y, z in points:
+        if z <= 0:
+            continue
+        u, v = int(np.round(K[0, 0] * x / z + K[0, 2])), int(np.round(K[1, 1] * y / z + K[1, 2]))
+        if 0 <= u < W and 0 <= v < H and (depth[v, u] == 0 or z < depth[v, u]):
+            depth[v, u] = z
+    return depth
+
+
+def test_zbuffer_matches_open3d_and_naive():
+    rng = np.random.default_rng(3)
+    cam = CameraIntrinsics(fx=40.0, fy=42.0, cx=31.3, cy=22.7, width=64, height=48)
+    points = rng.uniform([-2, -1.5, -0.5], [2, 1.5, 3.0], (30_000, 3)).astype(np.float32)
+    o3d_depth = o3d.t.geometry.PointCloud(o3d.core.Tensor(points)).project_to_depth_image(
+        64, 48, o3d.core.Tensor(cam.K.numpy()), depth_scale=1.0, depth_max=100.0).as_tensor().numpy()[..., 0]
+    cloud = PointCloud(torch.from_numpy(points), torch.zeros(len(points), dtype=torch.long), 1)
+    depth, hit = cloud.render_depth(cam)
+    assert (o3d_depth > 0).sum() > 1000  # collisions and empty pixels both occur
+    assert np.array_equal(depth[0, 0].numpy(), o3d_depth)
+    small = PointCloud(torch.from_numpy(points[:3000]), torch.zeros(3000, dtype=torch.long), 1)
+    assert np.allclose(small.render_depth(cam)[0][0, 0].numpy(), naive_zbuffer(points[:3000], cam.K.numpy(), 48, 64))
+
+
+def test_zbuffer_nearest_wins_and_values_follow():
+    cam = CameraIntrinsics(fx=10.0, fy=10.0, cx=1.0, cy=1.0, width=3, height=3)
+    # three points on the centre pixel's ray at depths 2, 1, 3 and one at pixel (0, 0)
+    points = torch.tensor([[0.0, 0.0, 2.0], [0.0, 0.0, 1.0], [0.0, 0.0, 3.0], [-0.1, -0.1, 1.0]])
+    values = torch.tensor([[20.0], [10.0], [30.0], [5.0]])
+    image, hit, depth = splat_zbuffer(points, values, torch.zeros(4, dtype=torch.long), 1, cam)
+    assert image[0, 0, 1, 1] == 10.0 and depth[0, 0, 1, 1] == 1.0
+    assert image[0, 0, 0, 0] == 5.0 and hit.sum() == 2
+
+
+def test_reprojection_into_another_view():
+    """A plane seen from camera A, moved into camera B's frame, z-buffers to B's analytic depth."""
+    cam = CameraIntrinsics.from_fov(60.0, 48, 40)
+    depth = torch.full((1, 1, 40, 48), 2.0)  # fronto-parallel plane z = 2 in camera A
+    cloud = RGBDFrame(torch.zeros(1, 3, 40, 48), depth, cam).to_points()
+    T_b_a = torch.eye(4)
+    T_b_a[2, 3] = 0.5  # camera B is 0.5 m behind A: the plane is at z = 2.5
+    depth_b, hit = cloud.transform(T_b_a).render_depth(cam)
+    assert hit.float().mean() > 0.5
+    assert torch.allclose(depth_b[hit], torch.tensor(2.5))
+
+
+def test_sample_depth_bilinear_and_edges():
+    v, u = torch.meshgrid(torch.arange(6.0), torch.arange(8.0), indexing="ij")
+    plane = (1.0 + 0.001 * u + 0.002 * v)[None, None]  # a slanted plane: bilinear is exact
+    step = plane.clone()
+    step[..., 4:] += 0.5  # a 0.5 m depth edge between columns 3 and 4
+    depth = torch.cat([plane, step])
+    uv = torch.tensor([[2.25, 3.5], [2.25, 3.5], [3.5, 1.0], [-0.5, 1.0], [6.5, 4.99]])
+    batch_idx = torch.tensor([0, 1, 1, 0, 0])
+    value, valid = sample_depth(depth, uv, batch_idx)
+    assert valid.tolist() == [True, True, False, False, True]
+    expected = 1.0 + 0.001 * uv[:, 0] + 0.002 * uv[:, 1]
+    assert torch.allclose(value[valid], expected[valid], atol=1e-6)
