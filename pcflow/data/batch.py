@@ -1,0 +1,48 @@
+"""A batch of transitions ``(frame t, action t) -> frame t+1``, as datasets collate them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from pcflow._checks import check_tensor
+from pcflow.frames import RGBDFrame
+
+__all__ = ["TransitionBatch"]
+
+
+@dataclass
+class TransitionBatch:
+    """``B`` transitions of one image size.
+
+    Attributes:
+        frame: frame t (rgb, depth, intrinsics, ``T_world_camera``).
+        actions: ``(B, A)`` float32.
+        flow: ``(B, 3, H, W)`` ground-truth (or estimated) scene flow of frame
+            t's pixels, metres, camera frame of t.
+        flow_valid: ``(B, 1, H, W)`` bool, where ``flow`` is known.
+        next_frame: frame t+1.
+    """
+
+    frame: RGBDFrame
+    actions: torch.Tensor
+    flow: torch.Tensor
+    flow_valid: torch.Tensor
+    next_frame: RGBDFrame
+
+    def __post_init__(self) -> None:
+        B, H, W = self.frame.batch_size, self.frame.height, self.frame.width
+        check_tensor("actions", self.actions, (B, None), floating=True)
+        check_tensor("flow", self.flow, (B, 3, H, W), floating=True)
+        check_tensor("flow_valid", self.flow_valid, (B, 1, H, W), dtypes=(torch.bool,))
+        if (self.next_frame.batch_size, self.next_frame.height, self.next_frame.width) != (B, H, W):
+            raise ValueError("next_frame must have the batch size and image size of frame")
+
+    @property
+    def batch_size(self) -> int:
+        return self.frame.batch_size
+
+    def to(self, device) -> "TransitionBatch":
+        return TransitionBatch(self.frame.to(device), self.actions.to(device), self.flow.to(device),
+                               self.flow_valid.to(device), self.next_frame.to(device))
