@@ -56,7 +56,7 @@ class CameraIntrinsics:
 
     # ----------------------------------------------------------------- builders
     @classmethod
-    def from_matrix(cls, K, width: int, height: int) -> "CameraIntrinsics":
+    def from_matrix(cls, K, width: int, height: int) -> CameraIntrinsics:
         """From a 3x3 matrix ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` (no skew)."""
         K = np.asarray(K.detach().cpu() if isinstance(K, torch.Tensor) else K, dtype=np.float64)
         if K.shape != (3, 3):
@@ -66,7 +66,7 @@ class CameraIntrinsics:
         return cls(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=width, height=height)
 
     @classmethod
-    def from_fov(cls, fovy_deg: float, width: int, height: int) -> "CameraIntrinsics":
+    def from_fov(cls, fovy_deg: float, width: int, height: int) -> CameraIntrinsics:
         """A centred camera with square pixels and vertical field of view ``fovy_deg``.
 
         The image spans ``height`` pixels edge to edge, so ``fy = height / 2 /
@@ -81,7 +81,7 @@ class CameraIntrinsics:
         return cls(fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0, width=width, height=height)
 
     @classmethod
-    def from_open3d(cls, intrinsic) -> "CameraIntrinsics":
+    def from_open3d(cls, intrinsic) -> CameraIntrinsics:
         """From an ``open3d.camera.PinholeCameraIntrinsic``."""
         return cls.from_matrix(np.asarray(intrinsic.intrinsic_matrix), intrinsic.width, intrinsic.height)
 
@@ -121,7 +121,7 @@ class CameraIntrinsics:
         return o3d.camera.PinholeCameraIntrinsic(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
 
     # ------------------------------------------------------------ image edits
-    def resize(self, width: int, height: int) -> "CameraIntrinsics":
+    def resize(self, width: int, height: int) -> CameraIntrinsics:
         """The camera of the same image resampled to ``width x height``.
 
         Pixel ``u`` covers ``[u - 1/2, u + 1/2]``, so the image edges map onto
@@ -142,7 +142,7 @@ class CameraIntrinsics:
             height=height,
         )
 
-    def crop(self, left: int, top: int, width: int, height: int) -> "CameraIntrinsics":
+    def crop(self, left: int, top: int, width: int, height: int) -> CameraIntrinsics:
         """The camera of ``image[..., top:top+height, left:left+width]``."""
         for name, value in (("left", left), ("top", top), ("width", width), ("height", height)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):

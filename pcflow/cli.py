@@ -6,6 +6,7 @@ import importlib
 import json
 import sys
 from pathlib import Path
+from typing import Literal
 
 import tyro
 
@@ -59,12 +60,73 @@ def demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 128, steps
     from pcflow.demo import run_demo
 
     report = run_demo(out=out, seed=seed, size=size, steps=steps)
+    from viz import save_flow_legend
+
+    save_flow_legend(Path(out) / "flow_legend.png", report["flow_max_m"])
     summary = {k: report[k] for k in ("median_depth_error_m", "median_depth_error_zero_flow_m")}
     print(json.dumps(summary, indent=2))
-    print(f"report written to {Path(out).resolve()}: frames.png (RGB | depth | flow), cloud_t0.ply, report.json")
+    print(f"report written to {Path(out).resolve()}: frames.png (RGB | depth | flow), "
+          "flow_legend.png, cloud_t0.ply, report.json")
 
 
-SUBCOMMANDS = {"info": info, "demo": demo}
+def collect(
+    task: str = "push",
+    episodes: int = 10,
+    out: Path = Path("data/push"),
+    workers: int = 1,
+    seed: int = 0,
+    steps: int = 50,
+    image_size: int = 128,
+    policy: str = "mixed",
+    split_fractions: tuple[float, float, float] = (0.8, 0.1, 0.1),
+    start_method: Literal["spawn", "fork", "forkserver"] = "spawn",
+) -> None:
+    """Collect episodes into a zarr episode store (resumable: re-run the same command).
+
+    Episode i uses a seed derived from (seed, i) and a split from its index, so
+    the data do not depend on --workers or on interruptions.
+
+    Args:
+        task: a simulator task (pcflow.sim.TASKS, e.g. push) or raycast-tabletop (no MuJoCo).
+        episodes: total episodes the store should hold.
+        out: the store folder.
+        workers: worker processes.
+        seed: base seed.
+        steps: transitions per episode.
+        image_size: square image side in pixels.
+        policy: the scripted policy of the simulator.
+        split_fractions: train, val, test shares.
+        start_method: how worker processes start.
+    """
+    from pcflow.data.collect import collect as run_collect
+
+    report = run_collect(out, task, episodes, num_steps=steps, seed=seed, workers=workers, image_size=image_size,
+                         policy=policy, split_fractions=split_fractions, start_method=start_method)
+    print(f"{report.root}: {report.requested} episodes ({report.skipped} already there, {report.collected} "
+          f"collected, {report.cleaned_partial} partial removed), {report.transitions_per_second:.1f} transitions/s")
+
+
+def convert(
+    src: tyro.conf.Positional[Path],
+    dst: tyro.conf.Positional[Path],
+    flow_frame: Literal["world", "camera"] = "world",
+    video: Literal["h264", "lossless"] = "h264",
+) -> None:
+    """Convert between the zarr episode store and the paper's (IRASim) folder format; the direction follows SRC.
+
+    Args:
+        src: an episode store or a paper-format root (train/val/test/<episode>/).
+        dst: the folder to write (the other format); finished episodes are skipped.
+        flow_frame: frame of the paper-format flow (the official data is world-frame).
+        video: rgb.mp4 encoding when writing the paper format (lossless is bit-exact).
+    """
+    from pcflow.data.collect import convert as run_convert
+
+    count = run_convert(src, dst, flow_frame=flow_frame, video=video)
+    print(f"converted {count} episodes: {src} -> {dst}")
+
+
+SUBCOMMANDS = {"info": info, "demo": demo, "collect": collect, "convert": convert}
 
 
 def main(argv: list[str] | None = None) -> None:

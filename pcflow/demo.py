@@ -108,24 +108,28 @@ def run_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 128, s
         per_step.append({"step": t, "points": cloud.num_points, "moving_points": int(moving.sum()),
                          "max_flow_m": float(flow.norm(dim=1).max()),
                          "median_depth_error_m": err_flow, "median_depth_error_zero_flow_m": err_zero})
-        flow_rgb, _ = flow_to_rgb(flow_image)
-        depth_vis = (frame.depth / frame.depth.max()).expand(-1, 3, -1, -1)
-        rows.append(torch.cat([frame.rgb, depth_vis, flow_rgb], dim=3)[0])
+        rows.append((frame.rgb, frame.depth, flow_image))
         if t == 0:
             import open3d as o3d
 
             o3d.t.io.write_point_cloud(str(out / "cloud_t0.ply"), cloud.to_open3d(tensor=True))
         frame, body, poses = next_frame, next_body, next_poses
 
-    save_png(out / "frames.png", torch.cat(rows, dim=1))
+    # One normalisation for every step, so a single legend reads all rows.
+    flow_max = max(float(flow_image.norm(dim=1).max()) for _, _, flow_image in rows)
+    depth_max = max(float(depth.max()) for _, depth, _ in rows)
+    save_png(out / "frames.png", torch.cat([
+        torch.cat([rgb, (depth / depth_max).expand(-1, 3, -1, -1), flow_to_rgb(flow_image, flow_max)[0]], dim=3)[0]
+        for rgb, depth, flow_image in rows], dim=1))
     errors = [s["median_depth_error_m"] for s in per_step]
     zero = [s["median_depth_error_zero_flow_m"] for s in per_step]
     report = {
         "seed": seed, "size": size, "steps": steps,
         "median_depth_error_m": float(np.median(errors)),
         "median_depth_error_zero_flow_m": float(np.median(zero)),
+        "flow_max_m": flow_max,
         "per_step": per_step,
-        "files": {"frames.png": "rows: steps; columns: RGB | depth | flow (R,G,B = x,y,z / max |f|)",
+        "files": {"frames.png": "rows: steps; columns: RGB | depth | flow (R,G,B = x,y,z / flow_max_m)",
                   "cloud_t0.ply": "frame 0 points with colors and flow (camera frame, metres)"},
     }
     atomic_write_bytes(out / "report.json", json.dumps(report, indent=2).encode())

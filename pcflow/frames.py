@@ -92,7 +92,7 @@ class RGBDFrame:
         T_world_camera: np.ndarray | None = None,
         depth_scale: float = 1.0,
         nonfinite_depth: Literal["raise", "invalid"] = "raise",
-    ) -> "RGBDFrame":
+    ) -> RGBDFrame:
         """From ``(H, W, 3)`` or ``(B, H, W, 3)`` RGB (uint8, or float in [0, 1])
         and ``(H, W)`` / ``(B, H, W)`` depth; metres = ``depth / depth_scale``
         (so ``depth_scale=1000`` for uint16 millimetres)."""
@@ -121,7 +121,7 @@ class RGBDFrame:
         return cls(rgb_t.contiguous(), depth_t.contiguous(), intrinsics, T, nonfinite_depth=nonfinite_depth)
 
     @classmethod
-    def from_open3d(cls, rgbd, intrinsics: CameraIntrinsics) -> "RGBDFrame":
+    def from_open3d(cls, rgbd, intrinsics: CameraIntrinsics) -> RGBDFrame:
         """From an ``open3d.geometry.RGBDImage`` (depth in metres, as Open3D's
         ``create_from_color_and_depth`` leaves it). A grey-scale colour image
         (``convert_rgb_to_intensity=True``, Open3D's default) becomes grey RGB."""
@@ -169,7 +169,7 @@ class RGBDFrame:
     def __len__(self) -> int:
         return self.batch_size
 
-    def __getitem__(self, index) -> "RGBDFrame":
+    def __getitem__(self, index) -> RGBDFrame:
         """Sub-batch by int, slice or index tensor (stays batched)."""
         if isinstance(index, int):
             index = slice(index, index + 1 if index != -1 else None)
@@ -180,7 +180,7 @@ class RGBDFrame:
             intrinsics = tuple(self.intrinsics[i] for i in idx)
         return RGBDFrame(self.rgb[index], self.depth[index], intrinsics, self.T_world_camera[index])
 
-    def to(self, device) -> "RGBDFrame":
+    def to(self, device) -> RGBDFrame:
         return RGBDFrame(self.rgb.to(device), self.depth.to(device), self.intrinsics, self.T_world_camera.to(device))
 
     # ------------------------------------------------------------- geometry
@@ -193,16 +193,18 @@ class RGBDFrame:
         """
         B, H, W = self.batch_size, self.height, self.width
         HW = H * W
-        depth = self.depth.reshape(-1)
-        flat = (depth > 0).nonzero().squeeze(1)
-        counts = torch.bincount(flat // HW, minlength=B) if B > 1 else flat.new_tensor([flat.numel()])
-        batch_idx = torch.repeat_interleave(torch.arange(B, device=self.device), counts, output_size=flat.numel())
-        pixel_idx = flat - batch_idx * HW if B > 1 else flat
+        depth = self.depth.view(B, HW)
+        valid = depth > 0
+        # nonzero of the (B, HW) mask yields (batch, pixel) pairs in row-major
+        # order in one pass: no integer division, already grouped by cloud.
+        nonzero = valid.nonzero()
+        batch_idx, pixel_idx = nonzero[:, 0].contiguous(), nonzero[:, 1].contiguous()
         if isinstance(self.intrinsics, CameraIntrinsics):
-            rays = pixel_rays(self.intrinsics, self.device, depth.dtype)[pixel_idx]
+            rays = pixel_rays(self.intrinsics, self.device, depth.dtype).index_select(0, pixel_idx)
         else:
-            rays = torch.stack([pixel_rays(c, self.device, depth.dtype) for c in self.intrinsics]).view(-1, 3)[flat]
-        positions = rays.mul_(depth[flat, None])
+            rays = torch.cat([pixel_rays(c, self.device, depth.dtype) for c in self.intrinsics])
+            rays = rays.index_select(0, batch_idx * HW + pixel_idx)
+        positions = rays.mul_(depth[valid][:, None])
         attributes = {}
         if with_colors:
             attributes["colors"] = self.rgb.reshape(B, 3, HW)[batch_idx, :, pixel_idx]

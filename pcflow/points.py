@@ -110,7 +110,7 @@ class PointCloud:
 
     # ------------------------------------------------------------- builders
     @classmethod
-    def from_list(cls, positions: Sequence[torch.Tensor], **attributes: Sequence[torch.Tensor]) -> "PointCloud":
+    def from_list(cls, positions: Sequence[torch.Tensor], **attributes: Sequence[torch.Tensor]) -> PointCloud:
         """From per-cloud ``(N_i, 3)`` tensors (and per-cloud attribute tensors)."""
         if len(positions) == 0:
             raise ValueError("positions must hold at least one cloud")
@@ -126,7 +126,7 @@ class PointCloud:
     @classmethod
     def from_padded(
         cls, positions: torch.Tensor, mask: torch.Tensor | None = None, **attributes: torch.Tensor
-    ) -> "PointCloud":
+    ) -> PointCloud:
         """From ``(B, N, 3)`` padded positions, a ``(B, N)`` bool mask of real points
         (all real if omitted) and ``(B, N, C)`` padded attributes."""
         check_tensor("positions", positions, ("B", "N", 3), floating=True)
@@ -143,7 +143,7 @@ class PointCloud:
         return cls(positions[mask], batch_idx, B, attributes=packed)
 
     @classmethod
-    def from_open3d(cls, clouds) -> "PointCloud":
+    def from_open3d(cls, clouds) -> PointCloud:
         """From one or several Open3D clouds (legacy ``geometry.PointCloud`` or
         tensor ``t.geometry.PointCloud``). Colours and normals come along."""
         import open3d as o3d
@@ -201,7 +201,7 @@ class PointCloud:
             raise ValueError(f"values must have {self.num_points} rows (one per point), got {values.shape[0]}")
         return values
 
-    def replace(self, **changes) -> "PointCloud":
+    def replace(self, **changes) -> PointCloud:
         """A copy with some fields replaced (tensors are shared, not copied)."""
         fields = dict(
             positions=self.positions, batch_idx=self.batch_idx, batch_size=self.batch_size,
@@ -211,11 +211,11 @@ class PointCloud:
         fields.update(changes)
         return PointCloud(**fields)
 
-    def with_attributes(self, **attributes: torch.Tensor) -> "PointCloud":
+    def with_attributes(self, **attributes: torch.Tensor) -> PointCloud:
         """A copy with attributes added or replaced."""
         return self.replace(attributes={**self.attributes, **attributes})
 
-    def to(self, device=None, dtype: torch.dtype | None = None) -> "PointCloud":
+    def to(self, device=None, dtype: torch.dtype | None = None) -> PointCloud:
         """Move to ``device``; ``dtype`` casts the floating-point tensors."""
         def move(t):
             if t is None:
@@ -227,7 +227,7 @@ class PointCloud:
             attributes={k: move(v) for k, v in self.attributes.items()}, T_world_camera=move(self.T_world_camera),
         )
 
-    def cloud(self, index: int) -> "PointCloud":
+    def cloud(self, index: int) -> PointCloud:
         """Cloud ``index`` as a batch of one."""
         if not -self.batch_size <= index < self.batch_size:
             raise IndexError(f"cloud index {index} out of range for batch size {self.batch_size}")
@@ -270,7 +270,7 @@ class PointCloud:
             return T[self.batch_idx]
         return T.reshape(4, 4) if T.ndim == 3 else T
 
-    def transform(self, T: torch.Tensor, vector_attributes: Iterable[str] = VECTOR_ATTRIBUTES) -> "PointCloud":
+    def transform(self, T: torch.Tensor, vector_attributes: Iterable[str] = VECTOR_ATTRIBUTES) -> PointCloud:
         """Apply ``(4, 4)`` (all clouds) or ``(B, 4, 4)`` (per cloud) rigid transforms.
 
         Positions are rotated and translated; attributes named in
@@ -291,13 +291,13 @@ class PointCloud:
         return self.replace(positions=rotate(self.positions) + t, attributes=attributes,
                             pixel_idx=None, image_size=None, intrinsics=None, T_world_camera=None)
 
-    def to_world(self) -> "PointCloud":
+    def to_world(self) -> PointCloud:
         """Positions (and vector attributes) in the world frame via ``T_world_camera``."""
         if self.T_world_camera is None:
             raise ValueError("this cloud has no T_world_camera")
         return self.transform(self.T_world_camera)
 
-    def offset(self, flow: torch.Tensor | str = "flow") -> "PointCloud":
+    def offset(self, flow: torch.Tensor | str = "flow") -> PointCloud:
         """The cloud with every point moved by ``flow`` ``(P, 3)`` (or an attribute name).
 
         Camera metadata is kept: the moved points are still in the same frame.

@@ -55,14 +55,12 @@ def splat_pixels(
     check_tensor("pixel_idx", pixel_idx, (values.shape[0],), dtypes=(torch.int64,))
     B, C, HW = batch_size, values.shape[1], height * width
     flat = batch_idx * HW + pixel_idx
-    image = torch.full((B, C, HW), fill, dtype=values.dtype, device=values.device)
-    # Writing through a (B*HW, C) view of a channels-first buffer avoids a
-    # transpose copy of the whole image afterwards.
-    image_t = image.view(B, C, HW).transpose(1, 2)  # (B, HW, C) strided view
-    image_t[batch_idx, pixel_idx] = values
+    image = torch.full((B * HW, C), fill, dtype=values.dtype, device=values.device)
+    image.index_copy_(0, flat, values)
     mask = torch.zeros(B * HW, dtype=torch.bool, device=values.device)
-    mask[flat] = True
-    return image.view(B, C, height, width), mask.view(B, 1, height, width)
+    mask.index_fill_(0, flat, True)
+    image = image.view(B, height, width, C).permute(0, 3, 1, 2)
+    return (image.contiguous() if C > 1 else image.reshape(B, C, height, width)), mask.view(B, 1, height, width)
 
 
 def intrinsics_matrices(

@@ -27,15 +27,30 @@ if ! ls "$WHEEL_DIR"/*.whl >/dev/null 2>&1; then
         --no-binary :all: --no-build-isolation -d . MinkowskiEngine==0.5.4)
     tar -xzf "$WORK"/MinkowskiEngine-0.5.4.tar.gz -C "$WORK"
     SRC="$WORK/MinkowskiEngine-0.5.4"
-    # Python 3.10 removed collections.Sequence; the sdist predates that.
-    grep -rl "from collections import Sequence" "$SRC" --include='*.py' \
-        | xargs -r sed -i 's/from collections import Sequence/from collections.abc import Sequence/'
+    # Python 3.10 removed the ABC aliases from `collections` (the sdist predates that):
+    # move Sequence & co. to collections.abc, keep e.g. namedtuple where it was.
+    "$PY" - "$SRC" <<'PATCH'
+import pathlib, re, sys
+ABC = {"Sequence", "Mapping", "Iterable", "MutableMapping", "Callable"}
+for path in pathlib.Path(sys.argv[1]).rglob("*.py"):
+    text = path.read_text()
+    def fix(match):
+        names = [n.strip() for n in match.group(1).split(",")]
+        keep, moved = [n for n in names if n not in ABC], [n for n in names if n in ABC]
+        lines = ([f"from collections import {', '.join(keep)}"] if keep else []) + (
+            [f"from collections.abc import {', '.join(moved)}"] if moved else [])
+        return "\n".join(lines)
+    new = re.sub(r"^from collections import ([^\n(]+)$", fix, text, flags=re.M)
+    if new != text:
+        path.write_text(new)
+PATCH
     FLAGS=(--blas=openblas)
     if ! "$PY" -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 1)"; then
         FLAGS+=(--cpu_only)
     fi
     echo "building MinkowskiEngine (${FLAGS[*]}); this takes several minutes"
     (cd "$SRC" && MAX_JOBS="$(nproc)" SETUPTOOLS_USE_DISTUTILS=stdlib "$PY" setup.py -q bdist_wheel "${FLAGS[@]}")
+    rm -rf "$WHEEL_DIR" "$WHEEL_DIR.tmp"
     mkdir -p "$WHEEL_DIR.tmp"
     cp "$SRC"/dist/*.whl "$WHEEL_DIR.tmp"/
     mv "$WHEEL_DIR.tmp" "$WHEEL_DIR"

@@ -1,4 +1,3 @@
-import numpy as np
 import pytest
 import torch
 from conftest import random_frame, random_rigid

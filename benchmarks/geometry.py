@@ -1,0 +1,123 @@
+"""Geometry throughput: unproject + splat of RGB-D batches, pcflow vs Open3D, in one run.
+
+The work: turn a batch of depth images into point clouds (every valid pixel)
+and put per-point values back onto the image grid. Compared in the same
+process with
+
+* Open3D legacy ``PointCloud.create_from_rgbd_image`` (unprojection only),
+* Open3D tensor ``create_from_depth_image`` + ``project_to_depth_image``
+  (unprojection + z-buffer splat, the same work as ours),
+
+and with the machine's memory-copy bandwidth, which bounds any kernel that
+must touch ``bytes_per_point`` bytes per point.
+
+Run: ``.venv/bin/python benchmarks/geometry.py`` (``--help`` for options).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+
+def best_time(fn, repeats: int) -> float:
+    """Best wall time of ``repeats`` calls after one warm-up (noise only adds time)."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def copy_bandwidth(megabytes: int = 256, repeats: int = 5) -> float:
+    """Bytes/s of a large tensor copy (each byte read once and written once)."""
+    src = torch.empty(megabytes * 2**20 // 4, dtype=torch.float32).uniform_()
+    dst = torch.empty_like(src)
+    t = best_time(lambda: dst.copy_(src), repeats)
+    return 2 * src.numel() * 4 / t
+
+
+def main(batch: int = 16, size: int = 256, invalid_fraction: float = 0.1, repeats: int = 5, seed: int = 0) -> dict:
+    """Print points/s for each implementation, their ratios and the bandwidth bound.
+
+    Args:
+        batch: frames per batch.
+        size: image width and height.
+        invalid_fraction: fraction of pixels with depth 0.
+        repeats: timed repetitions (best is reported).
+        seed: random depth.
+    """
+    import open3d as o3d
+
+    from pcflow import CameraIntrinsics, RGBDFrame
+
+    rng = np.random.default_rng(seed)
+    intrinsics = CameraIntrinsics.from_fov(60.0, size, size)
+    depth = rng.uniform(0.3, 3.0, (batch, size, size)).astype(np.float32)
+    depth[rng.random(depth.shape) < invalid_fraction] = 0.0
+    rgb = rng.integers(0, 256, (batch, size, size, 3), dtype=np.uint8)
+    frame = RGBDFrame.from_numpy(rgb, depth, intrinsics)
+    points = int((depth > 0).sum())
+
+    def pcflow_unproject():
+        return frame.to_points(with_colors=False)
+
+    def pcflow_round_trip():
+        cloud = frame.to_points(with_colors=False)
+        return cloud.splat(cloud.positions[:, 2:])
+
+    # sanity: the round trip is exact
+    image, mask = pcflow_round_trip()
+    assert torch.equal(image, frame.depth) and torch.equal(mask, frame.valid_mask)
+
+    o3d_intrinsic = intrinsics.to_open3d()
+    legacy_rgbd = [frame.to_open3d(b)[0] for b in range(batch)]
+    K = o3d.core.Tensor(intrinsics.K.numpy())
+    tensor_depth = [o3d.t.geometry.Image(o3d.core.Tensor(d)) for d in depth]
+
+    def open3d_legacy_unproject():
+        return [o3d.geometry.PointCloud.create_from_rgbd_image(r, o3d_intrinsic) for r in legacy_rgbd]
+
+    def open3d_tensor_round_trip():
+        out = []
+        for d in tensor_depth:
+            pcd = o3d.t.geometry.PointCloud.create_from_depth_image(d, K, depth_scale=1.0, depth_max=10.0)
+            out.append(pcd.project_to_depth_image(size, size, K, depth_scale=1.0, depth_max=10.0))
+        return out
+
+    rows = {
+        "pcflow unproject": best_time(pcflow_unproject, repeats),
+        "pcflow unproject + splat": best_time(pcflow_round_trip, repeats),
+        "open3d legacy unproject": best_time(open3d_legacy_unproject, repeats),
+        "open3d tensor unproject + project": best_time(open3d_tensor_round_trip, repeats),
+    }
+    bandwidth = copy_bandwidth()
+    pixels = batch * size * size
+    # Bytes the round trip must move, per point (pixels averaged in):
+    #   unproject: read depth (4 B/pixel), write xyz (12 B), batch_idx + pixel_idx (16 B)
+    #   splat:     read z (4 B) + both indices (16 B), write value (4 B/pixel) + mask (1 B/pixel)
+    bytes_per_point = (4 * pixels + 28 * points) / points + (20 * points + 5 * pixels) / points
+    bound = bandwidth / bytes_per_point
+
+    rates = {name: points / t for name, t in rows.items()}
+    print(f"{batch} frames of {size}x{size}, {points:,} valid points, torch threads={torch.get_num_threads()}")
+    print(f"{'implementation':<36}{'ms':>9}{'M points/s':>13}")
+    for name, t in rows.items():
+        print(f"{name:<36}{t * 1e3:>9.1f}{rates[name] / 1e6:>13.1f}")
+    ratio_tensor = rates["pcflow unproject + splat"] / rates["open3d tensor unproject + project"]
+    ratio_legacy = rates["pcflow unproject"] / rates["open3d legacy unproject"]
+    print(f"pcflow / open3d tensor (unproject + splat): {ratio_tensor:.1f}x")
+    print(f"pcflow / open3d legacy (unproject):         {ratio_legacy:.1f}x")
+    print(f"copy bandwidth {bandwidth / 1e9:.2f} GB/s; round trip touches {bytes_per_point:.1f} B/point "
+          f"-> bound {bound / 1e6:.1f} M points/s; pcflow reaches {rates['pcflow unproject + splat'] / bound:.0%}")
+    return {"rates": rates, "bandwidth": bandwidth, "bytes_per_point": bytes_per_point, "bound": bound}
+
+
+if __name__ == "__main__":
+    import tyro
+
+    tyro.cli(main)
