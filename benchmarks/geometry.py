@@ -41,7 +41,7 @@ def copy_bandwidth(megabytes: int = 256, repeats: int = 5) -> float:
     return 2 * src.numel() * 4 / t
 
 
-def main(batch: int = 16, size: int = 256, invalid_fraction: float = 0.1, repeats: int = 5, seed: int = 0) -> dict:
+def main(batch: int = 16, size: int = 256, invalid_fraction: float = 0.1, repeats: int = 15, seed: int = 0) -> dict:
     """Print points/s for each implementation, their ratios and the bandwidth bound.
 
     Args:
@@ -53,7 +53,9 @@ def main(batch: int = 16, size: int = 256, invalid_fraction: float = 0.1, repeat
     """
     import open3d as o3d
 
-    from pcflow import CameraIntrinsics, RGBDFrame
+    from pcflow import CameraIntrinsics, RGBDFrame, pixel_rays
+    from pcflow.frames import unproject_valid_torch
+    from pcflow.splat import splat_pixels_torch
 
     rng = np.random.default_rng(seed)
     intrinsics = CameraIntrinsics.from_fov(60.0, size, size)
@@ -70,9 +72,16 @@ def main(batch: int = 16, size: int = 256, invalid_fraction: float = 0.1, repeat
         cloud = frame.to_points(with_colors=False)
         return cloud.splat(cloud.positions[:, 2:])
 
+    rays = pixel_rays(intrinsics)
+
+    def torch_ops_round_trip():  # the same work through pcflow's pure-torch path (GPU / autograd)
+        positions, _, batch_idx, pixel_idx = unproject_valid_torch(frame.depth, rays, None)
+        return splat_pixels_torch(positions[:, 2:].contiguous(), batch_idx, pixel_idx, batch, size, size)
+
     # sanity: the round trip is exact
     image, mask = pcflow_round_trip()
     assert torch.equal(image, frame.depth) and torch.equal(mask, frame.valid_mask)
+    assert torch.equal(torch_ops_round_trip()[0], frame.depth)
 
     o3d_intrinsic = intrinsics.to_open3d()
     legacy_rgbd = [frame.to_open3d(b)[0] for b in range(batch)]
@@ -92,6 +101,7 @@ def main(batch: int = 16, size: int = 256, invalid_fraction: float = 0.1, repeat
     rows = {
         "pcflow unproject": best_time(pcflow_unproject, repeats),
         "pcflow unproject + splat": best_time(pcflow_round_trip, repeats),
+        "pcflow torch-ops unproject + splat": best_time(torch_ops_round_trip, repeats),
         "open3d legacy unproject": best_time(open3d_legacy_unproject, repeats),
         "open3d tensor unproject + project": best_time(open3d_tensor_round_trip, repeats),
     }
@@ -105,7 +115,7 @@ def main(batch: int = 16, size: int = 256, invalid_fraction: float = 0.1, repeat
 
     rates = {name: points / t for name, t in rows.items()}
     print(f"{batch} frames of {size}x{size}, {points:,} valid points, torch threads={torch.get_num_threads()}")
-    print(f"{'implementation':<36}{'ms':>9}{'M points/s':>13}")
+    print(f"{'implementation':<36}{'ms':>9}{'M points/s':>13}")  # best of `repeats`
     for name, t in rows.items():
         print(f"{name:<36}{t * 1e3:>9.1f}{rates[name] / 1e6:>13.1f}")
     ratio_tensor = rates["pcflow unproject + splat"] / rates["open3d tensor unproject + project"]

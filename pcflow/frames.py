@@ -9,13 +9,41 @@ from typing import Literal
 import numpy as np
 import torch
 
+from pcflow import _kernels
 from pcflow._checks import check_tensor, check_transforms
 from pcflow.camera import CameraIntrinsics, pixel_rays
 from pcflow.points import PointCloud
 
-__all__ = ["RGBDFrame"]
+__all__ = ["RGBDFrame", "unproject_valid_torch"]
 
 Intrinsics = CameraIntrinsics | tuple[CameraIntrinsics, ...]
+
+
+def unproject_valid_torch(
+    depth: torch.Tensor, rays: torch.Tensor, rgb: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor]:
+    """Points of every pixel with depth > 0, row-major per image (any device, differentiable).
+
+    Args:
+        depth: ``(B, 1, H, W)``.
+        rays: ``(H*W, 3)`` shared or ``(B*H*W, 3)`` per-image rays ``K^-1 [u v 1]``.
+        rgb: ``(B, 3, H, W)`` colours to gather, or ``None``.
+
+    Returns:
+        positions ``(P, 3)``, colors ``(P, 3)`` or ``None``, batch_idx ``(P,)``, pixel_idx ``(P,)``.
+    """
+    B, _, H, W = depth.shape
+    HW = H * W
+    flat_depth = depth.reshape(B, HW)
+    valid = flat_depth > 0
+    # nonzero of the (B, HW) mask yields (batch, pixel) pairs in row-major
+    # order in one pass: no integer division, already grouped by image.
+    nonzero = valid.nonzero()
+    batch_idx, pixel_idx = nonzero[:, 0].contiguous(), nonzero[:, 1].contiguous()
+    ray_idx = pixel_idx if rays.shape[0] == HW else batch_idx * HW + pixel_idx
+    positions = rays.index_select(0, ray_idx) * flat_depth[valid][:, None]
+    colors = None if rgb is None else rgb.reshape(B, 3, HW)[batch_idx, :, pixel_idx]
+    return positions, colors, batch_idx, pixel_idx
 
 
 @dataclass
@@ -192,22 +220,15 @@ class RGBDFrame:
         ``intrinsics``, ``T_world_camera`` and (by default) ``colors`` ``(P, 3)``.
         """
         B, H, W = self.batch_size, self.height, self.width
-        HW = H * W
-        depth = self.depth.view(B, HW)
-        valid = depth > 0
-        # nonzero of the (B, HW) mask yields (batch, pixel) pairs in row-major
-        # order in one pass: no integer division, already grouped by cloud.
-        nonzero = valid.nonzero()
-        batch_idx, pixel_idx = nonzero[:, 0].contiguous(), nonzero[:, 1].contiguous()
         if isinstance(self.intrinsics, CameraIntrinsics):
-            rays = pixel_rays(self.intrinsics, self.device, depth.dtype).index_select(0, pixel_idx)
+            rays = pixel_rays(self.intrinsics, self.device, self.depth.dtype)
         else:
-            rays = torch.cat([pixel_rays(c, self.device, depth.dtype) for c in self.intrinsics])
-            rays = rays.index_select(0, batch_idx * HW + pixel_idx)
-        positions = rays.mul_(depth[valid][:, None])
-        attributes = {}
-        if with_colors:
-            attributes["colors"] = self.rgb.reshape(B, 3, HW)[batch_idx, :, pixel_idx]
+            rays = torch.cat([pixel_rays(c, self.device, self.depth.dtype) for c in self.intrinsics])
+        rgb = self.rgb if with_colors else None
+        tensors = (self.depth, self.rgb) if with_colors else (self.depth,)
+        unproject = _kernels.unproject_valid if _kernels.available(*tensors) else unproject_valid_torch
+        positions, colors, batch_idx, pixel_idx = unproject(self.depth, rays, rgb)
+        attributes = {} if colors is None else {"colors": colors}
         return PointCloud(
             positions=positions, batch_idx=batch_idx, batch_size=B, pixel_idx=pixel_idx, image_size=(H, W),
             attributes=attributes, intrinsics=self.intrinsics, T_world_camera=self.T_world_camera,

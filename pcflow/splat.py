@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import torch
 
+from pcflow import _kernels
 from pcflow._checks import check_tensor
 from pcflow.camera import CameraIntrinsics
 
@@ -53,10 +54,24 @@ def splat_pixels(
     """
     _check_indices(values, batch_idx, batch_size)
     check_tensor("pixel_idx", pixel_idx, (values.shape[0],), dtypes=(torch.int64,))
+    if _kernels.available(values):
+        return _kernels.splat_pixels(values, batch_idx, pixel_idx, batch_size, height, width, fill)
+    if values.shape[0]:
+        (b_lo, b_hi), (p_lo, p_hi) = torch.aminmax(batch_idx), torch.aminmax(pixel_idx)
+        if int(b_lo) < 0 or int(b_hi) >= batch_size or int(p_lo) < 0 or int(p_hi) >= height * width:
+            raise ValueError(f"batch_idx/pixel_idx pairs out of range for {batch_size} images of {height}x{width}")
+    return splat_pixels_torch(values, batch_idx, pixel_idx, batch_size, height, width, fill)
+
+
+def splat_pixels_torch(
+    values: torch.Tensor, batch_idx: torch.Tensor, pixel_idx: torch.Tensor, batch_size: int, height: int, width: int,
+    fill: float = 0.0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`splat_pixels` in torch ops (any device, differentiable in ``values``); no argument checks."""
     B, C, HW = batch_size, values.shape[1], height * width
     flat = batch_idx * HW + pixel_idx
     image = torch.full((B * HW, C), fill, dtype=values.dtype, device=values.device)
-    image.index_copy_(0, flat, values)
+    image = image.index_copy(0, flat, values)
     mask = torch.zeros(B * HW, dtype=torch.bool, device=values.device)
     mask.index_fill_(0, flat, True)
     image = image.view(B, height, width, C).permute(0, 3, 1, 2)

@@ -1,11 +1,12 @@
 import numpy as np
+import pytest
 import open3d as o3d
 import torch
 from conftest import random_frame
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pcflow import CameraIntrinsics, PointCloud, RGBDFrame, splat_zbuffer
+from pcflow import CameraIntrinsics, PointCloud, RGBDFrame, splat_pixels, splat_zbuffer
 from pcflow.splat import sample_depth
 
 
@@ -85,3 +86,24 @@ def test_sample_depth_bilinear_and_edges():
     assert valid.tolist() == [True, True, False, False, True]
     expected = 1.0 + 0.001 * uv[:, 0] + 0.002 * uv[:, 1]
     assert torch.allclose(value[valid], expected[valid], atol=1e-6)
+
+
+def test_fused_splat_matches_torch(rng):
+    from pcflow import _kernels
+    from pcflow.splat import splat_pixels_torch
+
+    cloud = random_frame(rng, batch=3, invalid=0.4).to_points()
+    for values in (cloud["colors"], cloud.positions[:, 2:], torch.zeros(cloud.num_points, 5, dtype=torch.float64)):
+        args = (values, cloud.batch_idx, cloud.pixel_idx, 3, *cloud.image_size, -2.0)
+        fused, reference = _kernels.splat_pixels(*args), splat_pixels_torch(*args)
+        assert all(torch.equal(a, b) for a, b in zip(fused, reference))
+
+
+def test_splat_is_differentiable_and_checks_indices(rng):
+    cloud = random_frame(rng, batch=2).to_points()
+    values = cloud["colors"].clone().requires_grad_(True)
+    image, mask = cloud.splat(values)
+    (image * 2).sum().backward()
+    assert torch.equal(values.grad, torch.full_like(values, 2.0))
+    with pytest.raises(ValueError, match="out of range"):
+        splat_pixels(values, cloud.batch_idx, cloud.pixel_idx + 10_000, 2, *cloud.image_size)
