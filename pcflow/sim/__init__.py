@@ -1,0 +1,147 @@
+"""MuJoCo RGB-D simulation with ground-truth scene flow, and built-in manipulation tasks.
+
+Importing this package does not import MuJoCo (it loads on first use, headless
+with ``MUJOCO_GL=osmesa`` unless set). See ``docs/sim.md``.
+
+Example::
+
+    from pcflow.sim import collect_episode, make_env
+
+    episode = collect_episode("push", seed=0, num_steps=20, image_size=128, num_blocks=2)
+    env = make_env("drawer", seed=3)
+    env.step(env.expert_action()); frame = env.render()
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from importlib.metadata import PackageNotFoundError, version
+
+import numpy as np
+
+from pcflow.data.episode import Episode
+from pcflow.sim.camera import MujocoRGBDCamera, SimFrame, body_poses, scene_flow
+from pcflow.sim.drawer import DrawerConfig, DrawerEnv
+from pcflow.sim.env import MujocoTaskEnv, TaskConfig
+from pcflow.sim.policies import POLICIES, ExpertPolicy, MixedPolicy, RandomPolicy, make_policy
+from pcflow.sim.push import PushConfig, PushEnv
+
+__all__ = [
+    "SIM_VERSION", "TASKS", "DrawerConfig", "DrawerEnv", "ExpertPolicy", "MixedPolicy", "MujocoRGBDCamera",
+    "MujocoTaskEnv", "POLICIES", "PushConfig", "PushEnv", "RandomPolicy", "SimFrame", "TaskConfig",
+    "body_poses", "collect_episode", "make_config", "make_env", "make_policy", "scene_flow",
+]
+
+#: Version of the task definitions (scenes, randomisation, policies). Bump it
+#: when a change makes the same seed give a different episode.
+SIM_VERSION = 1
+
+#: Built-in task name -> its config dataclass (``config.setup(image_size)`` builds the env).
+TASKS: dict[str, type[TaskConfig]] = {"push": PushConfig, "drawer": DrawerConfig}
+
+# Independent random streams derived from one episode seed.
+_POLICY_STREAM = 1
+
+
+def make_config(task: str, **task_kwargs) -> TaskConfig:
+    """The config of a built-in task with the given options (see ``TASKS[task]``'s fields)."""
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; known tasks: {sorted(TASKS)}")
+    config_class = TASKS[task]
+    fields = {f.name for f in dataclasses.fields(config_class)}
+    unknown = sorted(set(task_kwargs) - fields)
+    if unknown:
+        raise ValueError(f"unknown option(s) {unknown} for task {task!r}; its options are {sorted(fields)}")
+    return config_class(**task_kwargs)
+
+
+def make_env(task: str, seed: int = 0, image_size: int = 128, **task_kwargs) -> MujocoTaskEnv:
+    """Build a built-in task's environment, reset to ``seed``.
+
+    Args:
+        task: a name in :data:`TASKS` (``"push"``, ``"drawer"``).
+        seed: layout, colours and goal of the first episode.
+        image_size: square render size in pixels.
+        **task_kwargs: fields of the task's config, e.g. ``num_blocks=3`` for push.
+    """
+    env = make_config(task, **task_kwargs).setup(image_size)
+    env.reset(seed)
+    return env
+
+
+def _package_version(name: str) -> str:
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def collect_episode(task: str, seed: int, num_steps: int, image_size: int = 128, policy: str = "mixed",
+                    **task_kwargs) -> Episode:
+    """Run a scripted policy in a built-in task and record an :class:`~pcflow.data.Episode`.
+
+    Deterministic: the same arguments give bitwise identical arrays. The
+    episode's ``seed`` sets the layout and goal; the policy's noise comes from
+    an independent stream of the same seed.
+
+    Args:
+        task: a name in :data:`TASKS`.
+        seed: episode seed.
+        num_steps: ``T``, the number of actions (``T + 1`` frames).
+        image_size: square image size in pixels.
+        policy: ``"mixed"`` (default), ``"expert"`` or ``"random"`` (see :data:`POLICIES`).
+        **task_kwargs: fields of the task's config.
+
+    Returns:
+        the episode, flow in the camera frame of t; ``states`` is the oracle
+        simulator state (:meth:`MujocoTaskEnv.get_state`), ``metadata`` holds
+        task, seed, version, config, policy, goal, success and body names.
+    """
+    if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) or num_steps < 1:
+        raise ValueError(f"num_steps must be a positive integer, got {num_steps!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    actor = make_policy(policy, int(np.random.SeedSequence([int(seed), _POLICY_STREAM]).generate_state(1)[0]))
+    env = make_env(task, seed=seed, image_size=image_size, **task_kwargs)
+    try:
+        frames: list[SimFrame] = [env.render()]
+        states, actions = [env.get_state()], []
+        for _ in range(num_steps):
+            action = np.clip(actor(env), env.action_low, env.action_high)
+            env.step(action)
+            actions.append(action)
+            frames.append(env.render())
+            states.append(env.get_state())
+        flows = [scene_flow(a, b) for a, b in zip(frames[:-1], frames[1:], strict=True)]
+        return Episode(
+            rgb=np.stack([f.rgb for f in frames]),
+            depth=np.stack([f.depth for f in frames]),
+            segmentation=np.stack([f.segmentation for f in frames]),
+            flow=np.stack([flow for flow, _ in flows]),
+            flow_valid=np.stack([valid for _, valid in flows]),
+            actions=np.stack(actions).astype(np.float32),
+            intrinsics=env.camera.intrinsics,
+            T_world_camera=np.stack([f.T_world_camera for f in frames]),
+            body_poses=np.stack([f.body_poses for f in frames]),
+            states=np.stack(states),
+            metadata={
+                "task": task,
+                "seed": int(seed),
+                "version": SIM_VERSION,
+                "policy": policy,
+                "config": dataclasses.asdict(env.config),
+                "image_size": int(image_size),
+                "body_names": list(env.body_names),
+                "camera": env.config.camera,
+                "goal": env.goal().tolist(),
+                "success": env.success(),
+                "final_goal_distance": env.goal_distance().tolist(),
+                "action_low": env.action_low.tolist(),
+                "action_high": env.action_high.tolist(),
+                "control_dt": env.config.control_dt,
+                "pcflow_version": _package_version("pcflow"),
+                "mujoco_version": _package_version("mujoco"),
+            },
+        )
+    finally:
+        env.close()

@@ -1,0 +1,187 @@
+"""The base of the built-in tasks: a MuJoCo scene, a mocap end-effector, a camera, oracle state.
+
+Every task moves a kinematic (mocap) end-effector by delta actions: each
+control step the target ``clip(position + clip(action), bounds)`` is reached
+linearly over the physics substeps, so contacts stay gentle and stable.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pcflow.sim._mujoco import import_mujoco
+from pcflow.sim.camera import MujocoRGBDCamera, SimFrame
+
+__all__ = ["TaskConfig", "MujocoTaskEnv"]
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """Options shared by every task.
+
+    Attributes:
+        max_delta: actions are clipped to ``[-max_delta, max_delta]`` metres per
+            control step on every axis.
+        control_dt: seconds per control step (one action, one frame).
+        physics_dt: MuJoCo timestep; ``control_dt / physics_dt`` substeps per action.
+        camera: name of the camera that renders the frames.
+    """
+
+    max_delta: float = 0.03
+    control_dt: float = 0.1
+    physics_dt: float = 0.002
+    camera: str = "front"
+
+    def __post_init__(self) -> None:
+        for name in ("max_delta", "control_dt", "physics_dt"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
+                raise ValueError(f"{type(self).__name__}.{name} must be a positive number, got {value!r}")
+        substeps = self.control_dt / self.physics_dt
+        if abs(substeps - round(substeps)) > 1e-6:
+            raise ValueError(
+                f"control_dt ({self.control_dt}) must be a whole multiple of physics_dt ({self.physics_dt})"
+            )
+
+
+class MujocoTaskEnv:
+    """A built-in task. Subclasses define the scene, its randomisation, the goal and an expert.
+
+    Use :func:`pcflow.sim.make_env` to build one. ``step`` does not render:
+    call :meth:`render` for a frame (it costs far more than the physics).
+
+    Attributes:
+        config: the task's config dataclass.
+        model, data: the MuJoCo model and data.
+        camera: the :class:`MujocoRGBDCamera` that renders :attr:`config.camera`.
+        action_dim: length of an action; ``action_low`` / ``action_high`` its bounds.
+        effector_low, effector_high: ``(action_dim,)`` bounds of the end-effector position.
+    """
+
+    #: the mocap body moved by the actions (a body name in the XML)
+    effector_body = "effector"
+
+    def __init__(self, config: TaskConfig, image_size: int = 128) -> None:
+        mujoco = import_mujoco()
+        self._mujoco = mujoco
+        self.config = config
+        self.model = mujoco.MjModel.from_xml_string(self._xml())
+        self.model.opt.timestep = config.physics_dt
+        self.data = mujoco.MjData(self.model)
+        self.substeps = int(round(config.control_dt / config.physics_dt))
+        self.camera = MujocoRGBDCamera(self.model, config.camera, width=image_size, height=image_size)
+        effector_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, self.effector_body)
+        self._mocap_id = int(self.model.body_mocapid[effector_id])
+        self.action_high = np.full(self.action_dim, config.max_delta)
+        self.action_low = -self.action_high
+        self.body_names = [mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_BODY, i) or f"body{i}"
+                           for i in range(self.model.nbody)]
+        self._bind()
+        self.reset(0)
+
+    # ------------------------------------------------------------ to override
+    action_dim: int
+    effector_low: np.ndarray
+    effector_high: np.ndarray
+
+    def _xml(self) -> str:
+        """The task's MJCF (a camera named ``config.camera`` and a mocap body ``effector``)."""
+        raise NotImplementedError
+
+    def _bind(self) -> None:
+        """Look up the task's ids in the freshly built model (before the first reset)."""
+
+    def _randomize(self, rng: np.random.Generator) -> None:
+        """Set a random layout, colours and goal in ``self.data`` / ``self.model`` after ``mj_resetData``."""
+        raise NotImplementedError
+
+    def goal_distance(self) -> np.ndarray:
+        """``(K,)`` distance of each goal object to its goal, metres."""
+        raise NotImplementedError
+
+    def success(self) -> bool:
+        """Whether every object is within the task's tolerance of its goal."""
+        raise NotImplementedError
+
+    def expert_action(self) -> np.ndarray:
+        """``(action_dim,)`` a scripted goal-directed action from the current state."""
+        raise NotImplementedError
+
+    def goal(self) -> np.ndarray:
+        """The goal of the current episode (task-specific layout, float64)."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ API
+    def reset(self, seed: int) -> None:
+        """Reset to the seeded initial layout and goal (same seed, same episode)."""
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+            raise ValueError(f"seed must be an integer, got {seed!r}")
+        self.seed = int(seed)
+        self._mujoco.mj_resetData(self.model, self.data)
+        self._randomize(np.random.default_rng(self.seed))
+        self._mujoco.mj_forward(self.model, self.data)
+
+    def effector_position(self) -> np.ndarray:
+        """``(action_dim,)`` the end-effector's position on the actuated axes."""
+        return self.data.mocap_pos[self._mocap_id, : self.action_dim].copy()
+
+    def _toward(self, target: np.ndarray) -> np.ndarray:
+        """The action moving the effector straight toward ``target``, shortened to fit the bounds.
+
+        Scaled rather than clipped per axis, so its direction is kept.
+        """
+        delta = target - self.effector_position()
+        largest = np.abs(delta).max()
+        return delta if largest <= self.config.max_delta else delta * (self.config.max_delta / largest)
+
+    def step(self, action) -> None:
+        """Apply one ``(action_dim,)`` delta action (clipped) for ``control_dt`` seconds."""
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (self.action_dim,):
+            raise ValueError(f"action must have shape ({self.action_dim},), got {action.shape}")
+        if not np.isfinite(action).all():
+            raise ValueError(f"action must be finite, got {action}")
+        start = self.effector_position()
+        target = np.clip(start + np.clip(action, self.action_low, self.action_high),
+                         self.effector_low, self.effector_high)
+        for k in range(1, self.substeps + 1):
+            self.data.mocap_pos[self._mocap_id, : self.action_dim] = start + (k / self.substeps) * (target - start)
+            self._mujoco.mj_step(self.model, self.data)
+        # mj_step leaves the kinematics (xpos, cam_xpos) at the pre-integration
+        # state; recompute them so renders and poses show the state after the step.
+        self._mujoco.mj_forward(self.model, self.data)
+
+    def render(self) -> SimFrame:
+        """RGB, depth, segmentation, camera and body poses of the current state."""
+        return self.camera.render(self.data)
+
+    def get_state(self) -> np.ndarray:
+        """``(S,)`` float64 full simulator state: time, qpos, qvel, act, warm start, ctrl, mocap.
+
+        The solver's warm start is included so :meth:`set_state` reproduces
+        the following steps bitwise.
+        """
+        d = self.data
+        return np.concatenate([[d.time], d.qpos, d.qvel, d.act, d.qacc_warmstart, d.ctrl,
+                               d.mocap_pos.ravel(), d.mocap_quat.ravel()]).astype(np.float64)
+
+    def set_state(self, state) -> None:
+        """Restore a state from :meth:`get_state` (of an env of the same task and config)."""
+        state = np.asarray(state, dtype=np.float64)
+        m, d = self.model, self.data
+        sizes = [1, m.nq, m.nv, m.na, m.nv, m.nu, 3 * m.nmocap, 4 * m.nmocap]
+        if state.shape != (sum(sizes),):
+            raise ValueError(f"state must have shape ({sum(sizes)},) for this task, got {state.shape}")
+        parts = np.split(state, np.cumsum(sizes)[:-1])
+        d.time = parts[0][0]
+        for target, part in zip((d.qpos, d.qvel, d.act, d.qacc_warmstart, d.ctrl), parts[1:6], strict=True):
+            target[:] = part
+        d.mocap_pos[:] = parts[6].reshape(-1, 3)
+        d.mocap_quat[:] = parts[7].reshape(-1, 4)
+        self._mujoco.mj_forward(m, d)
+
+    def close(self) -> None:
+        """Free the renderer."""
+        self.camera.close()

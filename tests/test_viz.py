@@ -1,0 +1,123 @@
+"""The viser app: scene contents, in-place updates, and a real browser rendering it."""
+
+import os
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from pcflow.data.raycast import raycast_episode
+from viz.app import EpisodeBrowser, FlowViewer, Prediction, show_flow
+from viz.scene import NODE_NAMES, nice_scale
+
+
+@pytest.fixture(scope="module")
+def episode():
+    return raycast_episode(seed=3, num_steps=3, image_size=48)
+
+
+def half_flow_predictor(episode, t):
+    return Prediction(flow=0.5 * episode.flow[t], next_rgb=episode.rgb[t])
+
+
+@pytest.fixture
+def browser(episode):
+    app = EpisodeBrowser(["ep0", "ep1"], lambda name: episode if name == "ep0" else raycast_episode(4, 2, 48),
+                         predictor=half_flow_predictor, port=18080, verbose=False)
+    yield app
+    app.close()
+
+
+def expected_world_flow(episode, t):
+    """GT flow of the valid pixels of frame t, rotated into the world frame (naive reference)."""
+    valid = episode.flow_valid[t] & (episode.depth[t] > 0)
+    R = episode.T_world_camera[t][:3, :3]
+    return episode.flow[t][valid] @ R.T, valid
+
+
+def test_scene_holds_the_episode(browser, episode):
+    names = set(browser.server.scene._handle_from_node_name)
+    assert set(NODE_NAMES.values()) <= names
+    flow, valid = expected_world_flow(episode, 0)
+    assert browser.scene.cloud.points.shape == (valid.sum(), 3)
+    shown = browser.scene.flows()
+    assert np.allclose(shown["gt"], flow, atol=1e-6)  # the flow shown is the data's flow
+    assert np.allclose(shown["pred"], 0.5 * flow, atol=1e-6) and np.allclose(shown["error"], -0.5 * flow, atol=1e-6)
+    segments = browser.scene.segments["gt"].points
+    idx = browser.scene.arrow_idx
+    assert segments.shape == (len(idx), 2, 3) and len(idx) > 10
+    assert np.allclose((segments[:, 1] - segments[:, 0]) / browser.scene.scale, flow[idx], atol=1e-5)
+    assert np.allclose(segments[:, 0], browser.scene.cloud.points[idx])
+    assert browser.server.get_host() == "127.0.0.1"
+
+
+def test_slider_moves_points_and_arrows(browser, episode):
+    before = browser.scene.cloud.points.copy()
+    node_count = len(browser.server.scene._handle_from_node_name)
+    browser.frame_slider.value = 2  # runs the callback, as a click in the browser would
+    flow, valid = expected_world_flow(episode, 2)
+    assert browser.scene.cloud.points.shape == (valid.sum(), 3)
+    assert not np.array_equal(browser.scene.cloud.points[: len(before)], before[: len(browser.scene.cloud.points)])
+    assert np.allclose(browser.scene.flows()["gt"], flow, atol=1e-6)
+    assert np.array_equal(browser.image_gt.image, episode.rgb[3])
+    assert len(browser.server.scene._handle_from_node_name) == node_count  # updated in place, nothing added
+    browser.episode_dropdown.value = "ep1"
+    assert browser.episode.num_steps == 2 and browser.frame_slider.value == 0
+
+
+def test_colour_modes_and_toggles(browser):
+    browser.scene.color_by.value = "gt flow"
+    gt_colors = browser.scene.cloud.colors.copy()
+    moving = np.linalg.norm(browser.scene.flows()["gt"], axis=1) > 1e-4
+    assert (gt_colors[~moving] == 128).all() and not (gt_colors[moving] == 128).all()  # zero flow is mid-grey
+    browser.scene.show["gt"].value = False
+    assert not browser.scene.segments["gt"].visible
+    browser.scene.auto_scale.value = False
+    browser.scene.arrow_scale.value = 3.0
+    seg = browser.scene.segments["pred"].points
+    idx = browser.scene.arrow_idx
+    assert np.allclose(seg[:, 1] - seg[:, 0], 3.0 * browser.scene.flows()["pred"][idx], atol=1e-6)
+
+
+def test_live_updates_in_place_and_busy_port():
+    rng = np.random.default_rng(0)
+    with FlowViewer(port=18100, verbose=False) as viewer, FlowViewer(port=18100, verbose=False) as other:
+        assert viewer.port != other.port  # a busy port moves on to a free one
+        nodes = len(viewer.server.scene._handle_from_node_name)
+        for n in (100, 250, 50):  # a training loop pushing frames of varying size
+            points = torch.from_numpy(rng.normal(size=(n, 3))).float()
+            viewer.update(points, gt_flow=0.01 * torch.ones(n, 3))
+            assert viewer.scene.cloud.points.shape == (n, 3)
+        assert len(viewer.server.scene._handle_from_node_name) == nodes
+    with pytest.raises(ValueError, match=r"gt_flow must have shape \(4, 3\)"):
+        with FlowViewer(port=18110, verbose=False) as viewer:
+            viewer.update(np.zeros((4, 3)), gt_flow=np.zeros((5, 3)))
+
+
+def test_show_flow_two_lines():
+    viewer = show_flow(np.random.default_rng(1).normal(size=(30, 3)), flow=np.full((30, 3), 0.02), port=18120)
+    try:
+        assert viewer.scene.cloud.points.shape == (30, 3) and viewer.scene.segments["gt"].visible
+    finally:
+        viewer.close()
+
+
+def test_nice_scale():
+    assert [nice_scale(v) for v in (0.7, 1.0, 3.3, 7.0, 12.0, 0.0)] == [0.5, 1.0, 2.0, 5.0, 10.0, 1.0]
+
+
+def test_real_browser_renders_the_scene(browser, tmp_path):
+    """Headless Chromium opens the page; the WebGL canvas draws the tabletop."""
+    if shutil.which("chromium") is None and not os.environ.get("CI"):
+        pytest.skip("Debian chromium not installed (make setup installs it)")
+    from viz.browser import screenshot
+
+    path = tmp_path / "viewer.png"
+    image = screenshot(browser.url, path).astype(int)
+    assert path.stat().st_size > 10_000
+    r, g, b = image[..., 0], image[..., 1], image[..., 2]
+    table = (r - b > 40) & (r > g) & (g > b)  # the brown tabletop points, not the white page or the GUI
+    green_arrows = (g - r > 60) & (g - b > 60)
+    assert table.sum() > 2000, table.sum()
+    assert green_arrows.sum() > 50, green_arrows.sum()
