@@ -10,7 +10,7 @@ PY := $(VENV)/bin/python
 # The MinkowskiEngine wheel takes minutes to build: keep it outside the clone
 # so every checkout on this machine reuses it.
 WHEEL_CACHE ?= $(HOME)/.cache/pcflow/wheels
-DEB_PACKAGES := libosmesa6 libgl1 libegl1 libusb-1.0-0 libgomp1 libopenblas-dev
+DEB_PACKAGES := libosmesa6 libgl1 libegl1 libusb-1.0-0 libgomp1 libopenblas-dev chromium chromium-driver
 PYTEST_ARGS ?=
 
 .PHONY: setup system-deps python-deps minkowski test demo bench lint clean

@@ -126,7 +126,43 @@ def convert(
     print(f"converted {count} episodes: {src} -> {dst}")
 
 
-SUBCOMMANDS = {"info": info, "demo": demo, "collect": collect, "convert": convert}
+def view(
+    path: tyro.conf.Positional[Path],
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    fps: float = 4.0,
+    max_arrows: int = 1500,
+    screenshot: Path | None = None,
+) -> None:
+    """Open the viser 3D viewer on a data set: point clouds with their 3D scene flow.
+
+    Serves on localhost unless --host says otherwise; a busy port moves on to
+    the next free one. Open the printed URL in a browser.
+
+    Args:
+        path: a pcflow episode store or a paper-format folder.
+        host: interface to bind (0.0.0.0 exposes it to the network).
+        port: first port to try.
+        fps: playback rate of the Play checkbox.
+        max_arrows: flow segments drawn per overlay.
+        screenshot: write a headless-Chromium screenshot of the viewer to this PNG and exit.
+    """
+    from viz.app import browse_data
+
+    browser = browse_data(path, host=host, port=port, fps=fps, max_arrows=max_arrows)
+    if screenshot is not None:
+        from viz.browser import screenshot as take_screenshot
+
+        try:
+            take_screenshot(browser.url, screenshot)
+        finally:
+            browser.close()
+        print(f"screenshot written to {screenshot}")
+        return
+    browser.serve_forever()
+
+
+SUBCOMMANDS = {"info": info, "demo": demo, "collect": collect, "convert": convert, "view": view}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -121,3 +121,28 @@ def test_real_browser_renders_the_scene(browser, tmp_path):
     green_arrows = (g - r > 60) & (g - b > 60)
     assert table.sum() > 2000, table.sum()
     assert green_arrows.sum() > 50, green_arrows.sum()
+
+
+def test_pcflow_view_on_a_collected_store(tmp_path):
+    """`pcflow view STORE` serves the store's episodes (checked through the screenshot path)."""
+    import subprocess
+    import sys
+
+    from pcflow.data.collect import collect
+    from viz.app import browse_data
+
+    collect(tmp_path / "store", task="push", episodes=2, num_steps=3, image_size=48, progress=False)
+    app = browse_data(tmp_path / "store", port=18300, verbose=False)
+    try:
+        names = app.episode_dropdown.options
+        assert len(names) == 2 and all("/" in n for n in names)
+        assert app.scene.cloud.points.shape[0] > 1000
+    finally:
+        app.close()
+    if shutil.which("chromium") is None and not os.environ.get("CI"):
+        pytest.skip("Debian chromium not installed (make setup installs it)")
+    shot = tmp_path / "view.png"
+    result = subprocess.run([sys.executable, "-m", "pcflow.cli", "view", str(tmp_path / "store"), "--port", "18310",
+                             "--screenshot", str(shot)], capture_output=True, text=True, timeout=180)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert shot.stat().st_size > 10_000

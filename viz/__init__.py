@@ -1,8 +1,27 @@
-"""Visualisation: flow colour legends (and, with the viz extra, the viser app, videos, plots).
+"""Visualisation: the viser 3D app, flow colour legends, headless screenshots.
 
-Plot helpers import matplotlib lazily; install it with ``pip install 'pcflow[viz]'``.
+Example::
+
+    import viz
+    viewer = viz.show_flow(points, flow, colors=colors)   # (N, 3) arrays; prints the URL
+    viewer.update(points, gt_flow=new_flow)                # live: nodes update in place
+
+viser, matplotlib and selenium are imported when used (``pip install 'pcflow[viz]'``).
 """
 
+from viz.app import EpisodeBrowser, FlowViewer, Prediction, browse_data, show_flow
 from viz.flow_colors import flow_legend_image, save_flow_legend
+from viz.scene import FlowFrame, FlowScene, flow_frame_from_rgbd
 
-__all__ = ["flow_legend_image", "save_flow_legend"]
+__all__ = [
+    "EpisodeBrowser",
+    "FlowFrame",
+    "FlowScene",
+    "FlowViewer",
+    "Prediction",
+    "browse_data",
+    "flow_frame_from_rgbd",
+    "flow_legend_image",
+    "save_flow_legend",
+    "show_flow",
+]

@@ -27,7 +27,7 @@ from pcflow.data.episode import Episode
 from pcflow.frames import RGBDFrame
 from viz.scene import FlowFrame, FlowScene, flow_frame_from_rgbd
 
-__all__ = ["EpisodeBrowser", "FlowViewer", "Prediction", "show_flow"]
+__all__ = ["EpisodeBrowser", "FlowViewer", "Prediction", "browse_data", "show_flow"]
 
 
 def _viser():
@@ -213,3 +213,24 @@ class EpisodeBrowser(FlowViewer):
             pass
         finally:
             self.close()
+
+
+def browse_data(path, predictor: Predictor | None = None, splits: Sequence[str] | None = None,
+                **browser_kwargs) -> EpisodeBrowser:
+    """An :class:`EpisodeBrowser` over a pcflow episode store or a paper-format folder.
+
+    Episodes are named ``split/episode_id`` and read when selected.
+    """
+    from pcflow.data.datasets import open_source
+    from pcflow.data.store import SPLITS
+
+    source = open_source(path)
+    names = [f"{split}/{eid}" for split in (splits or SPLITS) for eid in source.episode_ids(split)]
+    if not names:
+        raise ValueError(f"{path} holds no complete episodes")
+
+    def load(name: str) -> Episode:
+        split, episode_id = name.split("/", 1)
+        return source.read_episode(split, episode_id)
+
+    return EpisodeBrowser(names, load, predictor=predictor, **browser_kwargs)
