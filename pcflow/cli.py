@@ -19,7 +19,8 @@ OPTIONAL_PACKAGES = {
     "MinkowskiEngine": ("the minkunet34b sparse-conv backbone", "make setup (builds it; see docs/install.md)"),
     "diffusers": ("the diffusion stage", "pip install 'pcflow[diffusion]'"),
     "mujoco": ("simulated data collection", "pip install 'pcflow[sim]'"),
-    "zarr": ("the episode store", "pip install 'pcflow[sim]'"),
+    "zarr": ("the episode store", "pip install 'pcflow[data]'"),
+    "cv2": ("estimated scene flow, paper-format videos", "pip install 'pcflow[data]'"),
     "viser": ("the 3D inspection app", "pip install 'pcflow[viz]'"),
 }
 
@@ -166,9 +167,17 @@ SUBCOMMANDS = {"info": info, "demo": demo, "collect": collect, "convert": conver
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Entry point of the ``pcflow`` console script."""
-    tyro.extras.subcommand_cli_from_dict(SUBCOMMANDS, args=argv, prog="pcflow",
-                                         description="pcflow: point-cloud RGB-D world models with 3D scene flow.")
+    """Entry point of the ``pcflow`` console script.
+
+    Bad arguments and bad input files (``ValueError``, missing files) end with
+    a one-line message and exit status 2 instead of a traceback.
+    """
+    try:
+        tyro.extras.subcommand_cli_from_dict(SUBCOMMANDS, args=argv, prog="pcflow",
+                                             description="pcflow: point-cloud RGB-D world models with 3D scene flow.")
+    except (ValueError, FileNotFoundError, ImportError) as error:
+        print(f"pcflow: error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 if __name__ == "__main__":

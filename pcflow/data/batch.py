@@ -43,6 +43,6 @@ class TransitionBatch:
     def batch_size(self) -> int:
         return self.frame.batch_size
 
-    def to(self, device) -> "TransitionBatch":
+    def to(self, device) -> TransitionBatch:
         return TransitionBatch(self.frame.to(device), self.actions.to(device), self.flow.to(device),
                                self.flow_valid.to(device), self.next_frame.to(device))

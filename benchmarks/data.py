@@ -1,0 +1,74 @@
+"""Data benchmark: collection throughput and data-loader throughput, zarr store vs paper format.
+
+Run::
+
+    .venv/bin/python benchmarks/data.py --task push --episodes 4 --steps 20 --image-size 128
+
+Prints (1) collection transitions/s with 1 and 2 worker processes (start-up
+of the worker processes included), and (2) DataLoader samples/s of
+:class:`~pcflow.data.datasets.TransitionDataset` (batch 16, shuffled, 2
+workers) reading the collected store and the same episodes converted to the
+paper's folder format (H.264 mp4 + TIFF stacks), with their ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+
+def loader_samples_per_second(root: Path, epochs: int, workers: int, batch_size: int) -> float:
+    """Samples/s over ``epochs`` shuffled epochs of the train transitions at ``root`` (after one warm-up batch)."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    from pcflow.data.datasets import TransitionDataset
+
+    dataset = TransitionDataset(root, "train")
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=True, num_workers=workers,
+                        collate_fn=dataset.collate, persistent_workers=workers > 0,
+                        generator=torch.Generator().manual_seed(0))
+    next(iter(loader))  # start the workers
+    start, samples = time.perf_counter(), 0
+    for _ in range(epochs):
+        for batch in loader:
+            samples += batch.batch_size
+    return samples / (time.perf_counter() - start)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from pcflow.data.collect import collect, convert
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default="push")
+    parser.add_argument("--episodes", type=int, default=4)
+    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--epochs", type=int, default=3)
+    parser.add_argument("--loader-workers", type=int, default=2)
+    parser.add_argument("--batch-size", type=int, default=16)
+    args = parser.parse_args(argv)
+    results: dict = {"task": args.task, "episodes": args.episodes, "steps": args.steps,
+                     "image_size": args.image_size}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for workers in (1, 2):
+            report = collect(tmp / f"store{workers}", args.task, args.episodes, num_steps=args.steps,
+                             workers=workers, image_size=args.image_size, split_fractions=(1.0, 0.0, 0.0),
+                             progress=False)
+            results[f"collect_transitions_per_s_{workers}w"] = report.transitions_per_second
+        convert(tmp / "store1", tmp / "paper", progress=False)
+        for name, root in (("store", tmp / "store1"), ("paper", tmp / "paper")):
+            results[f"loader_samples_per_s_{name}"] = loader_samples_per_second(
+                root, args.epochs, args.loader_workers, args.batch_size)
+    results["loader_ratio_store_over_paper"] = results["loader_samples_per_s_store"] / results[
+        "loader_samples_per_s_paper"]
+    print(json.dumps(results, indent=2))
+    return results
+
+
+if __name__ == "__main__":
+    main()

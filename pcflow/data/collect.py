@@ -1,0 +1,219 @@
+"""Collecting episodes into a store with worker processes, resumably; converting formats.
+
+Episode ``i`` of a run with ``seed`` is generated from
+:func:`~pcflow.data.store.episode_seed` ``(seed, i)``, goes to split
+:func:`~pcflow.data.store.assign_splits` ``(N, split_fractions)[i]`` and is named
+``f"{i:06d}"``: the data depend only on the options, never on the number of
+workers or on interruptions. Re-running the same command skips the finished
+episodes, deletes half-written ones (killed writers) and writes the rest.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections.abc import Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from pcflow.data.episode import Episode
+from pcflow.data.raycast import RAYCAST_TASK, raycast_episode
+from pcflow.data.store import SPLITS, EpisodeStore, EpisodeStoreError, assign_splits, episode_seed, is_store
+
+__all__ = ["collect", "CollectReport", "known_tasks", "make_episode", "convert"]
+
+
+def _sim():
+    try:
+        import pcflow.sim as sim
+    except ImportError as e:
+        raise ImportError(f"simulated tasks need MuJoCo and pcflow.sim ({e}); pip install 'pcflow[sim]'") from e
+    return sim
+
+
+def known_tasks() -> list[str]:
+    """The simulator's tasks (if MuJoCo imports) and ``raycast-tabletop``."""
+    try:
+        tasks = list(_sim().TASKS)
+    except (ImportError, AttributeError):
+        tasks = []
+    return [*tasks, RAYCAST_TASK]
+
+
+def _check_task(task: str) -> None:
+    if task == RAYCAST_TASK:
+        return
+    try:
+        tasks = list(_sim().TASKS)
+    except ImportError as e:
+        raise ValueError(f"unknown task {task!r}: {e}; available without MuJoCo: [{RAYCAST_TASK!r}]") from e
+    if task not in tasks:
+        raise ValueError(f"unknown task {task!r}; known tasks: {[*tasks, RAYCAST_TASK]}")
+
+
+def make_episode(task: str, seed: int, num_steps: int, image_size: int, policy: str, task_kwargs: dict) -> Episode:
+    """One episode of ``task`` (``pcflow.sim.collect_episode``, or the ray-cast tabletop)."""
+    if task == RAYCAST_TASK:
+        return raycast_episode(seed, num_steps, image_size, **task_kwargs)
+    return _sim().collect_episode(task, seed=seed, num_steps=num_steps, image_size=image_size, policy=policy,
+                                  **task_kwargs)
+
+
+@dataclass(frozen=True)
+class _Job:
+    index: int
+    split: str
+    seed: int
+
+
+def _collect_one(root: str, config: dict, job: _Job) -> int:
+    """Worker: make and store one episode; returns its number of transitions."""
+    episode = make_episode(config["task"], job.seed, config["num_steps"], config["image_size"], config["policy"],
+                           config["task_kwargs"])
+    import pcflow
+
+    episode.metadata = {**episode.metadata, "task": config["task"], "seed": job.seed, "index": job.index,
+                        "split": job.split, "collect_seed": config["seed"], "policy": config["policy"],
+                        "pcflow_version": pcflow.__version__}
+    store = EpisodeStore(root, mode="a")
+    store.write_episode(job.split, f"{job.index:06d}", episode, overwrite=True)
+    return episode.num_steps
+
+
+@dataclass
+class CollectReport:
+    """What :func:`collect` did."""
+
+    root: Path
+    requested: int
+    skipped: int  # already complete before this run
+    collected: int
+    transitions: int  # collected by this run
+    seconds: float
+    cleaned_partial: int
+
+    @property
+    def transitions_per_second(self) -> float:
+        return self.transitions / self.seconds if self.seconds > 0 else float("nan")
+
+
+def collect(
+    out: str | Path,
+    task: str,
+    episodes: int,
+    num_steps: int = 50,
+    seed: int = 0,
+    workers: int = 1,
+    image_size: int = 128,
+    policy: str = "mixed",
+    split_fractions: Sequence[float] = (0.8, 0.1, 0.1),
+    task_kwargs: dict | None = None,
+    start_method: Literal["spawn", "fork", "forkserver"] = "spawn",
+    progress: bool = True,
+) -> CollectReport:
+    """Collect ``episodes`` episodes of ``task`` into the store at ``out`` (resumable).
+
+    Args:
+        out: store folder (created; an existing store must have been collected
+            with the same task, steps, seed, image size, policy, fractions).
+        task: a :func:`known_tasks` name.
+        episodes: total number of episodes the store should hold.
+        num_steps: transitions per episode.
+        seed: base seed (see the module doc).
+        workers: processes; 1 collects in this process.
+        image_size: square image side in pixels.
+        policy: the simulator's scripted policy.
+        split_fractions: train, val, test shares.
+        task_kwargs: extra task options (recorded in the store).
+        start_method: multiprocessing start method of the workers.
+        progress: show a tqdm bar.
+    """
+    import time
+
+    from tqdm import tqdm
+
+    for name, value, low in (("episodes", episodes, 1), ("num_steps", num_steps, 1), ("workers", workers, 1),
+                             ("image_size", image_size, 8), ("seed", seed, 0)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    _check_task(task)
+    fractions = [float(f) for f in split_fractions]
+    splits = assign_splits(episodes, fractions)  # also validates the fractions before anything is written
+    config = {"task": task, "num_steps": num_steps, "seed": seed, "image_size": image_size, "policy": policy,
+              "split_fractions": fractions, "task_kwargs": dict(task_kwargs or {})}
+    store = EpisodeStore(out, mode="a", collection=config)
+    cleaned = store.clean_partial()
+    done = set(store.episodes())
+    jobs = [_Job(i, split, episode_seed(seed, i)) for i, split in enumerate(splits)
+            if (split, f"{i:06d}") not in done]
+    skipped = episodes - len(jobs)
+    start, transitions = time.perf_counter(), 0
+    bar = tqdm(total=episodes, initial=skipped, desc=f"collect {task}", unit="episode", disable=not progress)
+    try:
+        if workers == 1 or len(jobs) <= 1:
+            for job in jobs:
+                transitions += _collect_one(str(store.root), config, job)
+                bar.update(1)
+        else:
+            context = multiprocessing.get_context(start_method)
+            with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
+                pending = {pool.submit(_collect_one, str(store.root), config, job) for job in jobs}
+                try:
+                    while pending:
+                        finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                        for future in finished:
+                            transitions += future.result()
+                            bar.update(1)
+                except BrokenProcessPool as e:
+                    raise RuntimeError(f"a collection worker died; the finished episodes in {store.root} are kept "
+                                       "and re-running the same command resumes") from e
+    finally:
+        bar.close()
+    return CollectReport(root=store.root, requested=episodes, skipped=skipped, collected=len(jobs),
+                         transitions=transitions, seconds=time.perf_counter() - start, cleaned_partial=cleaned)
+
+
+def convert(src: str | Path, dst: str | Path, flow_frame: Literal["world", "camera"] = "world",
+            video: Literal["h264", "lossless"] = "h264", progress: bool = True) -> int:
+    """Convert an episode store to the paper format, or the paper format to a store.
+
+    The direction follows ``src``. Episodes already in ``dst`` are skipped,
+    so an interrupted conversion resumes. Returns the number converted.
+
+    Args:
+        flow_frame: the frame of the paper-format flow (read or written).
+        video: mp4 encoding when writing the paper format.
+    """
+    from tqdm import tqdm
+
+    from pcflow.data.paper import PaperFormat, is_paper_format, write_paper_episode
+
+    src, dst = Path(src), Path(dst)
+    if is_store(src):
+        reader = EpisodeStore(src)
+
+        def write(split: str, episode_id: str, episode: Episode) -> None:
+            write_paper_episode(dst / split / episode_id, episode, flow_frame=flow_frame, video=video)
+
+        def exists(split: str, episode_id: str) -> bool:
+            return (dst / split / episode_id).is_dir()
+    elif is_paper_format(src):
+        reader = PaperFormat(src, flow_frame=flow_frame, cache_size=1)
+        writer = EpisodeStore(dst, mode="a")
+        writer.clean_partial()
+
+        def write(split: str, episode_id: str, episode: Episode) -> None:
+            writer.write_episode(split, episode_id, episode)
+
+        def exists(split: str, episode_id: str) -> bool:
+            return writer.has_episode(split, episode_id)
+    else:
+        raise EpisodeStoreError(f"{src} is neither a pcflow episode store nor a paper-format data set")
+    todo = [(s, e) for s in SPLITS for e in reader.episode_ids(s) if not exists(s, e)]
+    for split, episode_id in tqdm(todo, desc=f"convert {src.name} -> {dst.name}", unit="episode",
+                                  disable=not progress):
+        write(split, episode_id, reader.read_episode(split, episode_id))
+    return len(todo)
+

@@ -1,0 +1,92 @@
+"""Episodes of a ray-cast tabletop (no physics), with exact ground-truth scene flow.
+
+A stand-in data source that needs only Open3D: the objects of
+:func:`pcflow.synthetic.tabletop_scene` move by random planar pushes, the
+action is the push of object 1. It exercises the store, the collection
+machinery and the flow estimator without a simulator; the task name is
+``raycast-tabletop``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from pcflow.camera import CameraIntrinsics, unproject_depth
+from pcflow.data.episode import Episode
+from pcflow.flow import rigid_body_flow
+from pcflow.synthetic import look_at, tabletop_scene
+
+__all__ = ["raycast_episode", "RAYCAST_TASK"]
+
+RAYCAST_TASK = "raycast-tabletop"
+
+
+def _planar_motion(dx: float, dy: float, dyaw: float) -> np.ndarray:
+    """``(4, 4)`` world-frame rotation about z by ``dyaw`` plus translation ``(dx, dy, 0)``."""
+    c, s = math.cos(dyaw), math.sin(dyaw)
+    M = np.eye(4)
+    M[:2, :2] = [[c, -s], [s, c]]
+    M[:2, 3] = dx, dy
+    return M
+
+
+def raycast_episode(seed: int, num_steps: int, image_size: int = 64, num_objects: int = 3) -> Episode:
+    """A tabletop episode of ``num_steps`` random pushes, deterministic per ``seed``.
+
+    Actions are ``(T, 3)`` float32 ``(dx, dy, dyaw)`` of object 1 (metres,
+    radians, world frame); the other objects drift by smaller random pushes.
+    Every object rotates about its own centre. Flow is exact (rigid bodies);
+    ``flow_valid`` is where frame t has depth.
+    """
+    if num_steps < 1:
+        raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+    if image_size < 8:
+        raise ValueError(f"image_size must be >= 8, got {image_size}")
+    rng = np.random.default_rng(seed)
+    scene, poses0 = tabletop_scene(seed=seed, num_objects=num_objects)
+    intrinsics = CameraIntrinsics.from_fov(fovy_deg=55.0, width=image_size, height=image_size)
+    T_wc = look_at(eye=(0.0, -0.6, 0.7), target=(0.0, 0.0, 0.0)).double()
+    N = scene.num_bodies
+    poses = [poses0.double()]
+    actions = rng.uniform([-0.02, -0.02, -0.15], [0.02, 0.02, 0.15], size=(num_steps, 3))
+    for t in range(num_steps):
+        new = poses[-1].clone()
+        for i in range(1, N):
+            push = actions[t] if i == 1 else rng.uniform([-0.01, -0.01, -0.1], [0.01, 0.01, 0.1])
+            M = torch.from_numpy(_planar_motion(*push))
+            # rotate about the body's own origin: R' = Rz R, p' = p + d
+            new[i, :3, :3] = M[:3, :3] @ new[i, :3, :3]
+            new[i, :3, 3] = new[i, :3, 3] + M[:3, 3]
+        poses.append(new)
+
+    rgb, depth, seg = [], [], []
+    for p in poses:
+        frame, body = scene.render(p, intrinsics, T_wc)
+        rgb.append((frame.rgb[0].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().numpy())
+        depth.append(frame.depth[0, 0].numpy())
+        seg.append(body[0, 0].numpy().astype(np.int32))
+    H = W = image_size
+    flow = np.zeros((num_steps, H, W, 3), dtype=np.float32)
+    valid = np.zeros((num_steps, H, W), dtype=bool)
+    for t in range(num_steps):
+        mask = depth[t] > 0
+        points = unproject_depth(torch.from_numpy(depth[t]).double(), intrinsics)[torch.from_numpy(mask)]
+        body_id = torch.from_numpy(seg[t][mask]).long()
+        f = rigid_body_flow(points, body_id, poses[t], poses[t + 1], T_wc)
+        flow[t][mask] = f.float().numpy()
+        valid[t] = mask
+    body_poses = torch.stack(poses).numpy()
+    yaw = np.arctan2(body_poses[:, :, 1, 0], body_poses[:, :, 0, 0])
+    states = np.concatenate([body_poses[:, :, :2, 3].reshape(num_steps + 1, -1), yaw], axis=1)
+    return Episode(
+        rgb=np.stack(rgb), depth=np.stack(depth).astype(np.float32), segmentation=np.stack(seg),
+        flow=flow, flow_valid=valid, actions=actions.astype(np.float32), intrinsics=intrinsics,
+        T_world_camera=np.repeat(T_wc.numpy()[None], num_steps + 1, axis=0), body_poses=body_poses,
+        states=states.astype(np.float64),
+        metadata={"task": RAYCAST_TASK, "seed": int(seed), "num_objects": num_objects,
+                  "body_names": ["table"] + [f"object{i}" for i in range(1, N)],
+                  "action_space": "dx, dy, dyaw of object 1 (world frame)"},
+    )

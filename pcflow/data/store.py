@@ -1,0 +1,386 @@
+"""The episode store: a zarr (v3) folder, one group per episode, chunked per frame.
+
+Layout::
+
+    root/zarr.json                 root attrs: format, store version, pcflow version, collection config
+    root/{train,val,test}/zarr.json
+    root/<split>/<episode_id>/     one complete episode (a zarr group)
+        rgb            (T+1, H, W, 3) uint8     chunk (1, H, W, 3)
+        depth          (T+1, H, W)    float32   chunk (1, H, W)
+        segmentation   (T+1, H, W)    int32     chunk (1, H, W)
+        flow           (T, H, W, 3)   float32   chunk (1, H, W, 3)
+        flow_valid     (T, H, W)      bool      chunk (1, H, W)
+        actions        (T, A)         float32   one chunk
+        T_world_camera (T+1, 4, 4)    float64   one chunk
+        body_poses     (T+1, N, 4, 4) float64   one chunk (optional)
+        states         (T+1, S)       float64   one chunk (optional)
+        attrs: intrinsics, metadata (task, seed, ...), chunk counts
+    root/.partial/                 episodes being written (ignored by readers)
+
+Per-frame chunks let a data-loader worker read one transition without
+decompressing the episode. Chunks are zstd with its content checksum, so a
+corrupted chunk fails loudly instead of decoding to garbage, and every chunk is
+written (also all-zero ones), so a missing chunk file is detected by count
+instead of silently reading as zeros.
+
+**Atomic per episode**: an episode is written into ``root/.partial/`` and
+renamed into ``root/<split>/<episode_id>`` only when complete (one
+``rename(2)``, atomic on a local POSIX filesystem). A process killed mid-write
+leaves a stale folder under ``.partial`` and nothing else; readers never see
+it and :meth:`EpisodeStore.clean_partial` removes it. (The rename protects
+against a killed process, not against power loss: files are not fsynced.)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from pcflow.camera import CameraIntrinsics
+from pcflow.data.episode import Episode
+from pcflow.data.window import Window, check_window_range
+
+__all__ = [
+    "EpisodeStore", "EpisodeStoreError", "STORE_FORMAT", "STORE_VERSION", "SPLITS",
+    "assign_splits", "episode_seed", "is_store",
+]
+
+STORE_FORMAT = "pcflow-episodes"
+#: Bump when the layout changes incompatibly; readers refuse newer stores.
+STORE_VERSION = 1
+SPLITS = ("train", "val", "test")
+_PARTIAL = ".partial"
+_FRAME_ARRAYS = ("rgb", "depth", "segmentation", "flow", "flow_valid")
+_WHOLE_ARRAYS = ("actions", "T_world_camera", "body_poses", "states")
+
+
+class EpisodeStoreError(ValueError):
+    """A store or episode on disk that cannot be read: missing, corrupt, partial or too new."""
+
+
+def episode_seed(seed: int, index: int) -> int:
+    """The seed of episode ``index`` of a collection run with ``seed``.
+
+    Derived with ``numpy.random.SeedSequence([seed, index])`` (a 32-bit word),
+    so it depends only on ``(seed, index)``, never on the worker that collects
+    the episode, and runs with different ``seed`` share no episodes.
+    """
+    if seed < 0 or index < 0:
+        raise ValueError(f"seed and index must be >= 0, got seed={seed}, index={index}")
+    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+
+
+def assign_splits(count: int, fractions: Sequence[float]) -> list[str]:
+    """The splits of episodes ``0 .. count-1`` for split ``fractions`` (train, val, test).
+
+    Deterministic and prefix-stable: episode ``i`` goes to the split whose
+    count lags its share ``fraction * (i + 1)`` the most (ties to the earlier
+    split), so any first ``n`` episodes are split as evenly as possible
+    (e.g. ``(0.8, 0.1, 0.1)`` puts episodes 3 and 6 of every 10 into val and
+    test) and collecting more episodes never moves old ones.
+    Each index gets exactly one split, so splits never overlap.
+    """
+    fractions = _check_fractions(fractions)
+    counts = np.zeros(len(SPLITS))
+    splits = []
+    for i in range(count):
+        k = int(np.argmax(fractions * (i + 1) - counts))  # argmax: ties go to the earlier split
+        counts[k] += 1
+        splits.append(SPLITS[k])
+    return splits
+
+
+def _check_fractions(fractions: Sequence[float]) -> np.ndarray:
+    f = np.asarray(fractions, dtype=np.float64)
+    if f.shape != (len(SPLITS),) or (f < 0).any() or not np.isclose(f.sum(), 1.0):
+        raise ValueError(f"split_fractions must be {len(SPLITS)} numbers >= 0 summing to 1 "
+                         f"(train, val, test), got {list(fractions)}")
+    return f
+
+
+def is_store(path: str | Path) -> bool:
+    """Whether ``path`` is the root of an episode store."""
+    meta = Path(path) / "zarr.json"
+    if not meta.is_file():
+        return False
+    try:
+        return json.loads(meta.read_text()).get("attributes", {}).get("format") == STORE_FORMAT
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
+def _zarr():
+    try:
+        import zarr
+    except ImportError as e:  # pragma: no cover - depends on the install
+        raise ImportError("the episode store needs zarr: pip install 'pcflow[sim]'") from e
+    return zarr
+
+
+@dataclass
+class _OpenEpisode:
+    """An episode opened for windowed reads: frame arrays stay on disk, small ones in memory."""
+
+    arrays: dict
+    attrs: dict
+    actions: np.ndarray
+    T_world_camera: np.ndarray
+    intrinsics: CameraIntrinsics
+
+
+class EpisodeStore:
+    """Read and write episodes in a zarr folder.
+
+    Args:
+        root: the store folder.
+        mode: ``"r"`` to read an existing store; ``"a"`` to create it if
+            missing and write to it.
+        collection: with ``mode="a"``, the collection config (task, seed,
+            ...). A new store records it; an existing store must have been
+            made with the same config (so a resumed collection cannot mix two
+            configs), else :class:`EpisodeStoreError`.
+
+    Example::
+
+        store = EpisodeStore("data/push", mode="a")
+        store.write_episode("train", "000000", episode)
+        ep = EpisodeStore("data/push").read_episode("train", "000000")
+
+    Handles are opened lazily and dropped on pickling, so a store can be
+    handed to DataLoader workers; each worker opens the episodes it reads.
+    """
+
+    def __init__(self, root: str | Path, mode: Literal["r", "a"] = "r", collection: dict | None = None):
+        if mode not in ("r", "a"):
+            raise ValueError(f"mode must be 'r' or 'a', got {mode!r}")
+        self.root = Path(root)
+        self.mode = mode
+        self._open: dict[tuple[str, str], _OpenEpisode] = {}
+        if mode == "a" and not (self.root / "zarr.json").exists():
+            self._create(collection)
+        self.attrs = self._check_root()
+        if mode == "a" and collection is not None:
+            self._check_collection(collection)
+
+    # --------------------------------------------------------------- root
+    def _create(self, collection: dict | None) -> None:
+        import pcflow
+
+        zarr = _zarr()
+        if self.root.exists() and any(self.root.iterdir()):
+            raise EpisodeStoreError(f"{self.root} exists and is not an episode store (no zarr.json); "
+                                    "choose an empty or new folder")
+        group = zarr.open_group(str(self.root), mode="w", zarr_format=3)
+        for split in SPLITS:
+            group.create_group(split)
+        # The attributes go last: zarr.json with them marks the store as made.
+        group.attrs.update({"format": STORE_FORMAT, "version": STORE_VERSION,
+                            "pcflow_version": pcflow.__version__,
+                            "collection": json.loads(json.dumps(collection))})
+
+    def _check_root(self) -> dict:
+        meta = self.root / "zarr.json"
+        if not meta.is_file():
+            raise EpisodeStoreError(f"{self.root} is not an episode store (no zarr.json)")
+        try:
+            attrs = json.loads(meta.read_text()).get("attributes", {})
+        except json.JSONDecodeError as e:
+            raise EpisodeStoreError(f"{meta} is not valid JSON: {e}") from e
+        if attrs.get("format") != STORE_FORMAT:
+            raise EpisodeStoreError(f"{self.root} is a zarr folder but not a pcflow episode store "
+                                    f"(format={attrs.get('format')!r})")
+        version = attrs.get("version")
+        if not isinstance(version, int) or version > STORE_VERSION:
+            raise EpisodeStoreError(
+                f"{self.root} was written with store format version {version!r} (pcflow "
+                f"{attrs.get('pcflow_version')}); this pcflow reads versions <= {STORE_VERSION}: upgrade pcflow")
+        return attrs
+
+    def _check_collection(self, collection: dict) -> None:
+        recorded = self.attrs.get("collection")
+        wanted = json.loads(json.dumps(collection))
+        if recorded != wanted:
+            diff = sorted(k for k in set(recorded or {}) | set(wanted)
+                          if (recorded or {}).get(k) != wanted.get(k))
+            raise EpisodeStoreError(
+                f"{self.root} was collected with a different config (differs in {diff}: store has "
+                f"{ {k: (recorded or {}).get(k) for k in diff} }, asked for { {k: wanted.get(k) for k in diff} }); "
+                "use another --out folder or the same options")
+
+    # ---------------------------------------------------------- listing
+    def _episode_dir(self, split: str, episode_id: str) -> Path:
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        if not episode_id or "/" in episode_id or episode_id.startswith("."):
+            raise ValueError(f"episode_id must be a non-empty name without '/' or a leading '.', got {episode_id!r}")
+        return self.root / split / episode_id
+
+    def episode_ids(self, split: str) -> list[str]:
+        """Sorted ids of the complete episodes of ``split``."""
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        folder = self.root / split
+        if not folder.is_dir():
+            return []
+        return sorted(p.name for p in folder.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+    def episodes(self) -> list[tuple[str, str]]:
+        """``(split, episode_id)`` of every complete episode."""
+        return [(split, eid) for split in SPLITS for eid in self.episode_ids(split)]
+
+    def has_episode(self, split: str, episode_id: str) -> bool:
+        return (self._episode_dir(split, episode_id) / "zarr.json").is_file()
+
+    def __len__(self) -> int:
+        return len(self.episodes())
+
+    def clean_partial(self) -> int:
+        """Delete episodes left half-written by killed writers; returns how many.
+
+        Only call it while no other process writes to this store.
+        """
+        folder = self.root / _PARTIAL
+        if not folder.is_dir():
+            return 0
+        stale = list(folder.iterdir())
+        for path in stale:
+            shutil.rmtree(path, ignore_errors=True)
+        return len(stale)
+
+    # ------------------------------------------------------------ writing
+    def write_episode(self, split: str, episode_id: str, episode: Episode, overwrite: bool = False) -> Path:
+        """Write ``episode`` atomically as ``split/episode_id``; returns its folder.
+
+        Raises :class:`EpisodeStoreError` if it exists, unless ``overwrite``.
+        """
+        if self.mode != "a":
+            raise ValueError("the store is open read-only; open it with mode='a' to write")
+        if not isinstance(episode, Episode):
+            raise ValueError(f"episode must be an Episode, got {type(episode).__name__}")
+        final = self._episode_dir(split, episode_id)
+        if final.exists() and not overwrite:
+            raise EpisodeStoreError(f"episode {split}/{episode_id} already exists in {self.root}")
+        zarr = _zarr()
+        tmp = self.root / _PARTIAL / f"{split}-{episode_id}-{uuid.uuid4().hex}"
+        tmp.parent.mkdir(exist_ok=True)
+        try:
+            group = zarr.open_group(str(tmp), mode="w", zarr_format=3)
+            codec = zarr.codecs.ZstdCodec(level=3, checksum=True)
+            chunks = {}
+            for name in _FRAME_ARRAYS + _WHOLE_ARRAYS:
+                data = getattr(episode, name)
+                if data is None:
+                    continue
+                chunk = (1, *data.shape[1:]) if name in _FRAME_ARRAYS else data.shape
+                array = group.create_array(name, shape=data.shape, chunks=chunk, dtype=data.dtype,
+                                           compressors=codec, config={"write_empty_chunks": True})
+                array[...] = data
+                chunks[name] = int(array.nchunks)
+            K = episode.intrinsics
+            group.attrs.update({
+                "num_steps": episode.num_steps,
+                "intrinsics": {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy, "width": K.width, "height": K.height},
+                "chunks": chunks,
+                "metadata": json.loads(json.dumps(episode.metadata)),
+            })
+            final.parent.mkdir(exist_ok=True)
+            if final.exists():  # overwrite: move the old one aside first, then swap in
+                old = self.root / _PARTIAL / f"old-{uuid.uuid4().hex}"
+                os.rename(final, old)
+                shutil.rmtree(old)
+            os.rename(tmp, final)
+        except OSError as e:
+            shutil.rmtree(tmp, ignore_errors=True)
+            if final.is_dir() and not overwrite:  # another writer finished the same episode first
+                raise EpisodeStoreError(f"episode {split}/{episode_id} already exists in {self.root}") from e
+            raise
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        self._open.pop((split, episode_id), None)
+        return final
+
+    # ------------------------------------------------------------ reading
+    def _name(self, split: str, episode_id: str) -> str:
+        return f"episode {split}/{episode_id} of {self.root}"
+
+    def _open_episode(self, split: str, episode_id: str) -> _OpenEpisode:
+        key = (split, episode_id)
+        opened = self._open.get(key)
+        if opened is not None:
+            return opened
+        zarr = _zarr()
+        folder = self._episode_dir(split, episode_id)
+        if not (folder / "zarr.json").is_file():
+            raise EpisodeStoreError(f"{self._name(split, episode_id)} does not exist "
+                                    f"(or is not complete: no {folder / 'zarr.json'})")
+        try:
+            group = zarr.open_group(str(folder), mode="r")
+            attrs = dict(group.attrs)
+            arrays = {name: group[name] for name in attrs["chunks"]}
+        except Exception as e:
+            raise EpisodeStoreError(f"{self._name(split, episode_id)} is corrupt: {type(e).__name__}: {e}") from e
+        for name, expected in attrs["chunks"].items():
+            chunk_dir = folder / name / "c"
+            found = sum(len(files) for _, _, files in os.walk(chunk_dir))
+            if found != expected:
+                raise EpisodeStoreError(f"{self._name(split, episode_id)} is corrupt: array {name!r} has "
+                                        f"{found} of {expected} chunk files")
+        opened = _OpenEpisode(arrays=arrays, attrs=attrs, actions=self._read(split, episode_id, arrays, "actions"),
+                              T_world_camera=self._read(split, episode_id, arrays, "T_world_camera"),
+                              intrinsics=CameraIntrinsics(**attrs["intrinsics"]))
+        if len(self._open) >= 64:  # bound the open handles of a long-running worker
+            self._open.pop(next(iter(self._open)))
+        self._open[key] = opened
+        return opened
+
+    def _read(self, split: str, episode_id: str, arrays: dict, name: str, index=slice(None)) -> np.ndarray:
+        try:
+            return np.asarray(arrays[name][index])
+        except Exception as e:
+            raise EpisodeStoreError(f"{self._name(split, episode_id)} is corrupt: reading {name!r} failed "
+                                    f"({type(e).__name__}: {e})") from e
+
+    def num_steps(self, split: str, episode_id: str) -> int:
+        """``T`` of one episode (reads only its metadata)."""
+        return int(self._open_episode(split, episode_id).actions.shape[0])
+
+    def metadata(self, split: str, episode_id: str) -> dict:
+        return dict(self._open_episode(split, episode_id).attrs["metadata"])
+
+    def read_episode(self, split: str, episode_id: str) -> Episode:
+        """The whole episode (every field exactly as written)."""
+        opened = self._open_episode(split, episode_id)
+        fields = {name: self._read(split, episode_id, opened.arrays, name)
+                  for name in _FRAME_ARRAYS + _WHOLE_ARRAYS if name in opened.arrays}
+        try:
+            return Episode(intrinsics=opened.intrinsics, metadata=opened.attrs["metadata"], **fields)
+        except ValueError as e:
+            raise EpisodeStoreError(f"{self._name(split, episode_id)} is inconsistent: {e}") from e
+
+    def read_window(self, split: str, episode_id: str, start: int, length: int) -> Window:
+        """Frames ``start .. start+length`` and their transitions, reading only those chunks."""
+        opened = self._open_episode(split, episode_id)
+        check_window_range(episode_id, opened.actions.shape[0], start, length)
+        frames, steps = slice(start, start + length + 1), slice(start, start + length)
+
+        def read(name: str, index: slice) -> np.ndarray:
+            return self._read(split, episode_id, opened.arrays, name, index)
+
+        return Window(rgb=read("rgb", frames), depth=read("depth", frames), flow=read("flow", steps),
+                      flow_valid=read("flow_valid", steps), actions=opened.actions[steps],
+                      T_world_camera=opened.T_world_camera[frames], intrinsics=opened.intrinsics,
+                      episode_id=episode_id, start=start)
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["_open"] = {}  # zarr handles stay in the process that opened them
+        return state

@@ -1,0 +1,88 @@
+"""Torch datasets over the zarr store and the paper format: pairing, shapes, DataLoader workers."""
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from pcflow.data import TransitionBatch
+from pcflow.data.datasets import TransitionDataset, WindowBatch, WindowDataset, open_source
+from pcflow.data.paper import write_paper_episode
+from pcflow.data.raycast import raycast_episode
+from pcflow.data.store import EpisodeStore, EpisodeStoreError
+
+STEPS = 3
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    episodes = {f"{i:06d}": raycast_episode(seed=i, num_steps=STEPS, image_size=32) for i in range(3)}
+    store = EpisodeStore(root / "store", mode="a")
+    for eid, ep in episodes.items():
+        store.write_episode("train", eid, ep)
+        write_paper_episode(root / "paper" / "train" / eid, ep, video="lossless")
+    return root, episodes
+
+
+@pytest.mark.parametrize("fmt", ["store", "paper"])
+def test_transitions_pair_the_right_frames(data, fmt):
+    root, episodes = data
+    dataset = TransitionDataset(root / fmt, "train")
+    assert len(dataset) == 3 * STEPS
+    samples = [dataset[i] for i in range(len(dataset))]
+    batch = dataset.collate(samples)
+    assert isinstance(batch, TransitionBatch) and batch.batch_size == 3 * STEPS
+    assert batch.frame.rgb.shape == (9, 3, 32, 32) and batch.frame.rgb.dtype == torch.float32
+    assert batch.frame.depth.shape == (9, 1, 32, 32) and batch.flow.shape == (9, 3, 32, 32)
+    assert batch.flow_valid.dtype == torch.bool and batch.actions.shape == (9, 3)
+    for i, sample in enumerate(samples):
+        ep, t = episodes[sample.episode_id], sample.start
+        rgb = (batch.frame.rgb[i].permute(1, 2, 0) * 255).round().byte().numpy()
+        next_rgb = (batch.next_frame.rgb[i].permute(1, 2, 0) * 255).round().byte().numpy()
+        assert np.array_equal(rgb, ep.rgb[t]) and np.array_equal(next_rgb, ep.rgb[t + 1])
+        assert np.array_equal(batch.actions[i].numpy(), ep.actions[t])
+        depth, flow = batch.next_frame.depth[i, 0].numpy(), batch.flow[i].permute(1, 2, 0).numpy()
+        if fmt == "store":
+            assert np.array_equal(depth, ep.depth[t + 1]) and np.array_equal(flow, ep.flow[t])
+        else:  # millimetres and float16
+            assert np.abs(depth - ep.depth[t + 1]).max() <= 5e-4 + 1e-7
+            assert np.allclose(flow, ep.flow[t], rtol=2 ** -10, atol=1e-6)
+        assert np.allclose(batch.frame.T_world_camera[i].numpy(), ep.T_world_camera[t])
+
+
+def test_windows(data):
+    root, episodes = data
+    dataset = WindowDataset(root / "store", "train", length=2, stride=1)
+    assert len(dataset) == 3 * (STEPS - 1)
+    batch = dataset.collate([dataset[0], dataset[3]])
+    assert isinstance(batch, WindowBatch)
+    assert batch.rgb.shape == (2, 3, 3, 32, 32) and batch.flow.shape == (2, 2, 3, 32, 32)
+    assert batch.actions.shape == (2, 2, 3) and batch.T_world_camera.shape == (2, 3, 4, 4)
+    step1 = batch.transition(1)
+    ep = episodes[batch.episode_ids[1]]
+    assert np.array_equal(step1.actions[1].numpy(), ep.actions[batch.starts[1] + 1])
+    assert len(WindowDataset(root / "store", "train", length=STEPS, stride=STEPS)) == 3
+    assert len(WindowDataset(root / "store", "train", length=STEPS + 1)) == 0
+    with pytest.raises(ValueError, match="step"):
+        batch.transition(2)
+    with pytest.raises(ValueError, match="length"):
+        WindowDataset(root / "store", "train", length=0)
+
+
+@pytest.mark.parametrize("fmt", ["store", "paper"])
+def test_dataloader_with_two_workers(data, fmt):
+    root, _ = data
+    dataset = TransitionDataset(root / fmt, "train")
+    loader = DataLoader(dataset, batch_size=4, shuffle=True, num_workers=2, collate_fn=dataset.collate,
+                        generator=torch.Generator().manual_seed(0))
+    batches = list(loader)
+    assert sum(b.batch_size for b in batches) == len(dataset)
+    assert all(isinstance(b, TransitionBatch) for b in batches)
+
+
+def test_open_source_errors(tmp_path):
+    with pytest.raises(EpisodeStoreError, match="neither"):
+        open_source(tmp_path)
+    with pytest.raises(ValueError, match="split"):
+        TransitionDataset(tmp_path, "dev")
