@@ -39,8 +39,10 @@ $(VENV)/.installed: pyproject.toml
 minkowski: python-deps
 	bash scripts/build_minkowski.sh $(PY) $(WHEEL_CACHE)
 
+# One OpenMP thread per test worker, and no spin-waiting (MinkowskiEngine's
+# short OpenMP regions otherwise burn the other worker's core).
 test: setup
-	$(PY) -m pytest -n 2 --timeout=900 $(PYTEST_ARGS)
+	OMP_NUM_THREADS=1 GOMP_SPINCOUNT=0 $(PY) -m pytest -n 2 --timeout=900 $(PYTEST_ARGS)
 
 demo: setup
 	$(VENV)/bin/pcflow demo

@@ -1,6 +1,16 @@
-import numpy as np
-import pytest
-import torch
+import os
+
+# MinkowskiEngine's many short OpenMP regions spin-wait between calls: with two
+# test workers on two cores that costs 10x. Must be set before torch loads libgomp.
+os.environ.setdefault("GOMP_SPINCOUNT", "0")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+# make test runs two xdist workers on two cores: one intra-op thread each, or
+# every torch call oversubscribes the machine
+torch.set_num_threads(1)
 
 from pcflow import CameraIntrinsics, RGBDFrame
 

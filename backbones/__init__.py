@@ -1,0 +1,41 @@
+"""Interchangeable flow backbones: RGB-D frame + action -> per-point 3D scene flow.
+
+``make_backbone(name, preset=None, **options)`` builds one by name; every
+backbone is a :class:`FlowBackbone` with one interface (see :mod:`backbones.base`).
+Registered: ``unet2d`` (conditional 2-D U-Net, pure torch) and ``minkunet34b``
+(sparse-conv MinkUNet34B with FiLM; MinkowskiEngine is imported only when one
+is built). :func:`train_backbone` trains any of them on flow alone.
+"""
+
+from backbones.base import (
+    BackboneConfig,
+    FlowBackbone,
+    FlowPrediction,
+    available_backbones,
+    backbone_config,
+    end_point_error,
+    make_backbone,
+    point_errors,
+    register_backbone,
+)
+from backbones.minkunet import MinkUNet34BFlow, MinkUNet34BFlowConfig
+from backbones.training import evaluate_backbone, train_backbone
+from backbones.unet2d import UNet2DFlow, UNet2DFlowConfig
+
+__all__ = [
+    "BackboneConfig",
+    "FlowBackbone",
+    "FlowPrediction",
+    "MinkUNet34BFlow",
+    "MinkUNet34BFlowConfig",
+    "UNet2DFlow",
+    "UNet2DFlowConfig",
+    "available_backbones",
+    "backbone_config",
+    "end_point_error",
+    "evaluate_backbone",
+    "make_backbone",
+    "point_errors",
+    "register_backbone",
+    "train_backbone",
+]

@@ -1,0 +1,235 @@
+"""The one interface every flow backbone implements, and the backbone registry.
+
+A backbone maps an RGB-D frame, its point cloud and an action to per-point 3D
+scene flow::
+
+    backbone = make_backbone("unet2d", action_dim=2)
+    prediction = backbone(frame, actions)          # points default to frame.to_points()
+    prediction.points["flow"]                      # (P, 3) metres, camera frame of t
+    prediction.image, prediction.mask              # (B, 3, H, W) splat + (B, 1, H, W) bool
+    loss = backbone.loss(prediction, batch)        # MSE in the config's flow units
+
+Flow scale lives in the config (``flow_scale``; the paper regresses flow x 100,
+i.e. centimetres): networks produce scaled flow internally, the interface
+always speaks metres, and :meth:`FlowBackbone.loss` compares in scaled units,
+so callers never see the scale.
+
+Registry (nerfstudio / LeRobot style): ``name -> config dataclass -> config.build()``.
+Each config class has one field per option, defaults that match the paper where
+it says something, and named ``PRESETS`` (``"tiny"`` for tests).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from pcflow._checks import check_tensor
+from pcflow.data.batch import TransitionBatch
+from pcflow.frames import RGBDFrame
+from pcflow.points import PointCloud
+
+__all__ = [
+    "BackboneConfig",
+    "FlowBackbone",
+    "FlowPrediction",
+    "available_backbones",
+    "backbone_config",
+    "end_point_error",
+    "make_backbone",
+    "point_errors",
+    "register_backbone",
+]
+
+
+@dataclass
+class FlowPrediction:
+    """Per-point flow and its splat onto the image grid.
+
+    Attributes:
+        points: the input cloud with a ``flow`` attribute ``(P, 3)``, metres,
+            camera frame of t, in the input's point order.
+        image: ``(B, 3, H, W)`` the flow splatted onto frame t's pixels (0 where no point).
+        mask: ``(B, 1, H, W)`` bool, pixels that carry a point.
+    """
+
+    points: PointCloud
+    image: torch.Tensor
+    mask: torch.Tensor
+
+    @property
+    def flow(self) -> torch.Tensor:
+        """``(P, 3)`` per-point flow in metres."""
+        return self.points.attributes["flow"]
+
+
+@dataclass
+class BackboneConfig:
+    """Base of every backbone config: subclasses add their own fields.
+
+    Attributes:
+        action_dim: ``A``, the width of the action vectors.
+        flow_scale: the network regresses ``flow * flow_scale`` (100: centimetres,
+            as in the paper); predictions are returned in metres.
+    """
+
+    #: the registered name (set by :func:`register_backbone`).
+    name: ClassVar[str] = ""
+    #: the module class this config builds.
+    model_class: ClassVar[type[nn.Module]]
+    #: named sets of field overrides, e.g. ``"tiny"`` for tests.
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
+
+    action_dim: int = 2
+    flow_scale: float = 100.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.action_dim, bool) or not isinstance(self.action_dim, int) or self.action_dim <= 0:
+            raise ValueError(f"action_dim must be a positive int, got {self.action_dim!r}")
+        if not self.flow_scale > 0:
+            raise ValueError(f"flow_scale must be > 0, got {self.flow_scale!r}")
+
+    def build(self) -> FlowBackbone:
+        """A freshly initialised module (seed torch's RNG first for a reproducible init)."""
+        return self.model_class(self)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fields as plain JSON-able values, plus ``"name"``."""
+        return {"name": self.name, **dataclasses.asdict(self)}
+
+
+class FlowBackbone(nn.Module):
+    """Base module: checks inputs, builds the cloud, splats, and computes the loss.
+
+    Subclasses implement :meth:`predict_scaled`, which returns the network's
+    per-point flow in scaled units (``flow * config.flow_scale``).
+    """
+
+    def __init__(self, config: BackboneConfig) -> None:
+        super().__init__()
+        self.config = config
+
+    def predict_scaled(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud) -> torch.Tensor:
+        """``(P, 3)`` flow x ``flow_scale`` for ``points`` (already checked against ``frame``)."""
+        raise NotImplementedError
+
+    def forward(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud | None = None) -> FlowPrediction:
+        """Predict per-point flow.
+
+        Args:
+            frame: frame t, ``B`` samples of ``H x W``.
+            actions: ``(B, A)`` float, ``A = config.action_dim``.
+            points: frame t's cloud, camera frame, with ``pixel_idx`` (needed to
+                splat). Default ``frame.to_points()``. Any subset of the frame's
+                pixels (in any order within each cloud) is fine.
+
+        Returns:
+            a :class:`FlowPrediction`, flow in metres.
+        """
+        points = self.check_inputs(frame, actions, points)
+        flow = self.predict_scaled(frame, actions, points) / self.config.flow_scale
+        points = points.with_attributes(flow=flow)
+        image, mask = points.splat("flow")
+        return FlowPrediction(points=points, image=image, mask=mask)
+
+    def check_inputs(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud | None) -> PointCloud:
+        """Raise ``ValueError`` on inputs that do not fit together; return the cloud to use."""
+        if not isinstance(frame, RGBDFrame):
+            raise ValueError(f"frame must be an RGBDFrame, got {type(frame).__name__}")
+        B, A = frame.batch_size, self.config.action_dim
+        check_tensor("actions", actions, (B, A), floating=True)
+        if points is None:
+            return frame.to_points(with_colors=False)
+        if not isinstance(points, PointCloud):
+            raise ValueError(f"points must be a PointCloud or None, got {type(points).__name__}")
+        if points.batch_size != B:
+            raise ValueError(f"points has batch_size {points.batch_size} but the frame has {B}")
+        if points.pixel_idx is None or points.image_size != (frame.height, frame.width):
+            raise ValueError(
+                f"points must come from this frame: need pixel_idx and image_size {(frame.height, frame.width)}, "
+                f"got image_size {points.image_size} (use frame.to_points())"
+            )
+        return points
+
+    def loss(self, prediction: FlowPrediction, batch: TransitionBatch) -> torch.Tensor:
+        """MSE between predicted and ground-truth flow, in scaled units, over the
+        predicted points whose pixel has ``batch.flow_valid``. A scalar tensor."""
+        error, valid = point_errors(prediction, batch)
+        if not bool(valid.any()):
+            raise ValueError("no predicted point has valid ground-truth flow")
+        return (error[valid] * self.config.flow_scale).square().mean()
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+
+def point_errors(prediction: FlowPrediction, batch: TransitionBatch) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(P, 3)`` predicted minus ground-truth flow (metres) and ``(P,)`` validity."""
+    if not isinstance(batch, TransitionBatch):
+        raise ValueError(f"batch must be a TransitionBatch, got {type(batch).__name__}")
+    points = prediction.points
+    B, _, H, W = batch.flow.shape
+    if points.batch_size != B or points.image_size != (H, W):
+        raise ValueError(f"prediction is for {points.batch_size} frames of {points.image_size} "
+                         f"but the batch has {B} of {(H, W)}")
+    target = batch.flow.reshape(B, 3, H * W)[points.batch_idx, :, points.pixel_idx].to(prediction.flow)
+    valid = batch.flow_valid.reshape(B, H * W)[points.batch_idx, points.pixel_idx]
+    return prediction.flow - target, valid
+
+
+@torch.no_grad()
+def end_point_error(prediction: FlowPrediction, batch: TransitionBatch) -> float:
+    """Mean ``|f_hat - f|_2`` in metres over predicted points with valid ground truth."""
+    error, valid = point_errors(prediction, batch)
+    if not bool(valid.any()):
+        raise ValueError("no predicted point has valid ground-truth flow")
+    return float(error[valid].norm(dim=1).mean())
+
+
+# ----------------------------------------------------------------- registry
+_REGISTRY: dict[str, type[BackboneConfig]] = {}
+
+
+def register_backbone(name: str):
+    """Class decorator: register a :class:`BackboneConfig` subclass under ``name``."""
+
+    def decorate(config_class: type[BackboneConfig]) -> type[BackboneConfig]:
+        if name in _REGISTRY and _REGISTRY[name] is not config_class:
+            raise ValueError(f"a backbone named {name!r} is already registered")
+        config_class.name = name
+        _REGISTRY[name] = config_class
+        return config_class
+
+    return decorate
+
+
+def available_backbones() -> list[str]:
+    """Registered backbone names, sorted."""
+    return sorted(_REGISTRY)
+
+
+def backbone_config(name: str, preset: str | None = None, **overrides: Any) -> BackboneConfig:
+    """The config of backbone ``name``: defaults, then ``preset``'s overrides, then ``overrides``."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown backbone {name!r}; available: {available_backbones()}")
+    config_class = _REGISTRY[name]
+    fields = {}
+    if preset is not None:
+        if preset not in config_class.PRESETS:
+            raise ValueError(f"backbone {name!r} has no preset {preset!r}; presets: {sorted(config_class.PRESETS)}")
+        fields.update(config_class.PRESETS[preset])
+    known = {f.name for f in dataclasses.fields(config_class)}
+    unknown = set(overrides) - known
+    if unknown:
+        raise ValueError(f"backbone {name!r} has no option(s) {sorted(unknown)}; options: {sorted(known)}")
+    fields.update(overrides)
+    return config_class(**fields)
+
+
+def make_backbone(name: str, preset: str | None = None, **overrides: Any) -> FlowBackbone:
+    """Build backbone ``name`` (see :func:`backbone_config`)."""
+    return backbone_config(name, preset, **overrides).build()

@@ -1,0 +1,445 @@
+"""The flow-conditioned latent diffusion generator (FlowDreamer's stage 2).
+
+The denoiser is a diffusers ``UNet2DConditionModel`` whose input is the
+channel concatenation ``[z^k_{t+1}, z_t, c_t]``:
+
+* ``z^k_{t+1}``: the noisy latent of the next frame at diffusion step ``k``;
+* ``z_t``: the latent of the current frame (the codec of :mod:`pcflow.models.latents`);
+* ``c_t``: depth (metres) and splatted scene flow (``x flow_scale``, centimetres
+  by default, as stage 1 regresses it) at image resolution, brought to latent
+  size by :class:`ConditioningEmbedding`, a ControlNet-style conv stack with one
+  stride-2 step per halving.
+
+The action enters twice: as ``num_action_tokens`` cross-attention tokens (one
+token would collapse to a spatially uniform bias, since softmax over a single
+key is always 1) and, optionally, added to the timestep embedding through the
+UNet's ``class_embedding`` ("projection" type).
+
+The official code never builds the depth/flow embedding, so its denoiser
+ignores depth and flow; here ``c_t`` is always built and always concatenated,
+and the tests check that changing either changes the output.
+
+Two ways to build one (:class:`GeneratorConfig`):
+
+* from config (the built-in default, no weights): a small UNet, a pixel-space
+  or small-VAE latent;
+* from a local Stable Diffusion 2.1(-base) diffusers folder
+  (``pretrained_path``): its ``unet``, ``vae`` and ``scheduler``; ``conv_in`` is
+  widened for ``z_t`` and ``c_t`` with the new input channels zero-initialised
+  and the old weights and bias kept (InstructPix2Pix), so at initialisation the
+  widened UNet computes exactly what SD computes; the VAE is frozen.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from pcflow.models.latents import PixelLatent, VAELatent
+
+__all__ = [
+    "ActionTokens",
+    "ConditioningEmbedding",
+    "FlowConditionedGenerator",
+    "GeneratorConfig",
+    "SCHEDULERS",
+    "widen_conv_in",
+]
+
+#: Samplers by name; PNDM is the paper's (20 steps).
+SCHEDULERS = ("pndm", "ddim")
+
+#: diffusers bookkeeping keys that are not constructor arguments.
+_PRIVATE_CONFIG_KEYS = ("_class_name", "_diffusers_version", "_name_or_path", "_use_default_values")
+
+#: The denoiser's input and output widths follow from the latent and c_t, so a
+#: stored UNet config never fixes them.
+_DERIVED_UNET_KEYS = ("in_channels", "out_channels")
+
+
+def _import_diffusers():
+    try:
+        import diffusers
+    except ImportError as error:
+        raise ImportError(
+            "pcflow.models needs diffusers: pip install 'pcflow[diffusion]' (diffusers, transformers, accelerate)"
+        ) from error
+    return diffusers
+
+
+def _plain_config(config) -> dict[str, Any]:
+    """A diffusers FrozenDict config as plain JSON-able constructor kwargs."""
+    out = {}
+    for key, value in dict(config).items():
+        if key in _PRIVATE_CONFIG_KEYS:
+            continue
+        out[key] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+class ConditioningEmbedding(nn.Module):
+    """Depth + flow images to latent resolution (ControlNet's conditioning embedding).
+
+    ``conv3x3(in -> c0)``, then per step ``conv3x3(c_i -> c_i), conv3x3 stride 2
+    (c_i -> c_{i+1})``, SiLU after each, and ``conv3x3(c_last -> out)``.
+    ControlNet zero-initialises the last conv because its output is *added* to
+    pretrained features; here it is *concatenated* into ``conv_in``, whose new
+    channels are what start at zero for a pretrained UNet, so the last conv
+    keeps the default init (a zero one would hide ``c_t`` and block every
+    gradient to stage 1 until the first update).
+
+    Shapes: ``(B, in_channels, H, W)`` -> ``(B, out_channels, H / 2^s, W / 2^s)``,
+    ``s = len(block_out_channels) - 1``.
+    """
+
+    def __init__(self, in_channels: int, block_out_channels: tuple[int, ...], out_channels: int) -> None:
+        super().__init__()
+        self.conv_in = nn.Conv2d(in_channels, block_out_channels[0], 3, padding=1)
+        self.blocks = nn.ModuleList()
+        for c_in, c_out in zip(block_out_channels[:-1], block_out_channels[1:]):
+            self.blocks.append(nn.Conv2d(c_in, c_in, 3, padding=1))
+            self.blocks.append(nn.Conv2d(c_in, c_out, 3, padding=1, stride=2))
+        self.conv_out = nn.Conv2d(block_out_channels[-1], out_channels, 3, padding=1)
+
+    def forward(self, condition: torch.Tensor) -> torch.Tensor:
+        x = F.silu(self.conv_in(condition))
+        for block in self.blocks:
+            x = F.silu(block(x))
+        return self.conv_out(x)
+
+
+class ActionTokens(nn.Module):
+    """An action ``(B, A)`` as ``(B, num_tokens, dim)`` cross-attention tokens (an MLP)."""
+
+    def __init__(self, action_dim: int, num_tokens: int, dim: int, hidden: int) -> None:
+        super().__init__()
+        self.num_tokens, self.dim = num_tokens, dim
+        self.mlp = nn.Sequential(nn.Linear(action_dim, hidden), nn.SiLU(), nn.Linear(hidden, num_tokens * dim))
+
+    def forward(self, actions: torch.Tensor) -> torch.Tensor:
+        return self.mlp(actions).view(actions.shape[0], self.num_tokens, self.dim)
+
+
+def widen_conv_in(unet, in_channels: int) -> None:
+    """Widen ``unet.conv_in`` to ``in_channels`` inputs in place (InstructPix2Pix).
+
+    The first ``old`` input channels keep their weights, the bias is kept and
+    the new channels are zero, so the output is unchanged as long as the new
+    inputs are ignored... which they are, exactly, at initialisation.
+    """
+    old = unet.conv_in
+    if in_channels < old.in_channels:
+        raise ValueError(f"cannot narrow conv_in from {old.in_channels} to {in_channels} input channels")
+    if in_channels == old.in_channels:
+        return
+    new = nn.Conv2d(in_channels, old.out_channels, old.kernel_size, old.stride, old.padding,
+                    device=old.weight.device, dtype=old.weight.dtype)
+    with torch.no_grad():
+        new.weight.zero_()
+        new.weight[:, : old.in_channels] = old.weight
+        new.bias.copy_(old.bias)
+    unet.conv_in = new
+    unet.register_to_config(in_channels=in_channels)
+
+
+def _add_action_time_embedding(unet, action_dim: int) -> None:
+    """Give ``unet`` a zero-initialised "projection" class embedding of the action.
+
+    diffusers adds ``class_embedding(class_labels)`` to the timestep embedding;
+    the last layer starts at zero so a pretrained UNet is unchanged at init.
+    """
+    from diffusers.models.embeddings import TimestepEmbedding
+
+    if unet.config.class_embed_type is not None:
+        if unet.config.class_embed_type != "projection" or unet.config.projection_class_embeddings_input_dim != action_dim:
+            raise ValueError(
+                f"the UNet already has a class embedding ({unet.config.class_embed_type}, input "
+                f"{unet.config.projection_class_embeddings_input_dim}) that cannot take {action_dim}-d actions"
+            )
+        return
+    time_embed_dim = unet.time_embedding.linear_2.out_features
+    embedding = TimestepEmbedding(action_dim, time_embed_dim).to(unet.conv_in.weight)
+    nn.init.zeros_(embedding.linear_2.weight)
+    nn.init.zeros_(embedding.linear_2.bias)
+    unet.class_embedding = embedding
+    unet.register_to_config(class_embed_type="projection", projection_class_embeddings_input_dim=action_dim)
+
+
+#: The CPU default denoiser: ~3.3 M parameters, cross-attention at the two finer levels.
+SMALL_UNET: dict[str, Any] = {
+    "block_out_channels": [32, 64, 128],
+    "layers_per_block": 1,
+    "down_block_types": ["CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"],
+    "up_block_types": ["UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"],
+    "norm_num_groups": 16,
+    "cross_attention_dim": 128,
+    "attention_head_dim": 32,
+}
+
+#: DDPM's linear schedule (Ho et al.), the usual one for pixel-space diffusion;
+#: SD's "scaled_linear" schedule is tuned for its VAE latents and comes with its folder.
+PIXEL_SCHEDULE: dict[str, Any] = {
+    "num_train_timesteps": 1000,
+    "beta_schedule": "linear",
+    "beta_start": 0.0001,
+    "beta_end": 0.02,
+    "prediction_type": "epsilon",
+    "clip_sample": False,
+    "set_alpha_to_one": False,
+    "steps_offset": 1,
+}
+
+
+@dataclass
+class GeneratorConfig:
+    """Options of :class:`FlowConditionedGenerator`.
+
+    Attributes:
+        pretrained_path: a local Stable Diffusion diffusers folder (``unet/``,
+            ``vae/``, ``scheduler/``); when set it supplies ``unet``, ``vae``
+            and ``scheduler`` and ``latent`` must be ``"vae"``.
+        latent: ``"pixel"`` (space-to-depth, no training) or ``"vae"``.
+        pixel_factor: the space-to-depth block size (latent = image / factor).
+        unet: ``UNet2DConditionModel`` constructor arguments (``in_channels`` /
+            ``out_channels`` are derived and must not be given).
+        vae: ``AutoencoderKL`` constructor arguments (``latent="vae"`` without
+            a pretrained path: a small VAE trained separately, or loaded).
+        vae_scaling_factor: latent scale (None: the VAE config's).
+        scheduler: noise-schedule config shared by training (DDPM) and the
+            samplers (PNDM, DDIM); ``prediction_type`` is ``"epsilon"`` or
+            ``"v_prediction"``.
+        condition_channels: widths of the depth/flow conv stack; one stride-2
+            step per entry after the first, so ``2^(len-1)`` must equal the
+            latent's downsampling factor (paper: 16-32-96-256 for SD's 8).
+        condition_out_channels: channels of ``c_t`` at latent size (paper 4).
+        num_action_tokens: cross-attention tokens per action (>= 2).
+        action_hidden: width of the action MLPs.
+        action_time_embedding: also add the action to the timestep embedding.
+        flow_scale: flow enters ``c_t`` as ``flow * flow_scale`` (100: cm).
+    """
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}  # filled below the class
+
+    pretrained_path: str | None = None
+    latent: Literal["pixel", "vae"] = "pixel"
+    pixel_factor: int = 4
+    unet: dict[str, Any] = field(default_factory=lambda: dict(SMALL_UNET))
+    vae: dict[str, Any] | None = None
+    vae_scaling_factor: float | None = None
+    scheduler: dict[str, Any] = field(default_factory=lambda: dict(PIXEL_SCHEDULE))
+    condition_channels: tuple[int, ...] = (16, 32, 64)
+    condition_out_channels: int = 4
+    num_action_tokens: int = 4
+    action_hidden: int = 256
+    action_time_embedding: bool = True
+    flow_scale: float = 100.0
+
+    def __post_init__(self) -> None:
+        self.condition_channels = tuple(int(c) for c in self.condition_channels)
+        if self.latent not in ("pixel", "vae"):
+            raise ValueError(f"latent must be 'pixel' or 'vae', got {self.latent!r}")
+        if self.pretrained_path is not None and self.latent != "vae":
+            raise ValueError("a pretrained Stable Diffusion folder brings its VAE: use latent='vae' with pretrained_path")
+        if self.latent == "vae" and self.pretrained_path is None and not self.vae:
+            raise ValueError("latent='vae' needs a vae config (or a pretrained_path)")
+        if self.num_action_tokens < 2:
+            raise ValueError(f"num_action_tokens must be >= 2 (one token is a spatially uniform bias), "
+                             f"got {self.num_action_tokens}")
+        if not self.condition_channels or self.condition_out_channels <= 0:
+            raise ValueError("condition_channels must be non-empty and condition_out_channels > 0")
+        bad = set(_DERIVED_UNET_KEYS) & set(self.unet)
+        if bad:
+            raise ValueError(f"unet config must not set {sorted(bad)}: they follow from the latent and c_t")
+        prediction = self.scheduler.get("prediction_type", "epsilon")
+        if prediction not in ("epsilon", "v_prediction"):
+            raise ValueError(f"scheduler prediction_type must be 'epsilon' or 'v_prediction', got {prediction!r}")
+        if not self.flow_scale > 0:
+            raise ValueError(f"flow_scale must be > 0, got {self.flow_scale!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def build(self, action_dim: int, use_flow: bool) -> FlowConditionedGenerator:
+        """A generator for ``action_dim``-d actions; ``use_flow=False`` makes ``c_t`` depth only (Vanilla)."""
+        diffusers = _import_diffusers()
+        if self.pretrained_path is not None:
+            unet, vae, scheduler = _load_stable_diffusion(self.pretrained_path)
+            latent: nn.Module = VAELatent(vae, self.vae_scaling_factor)
+        else:
+            if self.latent == "pixel":
+                latent = PixelLatent(self.pixel_factor)
+            else:
+                latent = VAELatent(diffusers.AutoencoderKL(**self.vae), self.vae_scaling_factor)
+            unet = diffusers.UNet2DConditionModel(
+                **self.unet, in_channels=2 * latent.channels + self.condition_out_channels, out_channels=latent.channels)
+            scheduler = dict(self.scheduler)
+        return FlowConditionedGenerator(unet, latent, scheduler, action_dim, use_flow, self)
+
+
+GeneratorConfig.PRESETS = {
+    # the built-in CPU default: pixel-space latent (64x64 images -> 48 x 16x16), 3.3 M-parameter UNet
+    "small": {},
+    # for tests: 2x space-to-depth, a ~0.1 M-parameter UNet
+    "tiny": {
+        "pixel_factor": 2,
+        "unet": {"block_out_channels": [16, 32], "layers_per_block": 1,
+                 "down_block_types": ["CrossAttnDownBlock2D", "DownBlock2D"],
+                 "up_block_types": ["UpBlock2D", "CrossAttnUpBlock2D"],
+                 "norm_num_groups": 8, "cross_attention_dim": 16, "attention_head_dim": 8},
+        "condition_channels": (8, 16),
+        "action_hidden": 32,
+    },
+    # Stable Diffusion 2.1(-base) from a local folder: pass pretrained_path=...; the paper's c_t stack
+    "sd21": {"latent": "vae", "condition_channels": (16, 32, 96, 256), "unet": {}, "scheduler": {}},
+}
+
+
+def _load_stable_diffusion(path: str | Path):
+    """``(unet, vae, scheduler config)`` from a local SD diffusers folder (never the network)."""
+    diffusers = _import_diffusers()
+    path = Path(path)
+    missing = [sub for sub in ("unet", "vae", "scheduler") if not (path / sub).is_dir()]
+    if not path.is_dir() or missing:
+        raise FileNotFoundError(
+            f"no Stable Diffusion folder at {str(path)!r}" + (f" (missing {missing})" if path.is_dir() else "")
+            + ": expected a local diffusers layout with unet/, vae/ and scheduler/ (e.g. a download of "
+              "stabilityai/stable-diffusion-2-1-base); pcflow never downloads weights")
+    unet = diffusers.UNet2DConditionModel.from_pretrained(path, subfolder="unet", local_files_only=True)
+    vae = diffusers.AutoencoderKL.from_pretrained(path, subfolder="vae", local_files_only=True)
+    scheduler = _plain_config(diffusers.PNDMScheduler.load_config(path, subfolder="scheduler", local_files_only=True))
+    return unet, vae, scheduler
+
+
+class FlowConditionedGenerator(nn.Module):
+    """Denoiser + codec + noise schedule: trains with :meth:`loss`, samples with :meth:`sample`.
+
+    Args:
+        unet: a ``UNet2DConditionModel`` (``conv_in`` is widened to
+            ``2 * latent.channels + condition_out_channels`` if narrower).
+        latent: a :class:`PixelLatent` or :class:`VAELatent`.
+        scheduler: the noise-schedule config (diffusers scheduler kwargs).
+        action_dim: ``A``.
+        use_flow: whether ``c_t`` includes flow (False: depth only, Vanilla).
+        config: the :class:`GeneratorConfig` it came from (for the rest of the options).
+    """
+
+    def __init__(self, unet, latent: nn.Module, scheduler: dict[str, Any], action_dim: int, use_flow: bool,
+                 config: GeneratorConfig) -> None:
+        super().__init__()
+        diffusers = _import_diffusers()
+        self.config = config
+        self.action_dim, self.use_flow = action_dim, use_flow
+        self.latent = latent
+        scheduler = {k: v for k, v in scheduler.items() if k not in _PRIVATE_CONFIG_KEYS}
+        self.scheduler_config = scheduler
+        self.noise_scheduler = diffusers.DDPMScheduler.from_config(scheduler)
+        self.prediction_type = self.noise_scheduler.config.prediction_type
+        if self.prediction_type not in ("epsilon", "v_prediction"):
+            raise ValueError(f"prediction_type must be 'epsilon' or 'v_prediction', got {self.prediction_type!r}")
+        steps = len(config.condition_channels) - 1
+        if 2**steps != latent.factor:
+            raise ValueError(f"condition_channels {config.condition_channels} downsample by {2**steps} "
+                             f"but the latent downsamples by {latent.factor}")
+        self.condition = ConditioningEmbedding(self.condition_in_channels, config.condition_channels,
+                                               config.condition_out_channels)
+        widen_conv_in(unet, 2 * latent.channels + config.condition_out_channels)
+        if config.action_time_embedding:
+            _add_action_time_embedding(unet, action_dim)
+        self.unet = unet
+        self.action_tokens = ActionTokens(action_dim, config.num_action_tokens, unet.config.cross_attention_dim,
+                                          config.action_hidden)
+
+    @property
+    def condition_in_channels(self) -> int:
+        """Depth (1) plus flow (3) unless Vanilla."""
+        return 4 if self.use_flow else 1
+
+    def export_config(self) -> GeneratorConfig:
+        """A config that rebuilds this architecture without any pretrained folder (for checkpoints)."""
+        unet = {k: v for k, v in _plain_config(self.unet.config).items() if k not in _DERIVED_UNET_KEYS}
+        vae = _plain_config(self.latent.vae.config) if isinstance(self.latent, VAELatent) else None
+        scaling = self.latent.scaling_factor if isinstance(self.latent, VAELatent) else None
+        return dataclasses.replace(self.config, pretrained_path=None, unet=unet, vae=vae, vae_scaling_factor=scaling,
+                                   scheduler=dict(self.scheduler_config))
+
+    # ----------------------------------------------------------- conditioning
+    def conditioning(self, depth: torch.Tensor, flow: torch.Tensor | None, actions: torch.Tensor):
+        """``c_t`` ``(B, condition_out_channels, h, w)``, action tokens ``(B, K, D)``, class labels ``(B, A)`` or None.
+
+        Args:
+            depth: ``(B, 1, H, W)`` metres (0 = invalid).
+            flow: ``(B, 3, H, W)`` metres, camera frame of t (None for Vanilla).
+            actions: ``(B, A)``.
+        """
+        if self.use_flow:
+            if flow is None:
+                raise ValueError("this generator is conditioned on flow: pass a (B, 3, H, W) flow image")
+            image = torch.cat([depth, flow * self.config.flow_scale], dim=1)
+        else:
+            if flow is not None:
+                raise ValueError("this generator has no flow input (Vanilla): pass flow=None")
+            image = depth
+        c = self.condition(image)
+        tokens = self.action_tokens(actions)
+        labels = actions if self.config.action_time_embedding else None
+        return c, tokens, labels
+
+    def denoise(self, noisy: torch.Tensor, timesteps: torch.Tensor, z_t: torch.Tensor, depth: torch.Tensor,
+                flow: torch.Tensor | None, actions: torch.Tensor) -> torch.Tensor:
+        """The UNet's prediction (noise or v) ``(B, C, h, w)`` for ``noisy`` latents at ``timesteps`` ``(B,)``."""
+        return self._unet(noisy, timesteps, z_t, *self.conditioning(depth, flow, actions))
+
+    def _unet(self, noisy, timesteps, z_t, c, tokens, labels) -> torch.Tensor:
+        if c.shape[-2:] != z_t.shape[-2:]:
+            raise ValueError(f"c_t is {tuple(c.shape[-2:])} but the latent is {tuple(z_t.shape[-2:])}")
+        x = torch.cat([noisy, z_t, c], dim=1)
+        return self.unet(x, timesteps, encoder_hidden_states=tokens, class_labels=labels).sample
+
+    # ------------------------------------------------------------- training
+    def loss(self, z_next: torch.Tensor, z_t: torch.Tensor, depth: torch.Tensor, flow: torch.Tensor | None,
+             actions: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``L_diff``: MSE of the predicted noise (or v) at a random step per sample. Scalar."""
+        B = z_next.shape[0]
+        T = self.noise_scheduler.config.num_train_timesteps
+        timesteps = torch.randint(0, T, (B,), device=z_next.device, generator=generator)
+        noise = torch.randn(z_next.shape, device=z_next.device, dtype=z_next.dtype, generator=generator)
+        noisy = self.noise_scheduler.add_noise(z_next, noise, timesteps)
+        if self.prediction_type == "epsilon":
+            target = noise
+        else:
+            target = self.noise_scheduler.get_velocity(z_next, noise, timesteps)
+        return F.mse_loss(self.denoise(noisy, timesteps, z_t, depth, flow, actions), target)
+
+    # ------------------------------------------------------------- sampling
+    def make_scheduler(self, kind: str = "pndm"):
+        """A fresh sampler (PNDM keeps state between steps, so one per sampling run)."""
+        diffusers = _import_diffusers()
+        if kind == "pndm":
+            return diffusers.PNDMScheduler.from_config({**self.scheduler_config, "skip_prk_steps": True})
+        if kind == "ddim":
+            return diffusers.DDIMScheduler.from_config(self.scheduler_config)
+        raise ValueError(f"unknown scheduler {kind!r}; available: {list(SCHEDULERS)}")
+
+    @torch.no_grad()
+    def sample(self, z_t: torch.Tensor, depth: torch.Tensor, flow: torch.Tensor | None, actions: torch.Tensor,
+               num_inference_steps: int = 20, scheduler: str = "pndm",
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        """Sample ``z_{t+1}`` ``(B, C, h, w)`` given ``z_t`` and the conditioning (DDIM with eta 0)."""
+        if isinstance(num_inference_steps, bool) or not isinstance(num_inference_steps, int) or num_inference_steps < 1:
+            raise ValueError(f"num_inference_steps must be a positive int, got {num_inference_steps!r}")
+        sampler = self.make_scheduler(scheduler)
+        sampler.set_timesteps(num_inference_steps, device=z_t.device)
+        # conditioning does not depend on the diffusion step: compute it once.
+        cond = self.conditioning(depth, flow, actions)
+        x = torch.randn(z_t.shape, device=z_t.device, dtype=z_t.dtype, generator=generator) * sampler.init_noise_sigma
+        for t in sampler.timesteps:
+            model_input = sampler.scale_model_input(x, t)
+            output = self._unet(model_input, t.expand(x.shape[0]), z_t, *cond)
+            x = sampler.step(output, t, x).prev_sample
+        return x

@@ -1,0 +1,499 @@
+"""The FlowDreamer world model and its variants: stage 1 (flow) + stage 2 (flow-conditioned diffusion).
+
+One class, :class:`WorldModel`, built from a :class:`WorldModelConfig`;
+named variants (:func:`world_model_config`):
+
+===============  =============================  ===========================================
+variant          stage 1                        stage 2 is fed             loss
+===============  =============================  ===========================================
+``flowdreamer``  ``unet2d``, trained jointly    the *predicted* flow       ``L_diff + alpha L_flow``,
+                                                (not detached)             so ``L_diff`` trains stage 1
+``minknet``      ``minkunet34b``, jointly       the predicted flow         as flowdreamer
+``septrain``     trained alone first           its predicted flow         ``L_diff`` (stage 1 frozen,
+                 (:meth:`WorldModel.train_stage1`), frozen                   no gradient reaches it)
+``vanilla``      none                           depth only                 ``L_diff``
+``gtflow``       none                           ground-truth flow          ``L_diff`` (the upper bound)
+===============  =============================  ===========================================
+
+Usage::
+
+    model = WorldModel(world_model_config("flowdreamer", action_dim=2))
+    losses = model.training_step(batch)              # {"loss", "diffusion", "flow"}
+    losses["loss"].backward()
+    next_rgb, flow, next_depth = model.predict(frame, actions, seed=0)
+    rollout = model.rollout(frame0, actions_BTA, seed=0)   # .rgb (B,T,3,H,W), .flows, .depths
+    model.save_pretrained("ckpt/"); WorldModel.from_pretrained("ckpt/")
+
+Next depth in rollouts: geometric by default (:mod:`pcflow.models.depth`);
+``set_depth_estimator`` plugs in a learned one (e.g. Depth Anything v2 from a local folder).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, NamedTuple
+
+import torch
+from torch import nn
+
+from pcflow._checks import check_tensor
+from pcflow.data.batch import TransitionBatch
+from pcflow.frames import RGBDFrame
+from pcflow.io import atomic_write_bytes
+from pcflow.models.depth import geometric_next_depth
+from pcflow.models.generator import SCHEDULERS, GeneratorConfig
+from pcflow.points import PointCloud
+
+__all__ = [
+    "Prediction",
+    "Rollout",
+    "VARIANTS",
+    "WorldModel",
+    "WorldModelConfig",
+    "train_world_model",
+    "world_model_config",
+]
+
+VARIANTS = ("flowdreamer", "septrain", "vanilla", "minknet", "gtflow")
+#: variants whose stage 1 is a backbone
+_WITH_BACKBONE = ("flowdreamer", "septrain", "minknet")
+#: variants that train stage 1 jointly through L_diff + alpha L_flow
+_JOINT = ("flowdreamer", "minknet")
+
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+FORMAT = "pcflow.world_model"
+#: files that would need unpickling: refused, never loaded
+_PICKLE_SUFFIXES = (".bin", ".pt", ".pth", ".ckpt", ".pkl", ".pickle")
+
+
+@dataclass
+class WorldModelConfig:
+    """Options of :class:`WorldModel` (JSON round-trips through :meth:`to_dict` / :meth:`from_dict`).
+
+    Attributes:
+        variant: one of :data:`VARIANTS`.
+        action_dim: ``A``.
+        backbone: stage-1 registry name (``unet2d``, ``minkunet34b``); None for
+            ``vanilla`` / ``gtflow``.
+        backbone_preset: the backbone's named preset (e.g. ``"tiny"``).
+        backbone_options: further backbone config overrides.
+        generator: stage 2 (:class:`~pcflow.models.generator.GeneratorConfig`).
+        alpha: weight of ``L_flow`` in the joint loss (paper 1).
+        num_inference_steps: sampler steps (paper 20).
+        scheduler: ``"pndm"`` (paper) or ``"ddim"``.
+        depth_fill_iterations: hole-fill rounds of the geometric next depth.
+    """
+
+    variant: Literal["flowdreamer", "septrain", "vanilla", "minknet", "gtflow"] = "flowdreamer"
+    action_dim: int = 2
+    # defaults are the "small" CPU size (world_model_config(..., size="small"))
+    backbone: str | None = "unet2d"
+    backbone_preset: str | None = "tiny"
+    backbone_options: dict[str, Any] = field(
+        default_factory=lambda: {"base_channels": 16, "norm_groups": 8, "action_embed_dim": 64})
+    generator: GeneratorConfig = field(default_factory=GeneratorConfig)
+    alpha: float = 1.0
+    num_inference_steps: int = 20
+    scheduler: Literal["pndm", "ddim"] = "pndm"
+    depth_fill_iterations: int = 2
+
+    def __post_init__(self) -> None:
+        if isinstance(self.generator, dict):
+            self.generator = GeneratorConfig(**self.generator)
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown world-model variant {self.variant!r}; variants: {list(VARIANTS)}")
+        if isinstance(self.action_dim, bool) or not isinstance(self.action_dim, int) or self.action_dim <= 0:
+            raise ValueError(f"action_dim must be a positive int, got {self.action_dim!r}")
+        if (self.backbone is None) == (self.variant in _WITH_BACKBONE):
+            need = "needs a backbone" if self.variant in _WITH_BACKBONE else "has no flow backbone (set backbone=None)"
+            raise ValueError(f"variant {self.variant!r} {need}")
+        if not self.alpha >= 0:
+            raise ValueError(f"alpha must be >= 0, got {self.alpha!r}")
+        if self.scheduler not in SCHEDULERS:
+            raise ValueError(f"unknown scheduler {self.scheduler!r}; available: {list(SCHEDULERS)}")
+        if self.num_inference_steps < 1:
+            raise ValueError(f"num_inference_steps must be >= 1, got {self.num_inference_steps}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> WorldModelConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"world-model config has unknown field(s) {sorted(unknown)}")
+        return cls(**data)
+
+
+#: model sizes: generator preset, unet2d backbone preset/options
+_SIZES: dict[str, dict[str, Any]] = {
+    "tiny": {"generator": "tiny", "backbone_preset": "tiny", "backbone_options": {}},
+    "small": {"generator": "small", "backbone_preset": "tiny",
+              "backbone_options": {"base_channels": 16, "norm_groups": 8, "action_embed_dim": 64}},
+    "sd21": {"generator": "sd21", "backbone_preset": None, "backbone_options": {}},
+}
+
+
+def world_model_config(variant: str = "flowdreamer", size: str = "small", pretrained_path: str | None = None,
+                       **overrides: Any) -> WorldModelConfig:
+    """A named preset: ``variant`` x ``size`` (``tiny`` for tests, ``small`` the CPU default, ``sd21``).
+
+    ``size="sd21"`` needs ``pretrained_path``, a local SD 2.1(-base) diffusers
+    folder. ``overrides`` set :class:`WorldModelConfig` fields; a ``generator``
+    dict there updates the preset's generator fields.
+    """
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown world-model variant {variant!r}; variants: {list(VARIANTS)}")
+    if size not in _SIZES:
+        raise ValueError(f"unknown size {size!r}; sizes: {sorted(_SIZES)}")
+    preset = _SIZES[size]
+    generator = dict(GeneratorConfig.PRESETS[preset["generator"]])
+    if pretrained_path is not None:
+        generator["pretrained_path"] = str(pretrained_path)
+    generator.update(overrides.pop("generator", {}))
+    backbone = {"minknet": "minkunet34b", "vanilla": None, "gtflow": None}.get(variant, "unet2d")
+    # MinkUNet34B has one small preset; the unet2d options above do not apply to it
+    fields: dict[str, Any] = {
+        "variant": variant, "backbone": backbone,
+        "backbone_preset": "tiny" if backbone == "minkunet34b" and size != "sd21" else preset["backbone_preset"],
+        "backbone_options": dict(preset["backbone_options"]) if backbone == "unet2d" else {},
+        "generator": GeneratorConfig(**generator),
+    }
+    if backbone is None:
+        fields["backbone_preset"] = None
+    fields.update(overrides)
+    return WorldModelConfig(**fields)
+
+
+class Prediction(NamedTuple):
+    """One predicted step (unpacks as ``next_rgb, flow, next_depth``).
+
+    Attributes:
+        next_rgb: ``(B, 3, H, W)`` in ``[0, 1]``.
+        flow: ``(B, 3, H, W)`` the flow that stage 1 predicted (or was given),
+            metres, camera frame of t; zeros for ``vanilla``.
+        next_depth: ``(B, 1, H, W)`` metres, 0 = invalid.
+    """
+
+    next_rgb: torch.Tensor
+    flow: torch.Tensor
+    next_depth: torch.Tensor
+
+
+class Rollout(NamedTuple):
+    """``T`` predicted steps: ``rgb`` ``(B, T, 3, H, W)``, ``flows`` ``(B, T, 3, H, W)``, ``depths`` ``(B, T, 1, H, W)``."""
+
+    rgb: torch.Tensor
+    flows: torch.Tensor
+    depths: torch.Tensor
+
+
+def _rng(device: torch.device, seed: int | None, generator: torch.Generator | None) -> torch.Generator | None:
+    if seed is not None and generator is not None:
+        raise ValueError("pass seed or generator, not both")
+    if seed is not None:
+        return torch.Generator(device=device).manual_seed(int(seed))
+    return generator
+
+
+class WorldModel(nn.Module):
+    """RGB-D frame + action -> next RGB (and flow, next depth). See the module docstring."""
+
+    def __init__(self, config: WorldModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        if config.variant in _WITH_BACKBONE:
+            from backbones import make_backbone
+
+            self.backbone = make_backbone(config.backbone, config.backbone_preset, action_dim=config.action_dim,
+                                          **config.backbone_options)
+        else:
+            self.backbone = None
+        self.generator = config.generator.build(config.action_dim, use_flow=config.variant != "vanilla")
+        if self.frozen_stage1:
+            self.backbone.requires_grad_(False)
+        # a learned next-depth model is external (its own weights and path), so it is kept out of the
+        # module tree: checkpoints hold the world model only
+        self.__dict__["depth_estimator"] = None
+
+    # ---------------------------------------------------------------- properties
+    @property
+    def variant(self) -> str:
+        return self.config.variant
+
+    @property
+    def frozen_stage1(self) -> bool:
+        return self.config.variant == "septrain"
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.generator.unet.parameters()).device
+
+    def train(self, mode: bool = True) -> WorldModel:
+        super().train(mode)
+        if self.frozen_stage1:
+            self.backbone.eval()
+        return self
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """Parameters an optimiser should update (not the frozen VAE, not SepTrain's stage 1)."""
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def set_depth_estimator(self, estimator: Callable[[torch.Tensor], torch.Tensor] | None) -> None:
+        """Use ``estimator(rgb (B,3,H,W)) -> depth (B,1,H,W)`` for the next depth instead of geometry (None: geometric)."""
+        self.__dict__["depth_estimator"] = estimator
+
+    # ------------------------------------------------------------------ checks
+    def _check(self, frame: RGBDFrame, actions: torch.Tensor) -> None:
+        if not isinstance(frame, RGBDFrame):
+            raise ValueError(f"frame must be an RGBDFrame, got {type(frame).__name__}")
+        check_tensor("actions", actions, (frame.batch_size, self.config.action_dim), floating=True)
+
+    def _flow_argument(self, frame: RGBDFrame, flow: torch.Tensor | None) -> None:
+        if flow is not None:
+            if self.variant == "vanilla":
+                raise ValueError("the vanilla world model has no flow input: pass flow=None")
+            check_tensor("flow", flow, (frame.batch_size, 3, frame.height, frame.width), floating=True)
+        elif self.variant == "gtflow":
+            raise ValueError("the gtflow world model is fed ground-truth flow: pass flow= (B, 3, H, W)")
+
+    # -------------------------------------------------------------- stage 1
+    def _stage1(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud):
+        """Backbone prediction; no autograd graph for SepTrain's frozen stage 1."""
+        if self.frozen_stage1:
+            with torch.no_grad():
+                return self.backbone(frame, actions, points)
+        return self.backbone(frame, actions, points)
+
+    # ------------------------------------------------------------- training
+    def training_step(self, batch: TransitionBatch, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Teacher-forced single-step losses on ``batch``.
+
+        Returns ``{"loss": total (differentiable), "diffusion": L_diff}`` plus
+        ``"flow": L_flow`` (stage-1 flow MSE in its scaled units) for the
+        variants with a backbone; for SepTrain ``flow`` is reported but not in
+        ``loss`` (stage 1 is frozen). ``generator`` seeds the diffusion noise
+        and timesteps.
+        """
+        if not isinstance(batch, TransitionBatch):
+            raise ValueError(f"batch must be a TransitionBatch, got {type(batch).__name__}")
+        frame = batch.frame
+        self._check(frame, batch.actions)
+        losses: dict[str, torch.Tensor] = {}
+        if self.backbone is not None:
+            prediction = self._stage1(frame, batch.actions, frame.to_points(with_colors=False))
+            flow = prediction.image
+            losses["flow"] = self.backbone.loss(prediction, batch)
+        elif self.variant == "gtflow":
+            flow = batch.flow * batch.flow_valid
+        else:
+            flow = None
+        latent = self.generator.latent
+        z_t, z_next = latent.encode(frame.rgb), latent.encode(batch.next_frame.rgb)
+        losses["diffusion"] = self.generator.loss(z_next, z_t, frame.depth, flow, batch.actions, generator)
+        losses["loss"] = losses["diffusion"]
+        if self.variant in _JOINT:
+            losses["loss"] = losses["diffusion"] + self.config.alpha * losses["flow"]
+        return losses
+
+    def train_stage1(self, batches: Iterable[TransitionBatch], steps: int, lr: float = 1e-4, seed: int = 0) -> list[float]:
+        """SepTrain's first stage: fit the backbone on flow alone, then freeze it. Returns the flow losses."""
+        if not self.frozen_stage1:
+            raise ValueError(f"train_stage1 is SepTrain's first stage; variant {self.variant!r} trains stage 1 jointly")
+        from backbones import train_backbone
+
+        self.backbone.requires_grad_(True)
+        try:
+            history = train_backbone(self.backbone, batches, steps, lr=lr, seed=seed)
+        finally:
+            self.backbone.requires_grad_(False)
+            self.backbone.zero_grad(set_to_none=True)  # no stale stage-1 gradients once frozen
+            self.backbone.eval()
+        return history
+
+    # ------------------------------------------------------------ prediction
+    @torch.no_grad()
+    def predict(self, frame: RGBDFrame, actions: torch.Tensor, *, seed: int | None = None,
+                generator: torch.Generator | None = None, num_inference_steps: int | None = None,
+                scheduler: str | None = None, flow: torch.Tensor | None = None,
+                reverse_flow: bool = False) -> Prediction:
+        """Predict frame t+1 for ``actions`` ``(B, A)``.
+
+        Args:
+            frame: frame t, ``B`` samples.
+            seed / generator: the sampling noise (same seed -> same sample); neither: torch's global RNG.
+            num_inference_steps, scheduler: override the config's sampler.
+            flow: ``(B, 3, H, W)`` metres, fed to stage 2 instead of stage 1's
+                prediction (required for ``gtflow``; e.g. ground-truth flow).
+            reverse_flow: feed stage 2 ``-flow`` (the paper's analysis); the
+                next depth still follows the forward flow.
+        """
+        self._check(frame, actions)
+        self._flow_argument(frame, flow)
+        rng = _rng(frame.device, seed, generator)
+        was_training = self.training
+        self.eval()
+        try:
+            return self._predict(frame, actions.to(frame.rgb), rng, num_inference_steps or self.config.num_inference_steps,
+                                 scheduler or self.config.scheduler, flow, reverse_flow)
+        finally:
+            self.train(was_training)
+
+    def _predict(self, frame, actions, rng, steps, scheduler, flow, reverse_flow) -> Prediction:
+        B, H, W = frame.batch_size, frame.height, frame.width
+        points = frame.to_points(with_colors=False)
+        if flow is not None:
+            flow_image = flow * frame.valid_mask
+            point_flow = flow.reshape(B, 3, H * W)[points.batch_idx, :, points.pixel_idx]
+        elif self.backbone is not None:
+            prediction = self.backbone(frame, actions, points)
+            flow_image, point_flow = prediction.image, prediction.flow
+        else:
+            flow_image, point_flow = None, None
+        stage2_flow = -flow_image if (reverse_flow and flow_image is not None) else flow_image
+        latent = self.generator.latent
+        z_t = latent.encode(frame.rgb)
+        z_next = self.generator.sample(z_t, frame.depth, stage2_flow, actions, steps, scheduler, rng)
+        next_rgb = latent.decode(z_next)
+        estimator = self.__dict__["depth_estimator"]
+        if estimator is not None:
+            next_depth = estimator(next_rgb).to(frame.depth)
+        elif point_flow is None:
+            # no motion model (vanilla): the scene is assumed static for depth
+            next_depth = frame.depth.clone()
+        else:
+            next_depth = geometric_next_depth(frame, points, point_flow, self.config.depth_fill_iterations)
+        if flow_image is None:
+            flow_image = torch.zeros(B, 3, H, W, dtype=frame.rgb.dtype, device=frame.device)
+        return Prediction(next_rgb, flow_image, next_depth)
+
+    @torch.no_grad()
+    def rollout(self, frame0: RGBDFrame, actions: torch.Tensor, *, seed: int | None = None,
+                generator: torch.Generator | None = None, flows: torch.Tensor | None = None,
+                num_inference_steps: int | None = None, scheduler: str | None = None,
+                reverse_flow: bool = False) -> Rollout:
+        """Autoregressive rollout from one context frame for ``actions`` ``(B, T, A)``.
+
+        Each predicted RGB and next depth become the next step's frame (same
+        camera). ``flows`` ``(B, T, 3, H, W)`` replaces stage 1 at every step
+        (required for ``gtflow``). One random stream drives all steps, so a
+        seed fixes the whole rollout.
+        """
+        if not isinstance(frame0, RGBDFrame):
+            raise ValueError(f"frame0 must be an RGBDFrame, got {type(frame0).__name__}")
+        check_tensor("actions", actions, (frame0.batch_size, "T", self.config.action_dim), floating=True)
+        T = actions.shape[1]
+        if flows is not None:
+            check_tensor("flows", flows, (frame0.batch_size, T, 3, frame0.height, frame0.width), floating=True)
+        rng = _rng(frame0.device, seed, generator)
+        frame, rgb, out_flows, depths = frame0, [], [], []
+        for t in range(T):
+            step = self.predict(frame, actions[:, t], generator=rng, flow=None if flows is None else flows[:, t],
+                                num_inference_steps=num_inference_steps, scheduler=scheduler, reverse_flow=reverse_flow)
+            rgb.append(step.next_rgb)
+            out_flows.append(step.flow)
+            depths.append(step.next_depth)
+            frame = RGBDFrame(step.next_rgb, step.next_depth, frame.intrinsics, frame.T_world_camera)
+        return Rollout(torch.stack(rgb, 1), torch.stack(out_flows, 1), torch.stack(depths, 1))
+
+    # ----------------------------------------------------------- checkpoints
+    def save_pretrained(self, path: str | Path) -> Path:
+        """Write ``config.json`` (architecture, no pretrained path needed to reload) and ``model.safetensors``."""
+        from safetensors.torch import save_file
+
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        config = dataclasses.replace(self.config, generator=self.generator.export_config())
+        document = {"format": FORMAT, "version": 1, "config": config.to_dict()}
+        atomic_write_bytes(path / CONFIG_NAME, json.dumps(document, indent=2).encode())
+        state = {k: v.detach().contiguous().cpu().clone() for k, v in self.state_dict().items()}
+        tmp = path / (WEIGHTS_NAME + ".tmp")
+        save_file(state, str(tmp), metadata={"format": FORMAT})
+        tmp.replace(path / WEIGHTS_NAME)
+        return path
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, map_location: str | torch.device = "cpu") -> WorldModel:
+        """Load a folder written by :meth:`save_pretrained` (safetensors only; pickles are refused)."""
+        from safetensors.torch import load_file
+
+        path = Path(path)
+        if not path.is_dir():
+            raise FileNotFoundError(f"no world-model checkpoint folder at {str(path)!r}")
+        weights = path / WEIGHTS_NAME
+        if not weights.is_file():
+            pickles = sorted(p.name for p in path.iterdir() if p.suffix in _PICKLE_SUFFIXES)
+            if pickles:
+                raise ValueError(f"{str(path)!r} holds pickled weights {pickles}, which pcflow refuses to load "
+                                 f"(unpickling runs code); convert them to {WEIGHTS_NAME}")
+            raise FileNotFoundError(f"no {WEIGHTS_NAME} in {str(path)!r}")
+        if not (path / CONFIG_NAME).is_file():
+            raise FileNotFoundError(f"no {CONFIG_NAME} in {str(path)!r}")
+        document = json.loads((path / CONFIG_NAME).read_text())
+        if document.get("format") != FORMAT:
+            raise ValueError(f"{str(path / CONFIG_NAME)!r} is not a pcflow world-model config "
+                             f"(format {document.get('format')!r})")
+        model = cls(WorldModelConfig.from_dict(document["config"]))
+        model.load_weights(load_file(str(weights), device=str(map_location)), source=str(weights))
+        return model.to(map_location)
+
+    def load_weights(self, state: dict[str, torch.Tensor], source: str = "state dict") -> None:
+        """Load ``state`` strictly, with an error that names what does not match."""
+        own = self.state_dict()
+        missing = sorted(set(own) - set(state))
+        unexpected = sorted(set(state) - set(own))
+        shapes = sorted(f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+                        for k in set(own) & set(state) if state[k].shape != own[k].shape)
+        if missing or unexpected or shapes:
+            def head(items):
+                return ", ".join(items[:5]) + (f" (+{len(items) - 5} more)" if len(items) > 5 else "")
+            problems = [f"{name}: {head(items)}" for name, items in
+                        (("missing", missing), ("unexpected", unexpected), ("shape mismatch", shapes)) if items]
+            raise ValueError(f"{source} does not match this {self.variant} world model; " + "; ".join(problems))
+        self.load_state_dict(state)
+
+
+def _cycle(batches: Iterable[TransitionBatch]) -> Iterator[TransitionBatch]:
+    """Repeat a re-iterable (list, DataLoader) forever; a one-shot iterator ends when exhausted."""
+    while True:
+        empty = True
+        for batch in batches:
+            empty = False
+            yield batch
+        if empty:
+            return
+
+
+def train_world_model(model: WorldModel, batches: Iterable[TransitionBatch], steps: int, lr: float = 1e-4,
+                      weight_decay: float = 1e-2, grad_clip_norm: float | None = 1.0,
+                      seed: int = 0) -> list[dict[str, float]]:
+    """Train ``model`` in place with AdamW on :meth:`WorldModel.training_step` (the paper: lr 1e-4 constant).
+
+    For SepTrain, call :meth:`WorldModel.train_stage1` first. ``seed`` fixes
+    the diffusion noise and timesteps. Returns every step's losses as floats.
+    """
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps <= 0:
+        raise ValueError(f"steps must be a positive int, got {steps!r}")
+    device = model.device
+    parameters = model.trainable_parameters()
+    optimizer = torch.optim.AdamW(parameters, lr=lr, weight_decay=weight_decay)
+    rng = torch.Generator(device=device).manual_seed(seed)
+    history: list[dict[str, float]] = []
+    model.train()
+    for batch in _cycle(batches):
+        if len(history) == steps:
+            break
+        losses = model.training_step(batch.to(device), generator=rng)
+        optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        if grad_clip_norm is not None:
+            torch.nn.utils.clip_grad_norm_(parameters, grad_clip_norm)
+        optimizer.step()
+        history.append({k: float(v.detach()) for k, v in losses.items()})
+    return history
