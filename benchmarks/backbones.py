@@ -20,6 +20,7 @@ Run from the repository root::
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import sys
 import time
@@ -28,6 +29,9 @@ from pathlib import Path
 
 if __package__ in (None, ""):  # run as a file, this folder would come first and shadow the `backbones` package
     sys.path[0] = str(Path(__file__).resolve().parents[1])
+# MinkowskiEngine's short OpenMP regions spin-wait between calls; passive
+# waiting is 5-10x faster on a small CPU (must be set before torch loads).
+os.environ.setdefault("GOMP_SPINCOUNT", "0")
 
 import torch  # noqa: E402
 

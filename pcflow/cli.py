@@ -6,9 +6,14 @@ import importlib
 import json
 import sys
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import tyro
+
+from pcflow.ablate import AblationConfig
+from pcflow.evaluate import EvalConfig
+from pcflow.planning.runner import PlanConfig
+from pcflow.train import TrainConfig
 
 __all__ = ["main"]
 
@@ -44,30 +49,79 @@ def info() -> None:
         print(f"{key:<{width}}  {value}")
 
 
-def demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 128, steps: int = 6) -> None:
-    """Run the end-to-end demo and write a report folder.
+def demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 32, episodes: int = 8,
+         train_steps: int = 60, geometry_only: bool = False) -> None:
+    """The end-to-end demo: collect a push data set, train FlowDreamer briefly, evaluate, write a report folder.
 
-    Renders a moving tabletop (exact ray-cast RGB-D and segmentation), turns
-    each frame into a point cloud, computes its ground-truth 3D scene flow from
-    the bodies' poses, splats the flow back to image grids and checks it
-    physically against the next frame's depth.
+    A few minutes on 2 CPU cores. With --geometry-only: the geometry demo alone
+    (ray-cast RGB-D -> point clouds -> ground-truth scene flow -> splatting,
+    checked physically against the next frame's depth).
 
     Args:
         out: report folder.
-        seed: scene layout and motions.
-        size: image width and height in pixels.
-        steps: number of transitions.
+        seed: data, model and sampling seed.
+        size: image side in pixels (with --geometry-only, e.g. 128).
+        episodes: push episodes to collect.
+        train_steps: FlowDreamer optimiser steps.
+        geometry_only: run only the geometry demo.
     """
-    from pcflow.demo import run_demo
+    out = Path(out)
+    if geometry_only:
+        from pcflow.demo import run_demo
+        from viz import save_flow_legend
 
-    report = run_demo(out=out, seed=seed, size=size, steps=steps)
-    from viz import save_flow_legend
+        report = run_demo(out=out, seed=seed, size=size, steps=6)
+        save_flow_legend(out / "flow_legend.png", report["flow_max_m"])
+        summary = {k: report[k] for k in ("median_depth_error_m", "median_depth_error_zero_flow_m")}
+        print(json.dumps(summary, indent=2))
+        print(f"report written to {out.resolve()}: frames.png (RGB | depth | flow), "
+              "flow_legend.png, cloud_t0.ply, report.json")
+        return
+    from pcflow.demo import run_world_model_demo
 
-    save_flow_legend(Path(out) / "flow_legend.png", report["flow_max_m"])
-    summary = {k: report[k] for k in ("median_depth_error_m", "median_depth_error_zero_flow_m")}
-    print(json.dumps(summary, indent=2))
-    print(f"report written to {Path(out).resolve()}: frames.png (RGB | depth | flow), "
-          "flow_legend.png, cloud_t0.ply, report.json")
+    report = run_world_model_demo(out=out, seed=seed, size=size, episodes=episodes, train_steps=train_steps)
+    print((out / "eval" / "metrics.md").read_text())
+    print(f"demo finished in {report['wall_seconds'] / 60:.1f} min; report: {out.resolve()} (README.md, "
+          f"eval/rollout_00.gif)")
+    print(f"inspect the predicted point clouds and flow: pcflow view {out / 'eval' / 'rollouts'}")
+    print(f"inspect the data with ground-truth flow:     pcflow view {out / 'data'}")
+
+
+def train(config: tyro.conf.OmitArgPrefixes[TrainConfig]) -> None:
+    """Train a world model variant on an episode store (resumable; multi-process under torchrun).
+
+    Re-running the same command resumes from OUT/checkpoints/latest. For
+    several processes or machines: torchrun --nproc-per-node N -m pcflow.cli train ...
+    (see docs/training.md).
+    """
+    from pcflow.train import train as run_train
+
+    result = run_train(config)
+    if result.model_dir is not None:
+        print(f"trained {config.preset} for {result.step} steps ({result.samples_per_second:.2f} samples/s): "
+              f"{result.model_dir.resolve()}; evaluate with: pcflow eval --ckpt {config.out} --data {config.data}")
+
+
+def evaluate(config: tyro.conf.OmitArgPrefixes[EvalConfig]) -> None:
+    """Evaluate a trained world model by the paper's protocol (one context frame, 15-step rollouts, test split).
+
+    Writes OUT/metrics.json, OUT/metrics.md (the paper's table), rollout GIFs
+    (GT | prediction | GT flow | predicted flow) and OUT/rollouts (pcflow view it).
+    """
+    from pcflow.evaluate import evaluate as run_evaluate
+
+    run_evaluate(config)
+    print((config.out / "metrics.md").read_text())
+    print(f"report: {config.out.resolve()}; predicted clouds and flow: pcflow view {config.out / 'rollouts'}")
+
+
+def ablate(config: tyro.conf.OmitArgPrefixes[AblationConfig]) -> None:
+    """Train and evaluate every variant on the same data, budget and seeds: the paper's table, the flow-error
+    correlation and the reversed-flow experiment (resumable: re-run the same command)."""
+    from pcflow.ablate import ablate as run_ablate
+
+    run_ablate(config)
+    print(f"results: {(config.out / 'results.md').resolve()}")
 
 
 def collect(
@@ -163,7 +217,22 @@ def view(
     browser.serve_forever()
 
 
-SUBCOMMANDS = {"info": info, "demo": demo, "collect": collect, "convert": convert, "view": view}
+def plan(config: Annotated[PlanConfig, tyro.conf.arg(name="")]) -> None:
+    """Visual planning (VP2-style MPC): success rate over seeds, final goal distance, planning s/step.
+
+    --model is simulator (oracle), random (floor) or a world-model checkpoint
+    folder; --cost pixel (VP2) or flow (3-D, stage 1 only). Writes results.json,
+    results.md and GIFs (executed | imagined | goal) to --out. See docs/planning.md.
+    """
+    from pcflow.planning import markdown_table, run_planning
+
+    report = run_planning(config)
+    print(markdown_table([report]), end="")
+    print(f"written to {Path(config.out).resolve()}")
+
+
+SUBCOMMANDS = {"info": info, "demo": demo, "collect": collect, "train": train, "eval": evaluate, "ablate": ablate,
+               "convert": convert, "view": view, "plan": plan}
 
 
 def main(argv: list[str] | None = None) -> None:

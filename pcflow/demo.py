@@ -1,6 +1,11 @@
-"""The end-to-end geometry demo: rendered RGB-D -> point clouds -> scene flow -> images.
+"""The demos: the end-to-end world-model demo (:func:`run_world_model_demo`, ``pcflow demo``) and the
+geometry demo (:func:`run_demo`, ``pcflow demo --geometry-only``, also a part of the first).
 
-A tabletop of rigid objects moves for a few steps; every step is rendered
+World model: collect a small push data set in MuJoCo, train the default
+FlowDreamer briefly, evaluate it by the paper's protocol and write a report
+folder (metrics, the paper's table, rollout GIFs with flow, the geometry check).
+
+Geometry: a tabletop of rigid objects moves for a few steps; every step is rendered
 (ray-cast, exact depth and segmentation), unprojected to a point cloud, given
 its ground-truth scene flow from the bodies' poses, and the flow is splatted
 back onto the image grid. The report checks the flow physically: points moved
@@ -23,7 +28,7 @@ from pcflow.points import PointCloud
 from pcflow.splat import intrinsics_matrices, sample_depth
 from pcflow.synthetic import look_at, tabletop_scene
 
-__all__ = ["run_demo", "depth_consistency"]
+__all__ = ["run_demo", "run_world_model_demo", "depth_consistency"]
 
 
 def depth_consistency(moved: PointCloud, next_depth: torch.Tensor, moving: torch.Tensor) -> float:
@@ -133,4 +138,72 @@ def run_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 128, s
                   "cloud_t0.ply": "frame 0 points with colors and flow (camera frame, metres)"},
     }
     atomic_write_bytes(out / "report.json", json.dumps(report, indent=2).encode())
+    return report
+
+
+def run_world_model_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 32, episodes: int = 8,
+                         episode_steps: int = 20, train_steps: int = 60, batch_size: int = 4,
+                         lr: float = 1e-3, threads: int = 1) -> dict:
+    """Collect -> train FlowDreamer -> evaluate -> report, in a few minutes on 2 CPU cores.
+
+    Args:
+        out: report folder (``data/``, ``run/``, ``eval/``, ``geometry/``, ``report.json``, ``README.md``).
+        seed: data, initialisation, training and sampling.
+        size: image side in pixels.
+        episodes: push episodes to collect (split 60/10/30 so the test split holds whole rollout windows).
+        episode_steps: transitions per episode (the evaluation window is ``min(15, episode_steps)``).
+        train_steps: optimiser steps (a demo budget: the model is far from converged).
+        batch_size: samples per step.
+        lr: AdamW learning rate (10x the paper's, for the short budget).
+        threads: torch CPU threads (1 avoids oversubscribing a busy CPU; 0: torch's default).
+
+    Returns:
+        the report (also ``out/report.json``).
+    """
+    import time
+
+    from pcflow.data.collect import collect, known_tasks
+    from pcflow.evaluate import EvalConfig, evaluate
+    from pcflow.train import TrainConfig, train
+
+    out = Path(out)
+    start = time.perf_counter()
+    if threads:
+        torch.set_num_threads(threads)
+    # MuJoCo's push task when it is installed; the ray-cast tabletop (no simulator) otherwise
+    task = "push" if "push" in known_tasks() else "raycast-tabletop"
+    data = out / "data"
+    print(f"[1/4] collecting {episodes} {task} episodes of {episode_steps} steps at {size}x{size} -> {data}")
+    collect(data, task, episodes, num_steps=episode_steps, seed=seed, workers=2, image_size=size,
+            split_fractions=(0.6, 0.1, 0.3))
+    print(f"[2/4] training FlowDreamer (tiny) for {train_steps} steps")
+    trained = train(TrainConfig(data=data, out=out / "run", preset="flowdreamer", size="tiny", steps=train_steps,
+                                batch_size=batch_size, lr=lr, seed=seed, checkpoint_every=max(1, train_steps // 3),
+                                log_every=5, tensorboard=False))
+    print("[3/4] evaluating: rollouts from one context frame on the test episodes")
+    window = min(15, episode_steps)
+    metrics = evaluate(EvalConfig(ckpt=out / "run", data=data, out=out / "eval", window=window, seed=seed,
+                                  num_inference_steps=10, scheduler="ddim", gifs=2))
+    print("[4/4] geometry check: point clouds, ground-truth scene flow, splatting")
+    geometry = run_demo(out / "geometry", seed=seed, size=64, steps=3)
+    wall = time.perf_counter() - start
+    report = {
+        "task": task, "size": size, "episodes": episodes, "train_steps": train_steps,
+        "train_samples_per_second": trained.samples_per_second,
+        "psnr": metrics["psnr"], "ssim": metrics["ssim"], "flow_epe_cm": metrics["flow_epe_cm"],
+        "windows": metrics["windows"], "geometry_median_depth_error_m": geometry["median_depth_error_m"],
+        "wall_seconds": wall,
+        "files": {"eval/metrics.md": "the paper's table", "eval/metrics.json": "all metrics",
+                  "eval/rollout_00.gif": "GT | prediction | GT flow | predicted flow",
+                  "eval/rollouts/": "predicted RGB-D + flow as an episode store (pcflow view)",
+                  "run/log.csv": "training losses", "geometry/": "the geometry demo", "data/": "the collected store"},
+    }
+    atomic_write_bytes(out / "report.json", json.dumps(report, indent=2).encode())
+    readme = ["# pcflow demo report\n", f"{episodes} {task} episodes at {size}x{size}; FlowDreamer (tiny) trained "
+              f"{train_steps} steps x batch {batch_size}; {metrics['windows']} test window(s) of {window} steps rolled "
+              f"out from one context frame. Wall time {wall / 60:.1f} min.\n",
+              (out / "eval" / "metrics.md").read_text(), "\nFiles:\n",
+              *[f"- `{k}`: {v}" for k, v in report["files"].items()],
+              "\nA demo budget: the model is far from converged; see docs/results.md for the ablation.\n"]
+    atomic_write_bytes(out / "README.md", "\n".join(readme).encode())
     return report

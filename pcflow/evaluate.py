@@ -1,0 +1,271 @@
+"""The paper's video-prediction protocol: ``pcflow eval``.
+
+Held-out episodes (the ``test`` split by default; never ``train``) are cut
+into non-overlapping windows of ``window`` steps (15 in the paper). Each window
+is rolled out autoregressively from **one** ground-truth context frame (its
+first frame) and its actions; the predicted frames ``1 .. L`` are compared
+with the ground truth: PSNR, SSIM, the 3D flow end-point error of stage 1,
+and LPIPS / FID / FVD / DINOv2 / CLIP where local weights are given
+(:class:`~pcflow.metrics.FeatureMetricPaths`). ``gtflow`` is fed the
+ground-truth flow of every step (it is the upper bound, not a world model).
+
+Writes to ``out``: ``metrics.json`` (means, per-step PSNR/SSIM, per-window
+values, the episodes used), ``metrics.md`` (the paper's table layout),
+``rollout_XX.gif`` and ``.png`` (GT | prediction | GT flow | predicted flow),
+``flow_legend.png``, and ``rollouts/`` (an episode store of the predicted
+frames, depths and flows: ``pcflow view OUT/rollouts``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from pcflow.io import atomic_write_bytes, save_png
+from pcflow.metrics import FeatureMetricPaths, FeatureMetrics, flow_epe, psnr, ssim
+
+__all__ = ["EvalConfig", "evaluate", "rollout_windows", "markdown_table", "METRIC_COLUMNS"]
+
+#: the paper's columns: (key in metrics.json, header, format)
+METRIC_COLUMNS = (
+    ("psnr", "PSNR ↑", "{:.2f}"),
+    ("ssim", "SSIM ↑", "{:.3f}"),
+    ("lpips", "LPIPS ↓", "{:.3f}"),
+    ("fid", "FID ↓", "{:.1f}"),
+    ("fvd", "FVD ↓", "{:.1f}"),
+    ("dinov2", "DINOv2 L2 ↓", "{:.3f}"),
+    ("clip", "CLIP ↑", "{:.3f}"),
+    ("flow_epe_cm", "flow EPE (cm) ↓", "{:.2f}"),
+)
+
+
+@dataclass
+class EvalConfig:
+    """Options of :func:`evaluate` (``pcflow eval --help``).
+
+    Attributes:
+        ckpt: a run folder of ``pcflow train`` (its ``model/`` or latest checkpoint) or a model folder.
+        data: the episode store or paper-format folder.
+        out: report folder.
+        split: held-out split to evaluate (``test``; ``val`` for model selection).
+        window: steps per rollout window (non-overlapping; the paper: 15).
+        batch_size: windows rolled out together.
+        max_windows: evaluate at most this many windows (0: all), taken in order.
+        seed: sampling noise (window batch ``i`` uses ``seed + i``).
+        num_inference_steps: sampler steps (None: the model's, 20).
+        scheduler: sampler (None: the model's, PNDM).
+        reverse_flow: feed stage 2 the negated flow (the paper's analysis).
+        gifs: how many windows get a GIF and a PNG strip.
+        gif_scale: nearest-neighbour upscaling of the GIF frames.
+        device: ``auto`` = CUDA if available, else CPU.
+        name: the method's name in the table (None: the model's variant).
+        metrics: local weights of the learned metrics.
+    """
+
+    ckpt: Path = Path("runs/flowdreamer")
+    data: Path = Path("data/push")
+    out: Path = Path("outputs/eval")
+    split: Literal["test", "val"] = "test"
+    window: int = 15
+    batch_size: int = 8
+    max_windows: int = 0
+    seed: int = 0
+    num_inference_steps: int | None = None
+    scheduler: Literal["pndm", "ddim"] | None = None
+    reverse_flow: bool = False
+    gifs: int = 2
+    gif_scale: int = 4
+    device: str = "auto"
+    name: str | None = None
+    metrics: FeatureMetricPaths = field(default_factory=FeatureMetricPaths)
+
+    def __post_init__(self) -> None:
+        if self.split == "train":
+            raise ValueError("evaluation uses held-out episodes: split must be 'test' or 'val'")
+        for key in ("window", "batch_size", "gif_scale"):
+            if getattr(self, key) < 1:
+                raise ValueError(f"{key} must be >= 1, got {getattr(self, key)}")
+        if self.max_windows < 0 or self.gifs < 0:
+            raise ValueError("max_windows and gifs must be >= 0")
+
+
+def rollout_windows(model, windows, seed: int, num_inference_steps: int | None = None,
+                    scheduler: str | None = None, reverse_flow: bool = False):
+    """Roll a :class:`~pcflow.data.datasets.WindowBatch` out from its first frame only.
+
+    The model sees frame 0 (RGB, depth, camera) and the ``L`` actions; frames
+    ``1 .. L`` are never passed, except that ``gtflow`` is given the
+    ground-truth flows. Returns the :class:`~pcflow.models.Rollout`.
+    """
+    device = model.device
+    flows = (windows.flow * windows.flow_valid).to(device) if model.variant == "gtflow" else None
+    return model.rollout(windows.frame(0).to(device), windows.actions.to(device), seed=seed, flows=flows,
+                         num_inference_steps=num_inference_steps, scheduler=scheduler, reverse_flow=reverse_flow)
+
+
+def _format(value: float | None, fmt: str, spread: float | None = None) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "–"
+    text = fmt.format(value)
+    return text + (" ± " + fmt.format(spread) if spread is not None and not math.isnan(spread) else "")
+
+
+def markdown_table(rows: list[tuple[str, dict[str, Any]]], spreads: dict[str, dict[str, float]] | None = None) -> str:
+    """The paper's table: one row per method; ``spreads[name][metric]`` adds ``± spread``.
+
+    Columns without a value in any row are left out.
+    """
+    columns = [c for c in METRIC_COLUMNS if any(r.get(c[0]) is not None for _, r in rows)]
+    lines = ["| Method | " + " | ".join(h for _, h, _ in columns) + " |",
+             "|---|" + "---|" * len(columns)]
+    for name, row in rows:
+        spread = (spreads or {}).get(name, {})
+        lines.append(f"| {name} | " + " | ".join(_format(row.get(k), f, spread.get(k)) for k, _, f in columns) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _strip(gt: torch.Tensor, pred: torch.Tensor, gt_flow: torch.Tensor, pred_flow: torch.Tensor,
+           flow_max: float, scale: int) -> torch.Tensor:
+    """``(T, 3, H, 4W*scale...)`` frames: GT | prediction | GT flow | predicted flow, side by side."""
+    from pcflow.flow import flow_to_rgb
+
+    panels = [gt, pred, flow_to_rgb(gt_flow, flow_max)[0], flow_to_rgb(pred_flow, flow_max)[0]]
+    frames = torch.cat(panels, dim=3)
+    return frames.repeat_interleave(scale, 2).repeat_interleave(scale, 3)
+
+
+def _write_gif(path: Path, frames: torch.Tensor, fps: float = 4.0) -> None:
+    import imageio.v3 as iio
+
+    from pcflow.io import to_uint8_image
+
+    images = np.stack([to_uint8_image(f) for f in frames])
+    buffer = io.BytesIO()
+    iio.imwrite(buffer, images, extension=".gif", duration=1000 / fps, loop=0)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def _write_rollout_store(root: Path, windows, rollout, split: str) -> None:
+    """Predicted windows as episodes (context frame + predictions, predicted flows) for ``pcflow view``."""
+    from pcflow.data.episode import Episode
+    from pcflow.data.store import EpisodeStore
+
+    store = EpisodeStore(root, mode="a")
+    B, L = windows.actions.shape[:2]
+    for b in range(B):
+        rgb = torch.cat([windows.rgb[b, :1], rollout.rgb[b]]).clamp(0, 1)
+        depth = torch.cat([windows.depth[b, :1], rollout.depths[b]])
+        intrinsics = windows.intrinsics[b] if isinstance(windows.intrinsics, tuple) else windows.intrinsics
+        episode = Episode(
+            rgb=(rgb.permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8),
+            depth=depth[:, 0].numpy().astype(np.float32),
+            segmentation=np.full(depth[:, 0].shape, -1, dtype=np.int32),
+            flow=rollout.flows[b].permute(0, 2, 3, 1).numpy().astype(np.float32),
+            flow_valid=(depth[:-1, 0] > 0).numpy(),
+            actions=windows.actions[b].numpy().astype(np.float32),
+            intrinsics=intrinsics,
+            T_world_camera=windows.T_world_camera[b].numpy().astype(np.float64),
+            metadata={"predicted": True, "source_episode": windows.episode_ids[b], "start": windows.starts[b]})
+        store.write_episode(split, f"{windows.episode_ids[b]}_{windows.starts[b]:04d}", episode, overwrite=True)
+
+
+@torch.no_grad()
+def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
+    """Run the protocol of the module docstring; returns the metrics (also in ``out/metrics.json``).
+
+    ``model`` (a :class:`~pcflow.models.WorldModel`) is used instead of loading ``config.ckpt``.
+    """
+    from tqdm import tqdm
+
+    from pcflow.data.datasets import WindowDataset, open_source
+    from pcflow.train import load_checkpoint_model
+    from viz import save_flow_legend
+
+    device = torch.device(config.device if config.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))
+    if model is None:
+        model = load_checkpoint_model(config.ckpt, device)
+    model = model.to(device).eval()
+    dataset = WindowDataset(open_source(config.data), config.split, length=config.window, stride=config.window)
+    count = len(dataset) if not config.max_windows else min(config.max_windows, len(dataset))
+    if count == 0:
+        raise ValueError(f"no {config.split} episode of {config.data} has {config.window} steps: "
+                         "collect longer episodes or lower --window")
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    features = FeatureMetrics(config.metrics, device) if config.metrics.any else None
+    has_stage1 = model.backbone is not None
+    per_window: dict[str, list] = {"episode": [], "start": [], "psnr": [], "ssim": [], "flow_epe": []}
+    per_step_psnr, per_step_ssim, gif_windows = [], [], []
+    first_step_epe = []
+    for i, begin in enumerate(tqdm(range(0, count, config.batch_size), desc=f"eval {model.variant}", unit="batch")):
+        windows = dataset.collate([dataset[j] for j in range(begin, min(begin + config.batch_size, count))])
+        rollout = rollout_windows(model, windows, config.seed + i, config.num_inference_steps, config.scheduler,
+                                  config.reverse_flow)
+        rollout = type(rollout)(*(x.cpu() for x in rollout))
+        gt = windows.rgb[:, 1:]
+        B, L = gt.shape[:2]
+        p = psnr(rollout.rgb.flatten(0, 1).clamp(0, 1), gt.flatten(0, 1)).view(B, L)
+        s = ssim(rollout.rgb.flatten(0, 1).clamp(0, 1), gt.flatten(0, 1)).view(B, L)
+        per_step_psnr.append(p)
+        per_step_ssim.append(s)
+        if has_stage1:
+            valid = windows.flow_valid & (windows.depth[:, :-1] > 0)
+            e = flow_epe(rollout.flows.flatten(0, 1), windows.flow.flatten(0, 1), valid.flatten(0, 1)).view(B, L)
+            first_step_epe.append(e[:, 0])
+        else:
+            e = torch.full((B, L), math.nan)
+        per_window["episode"] += windows.episode_ids
+        per_window["start"] += windows.starts
+        per_window["psnr"] += p.mean(1).tolist()
+        per_window["ssim"] += s.mean(1).tolist()
+        per_window["flow_epe"] += e.nanmean(1).tolist() if has_stage1 else [None] * B
+        if features is not None:
+            features.update(rollout.rgb.clamp(0, 1), gt)
+        for b in range(B):
+            if len(gif_windows) < config.gifs:
+                gif_windows.append((windows.rgb[b, 1:], rollout.rgb[b].clamp(0, 1), windows.flow[b] * windows.flow_valid[b],
+                                    rollout.flows[b], windows.episode_ids[b], windows.starts[b]))
+        _write_rollout_store(out / "rollouts", windows, rollout, config.split)
+
+    psnr_steps, ssim_steps = torch.cat(per_step_psnr), torch.cat(per_step_ssim)
+    epe = [v for v in per_window["flow_epe"] if v is not None and not math.isnan(v)]
+    flow_max = max([float(g[2].norm(dim=1).max()) for g in gif_windows] + [1e-6])
+    files = {}
+    for k, (gt, pred, gt_flow, pred_flow, episode, start) in enumerate(gif_windows):
+        strip = _strip(gt, pred, gt_flow, pred_flow, flow_max, config.gif_scale)
+        _write_gif(out / f"rollout_{k:02d}.gif", strip)
+        save_png(out / f"rollout_{k:02d}.png", torch.cat(list(strip[:: max(1, len(strip) // 5)]), dim=1))
+        files[f"rollout_{k:02d}.gif"] = f"episode {episode} steps {start}..{start + config.window}: GT | prediction | " \
+                                        "GT flow | predicted flow"
+    save_flow_legend(out / "flow_legend.png", flow_max)
+    metrics: dict[str, Any] = {
+        "name": config.name or model.variant,
+        "variant": model.variant,
+        "psnr": float(psnr_steps.mean()),
+        "ssim": float(ssim_steps.mean()),
+        "flow_epe_cm": 100 * float(np.mean(epe)) if epe else None,
+        "flow_epe_first_step_cm": 100 * float(torch.cat(first_step_epe).mean()) if first_step_epe else None,
+        **(features.compute() if features is not None else {}),
+        "psnr_per_step": psnr_steps.mean(0).tolist(),
+        "ssim_per_step": ssim_steps.mean(0).tolist(),
+        "windows": count,
+        "split": config.split,
+        "episodes": sorted(set(per_window["episode"])),
+        "context_frames": 1,
+        "per_window": per_window,
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()
+                   if k != "metrics"},
+        "files": {**files, "metrics.md": "the paper's table", "flow_legend.png": f"flow colours (max {flow_max:.4f} m)",
+                  "rollouts/": "episode store of the predictions: pcflow view " + str(out / "rollouts")},
+    }
+    atomic_write_bytes(out / "metrics.json", json.dumps(metrics, indent=2, default=str).encode())
+    atomic_write_bytes(out / "metrics.md", markdown_table([(metrics["name"], metrics)]).encode())
+    return metrics

@@ -1,0 +1,267 @@
+"""Video-prediction metrics in pure torch: PSNR, SSIM, flow end-point error, Fréchet distance, Pearson r.
+
+Learned metrics (LPIPS, FID, FVD, DINOv2, CLIP) need weights the user has on
+disk; pcflow never downloads them. :class:`FeatureMetrics` loads them from
+local paths:
+
+* LPIPS: a TorchScript module ``(x, y) -> (B,)`` or ``(B, 1, 1, 1)`` distances
+  on images in ``[-1, 1]`` (e.g. a traced AlexNet-LPIPS).
+* FID: a TorchScript feature extractor ``(B, 3, H, W) in [0, 1] -> (B, D)``
+  (e.g. a traced Inception pool3); FID is the Fréchet distance of the features.
+* FVD: a TorchScript video feature extractor ``(B, 3, T, H, W) in [0, 1] -> (B, D)``
+  (e.g. a traced I3D); FVD is the Fréchet distance of the video features.
+* DINOv2: a transformers ``AutoModel`` folder; L2 distance of the CLS features
+  of prediction and ground truth (the paper's semantic similarity).
+* CLIP: a transformers ``CLIPModel`` folder; cosine similarity of the image
+  embeddings of prediction and ground truth.
+
+Every image metric takes ``(B, 3, H, W)`` floats in ``[0, 1]`` and returns one
+value per image ``(B,)`` unless stated otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["psnr", "ssim", "flow_epe", "frechet_distance", "pearson_r", "FeatureMetrics", "FeatureMetricPaths"]
+
+_IMAGENET_MEAN = (0.485, 0.456, 0.406)
+_IMAGENET_STD = (0.229, 0.224, 0.225)
+_CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
+_CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+
+
+def _check_images(pred: torch.Tensor, target: torch.Tensor) -> None:
+    if pred.shape != target.shape or pred.ndim != 4:
+        raise ValueError(f"pred and target must be (B, C, H, W) of one shape, got {tuple(pred.shape)} "
+                         f"and {tuple(target.shape)}")
+
+
+def psnr(pred: torch.Tensor, target: torch.Tensor, data_range: float = 1.0) -> torch.Tensor:
+    """Peak signal-to-noise ratio in dB per image, ``(B,)``; identical images give ``inf``."""
+    _check_images(pred, target)
+    mse = (pred.double() - target.double()).square().flatten(1).mean(1)
+    return (10.0 * torch.log10(data_range**2 / mse)).float()
+
+
+def _gaussian_window(size: int, sigma: float, device, dtype) -> torch.Tensor:
+    x = torch.arange(size, device=device, dtype=dtype) - (size - 1) / 2
+    w = torch.exp(-x.square() / (2 * sigma**2))
+    return w / w.sum()
+
+
+def ssim(pred: torch.Tensor, target: torch.Tensor, data_range: float = 1.0, sigma: float = 1.5,
+         k1: float = 0.01, k2: float = 0.03) -> torch.Tensor:
+    """Structural similarity per image, ``(B,)``, averaged over channels.
+
+    Gaussian weights (``sigma`` 1.5, window ``2 * round(3.5 sigma) + 1`` = 11),
+    population covariances, statistics only where the whole window fits (a
+    'valid' convolution). This is Wang et al.'s SSIM as in piqa (the paper's
+    implementation) and scikit-image's ``structural_similarity(...,
+    gaussian_weights=True, sigma=1.5, use_sample_covariance=False)``.
+    """
+    _check_images(pred, target)
+    size = 2 * int(3.5 * sigma + 0.5) + 1
+    B, C, H, W = pred.shape
+    if H < size or W < size:
+        raise ValueError(f"SSIM needs images of at least {size}x{size} pixels, got {H}x{W}")
+    x, y = pred.double(), target.double()
+    w = _gaussian_window(size, sigma, x.device, x.dtype)
+    # separable filter per channel (depthwise): rows then columns
+    kh = w.view(1, 1, size, 1).expand(C, 1, size, 1)
+    kw = w.view(1, 1, 1, size).expand(C, 1, 1, size)
+
+    def blur(z: torch.Tensor) -> torch.Tensor:
+        return F.conv2d(F.conv2d(z, kh, groups=C), kw, groups=C)
+
+    mu_x, mu_y = blur(x), blur(y)
+    sxx = blur(x * x) - mu_x.square()
+    syy = blur(y * y) - mu_y.square()
+    sxy = blur(x * y) - mu_x * mu_y
+    c1, c2 = (k1 * data_range) ** 2, (k2 * data_range) ** 2
+    s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x.square() + mu_y.square() + c1) * (sxx + syy + c2))
+    return s.flatten(1).mean(1).float()
+
+
+def flow_epe(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """3D end-point error ``mean |f_hat - f|_2`` (metres) per image over valid pixels, ``(B,)``.
+
+    Args:
+        pred, target: ``(B, 3, H, W)`` flow images.
+        valid: ``(B, 1, H, W)`` bool; images without a valid pixel give NaN.
+    """
+    if pred.shape != target.shape or valid.shape != (pred.shape[0], 1, *pred.shape[2:]):
+        raise ValueError(f"flow_epe needs pred/target (B,3,H,W) and valid (B,1,H,W), got {tuple(pred.shape)}, "
+                         f"{tuple(target.shape)}, {tuple(valid.shape)}")
+    error = (pred - target).norm(dim=1, keepdim=True) * valid
+    count = valid.flatten(1).sum(1)
+    return torch.where(count > 0, error.flatten(1).sum(1) / count.clamp(min=1), torch.nan)
+
+
+def frechet_distance(features_a: torch.Tensor, features_b: torch.Tensor) -> float:
+    """Fréchet distance of two Gaussians fitted to ``(N, D)`` and ``(M, D)`` features (FID / FVD).
+
+    ``|mu_a - mu_b|^2 + tr(S_a + S_b - 2 (S_a S_b)^{1/2})``; the trace of the
+    matrix square root is the sum of the square roots of the eigenvalues of
+    ``S_a S_b`` (real and non-negative up to round-off for covariance matrices).
+    """
+    if features_a.ndim != 2 or features_b.ndim != 2 or features_a.shape[1] != features_b.shape[1]:
+        raise ValueError(f"features must be (N, D) and (M, D), got {tuple(features_a.shape)}, {tuple(features_b.shape)}")
+    if len(features_a) < 2 or len(features_b) < 2:
+        raise ValueError("the Fréchet distance needs at least 2 samples per set")
+    a, b = features_a.double(), features_b.double()
+    mu_a, mu_b = a.mean(0), b.mean(0)
+    cov_a, cov_b = torch.cov(a.T).reshape(a.shape[1], a.shape[1]), torch.cov(b.T).reshape(b.shape[1], b.shape[1])
+    eigenvalues = torch.linalg.eigvals(cov_a @ cov_b)
+    sqrt_trace = eigenvalues.real.clamp(min=0).sqrt().sum()
+    return float((mu_a - mu_b).square().sum() + torch.trace(cov_a) + torch.trace(cov_b) - 2 * sqrt_trace)
+
+
+def pearson_r(x: torch.Tensor, y: torch.Tensor) -> float:
+    """Pearson correlation of two ``(N,)`` samples, ignoring pairs with a non-finite value."""
+    x, y = torch.as_tensor(x, dtype=torch.float64).flatten(), torch.as_tensor(y, dtype=torch.float64).flatten()
+    keep = torch.isfinite(x) & torch.isfinite(y)
+    x, y = x[keep], y[keep]
+    if len(x) < 3:
+        return math.nan
+    x, y = x - x.mean(), y - y.mean()
+    denominator = (x.square().sum() * y.square().sum()).sqrt()
+    return float((x * y).sum() / denominator) if denominator > 0 else math.nan
+
+
+def _resize(images: torch.Tensor, size: int) -> torch.Tensor:
+    if images.shape[-2:] == (size, size):
+        return images
+    return F.interpolate(images, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+
+
+def _normalise(images: torch.Tensor, mean, std) -> torch.Tensor:
+    m = images.new_tensor(mean).view(1, 3, 1, 1)
+    s = images.new_tensor(std).view(1, 3, 1, 1)
+    return (images - m) / s
+
+
+def _torchscript(path: Path) -> torch.jit.ScriptModule:
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"no TorchScript file at {str(path)!r} (export one with torch.jit.trace(...).save)")
+    return torch.jit.load(str(path), map_location="cpu").eval()
+
+
+def _transformers_model(path: Path, kind: str):
+    try:
+        import transformers
+    except ImportError as e:
+        raise ImportError("DINOv2 / CLIP metrics need transformers: pip install 'pcflow[diffusion]'") from e
+    if not Path(path).is_dir():
+        raise FileNotFoundError(f"no transformers model folder at {str(path)!r}; pcflow never downloads weights")
+    cls = transformers.CLIPModel if kind == "clip" else transformers.AutoModel
+    return cls.from_pretrained(str(path), local_files_only=True).eval()
+
+
+@dataclass
+class FeatureMetricPaths:
+    """Local weights of the learned metrics; a metric whose path is None is skipped.
+
+    Attributes:
+        lpips: TorchScript LPIPS ``(x, y) -> distance``, images in [-1, 1].
+        fid: TorchScript image features ``(B,3,H,W) -> (B,D)``.
+        fvd: TorchScript video features ``(B,3,T,H,W) -> (B,D)``.
+        dinov2: transformers DINOv2 folder.
+        clip: transformers CLIP folder.
+        resize_to: images are resized to this square side first (the paper: 256).
+    """
+
+    lpips: Path | None = None
+    fid: Path | None = None
+    fvd: Path | None = None
+    dinov2: Path | None = None
+    clip: Path | None = None
+    resize_to: int = 256
+
+    @property
+    def any(self) -> bool:
+        return any(p is not None for p in (self.lpips, self.fid, self.fvd, self.dinov2, self.clip))
+
+
+class FeatureMetrics:
+    """The learned metrics of :class:`FeatureMetricPaths`, accumulated over a whole evaluation.
+
+    Call :meth:`update` with each batch of predicted and ground-truth videos
+    ``(B, T, 3, H, W)`` in ``[0, 1]``, then :meth:`compute` for the means (LPIPS,
+    DINOv2 L2, CLIP cosine) and the set-level distances (FID, FVD).
+    """
+
+    def __init__(self, paths: FeatureMetricPaths, device: torch.device | str = "cpu") -> None:
+        self.paths, self.device = paths, torch.device(device)
+        self.models = {}
+        for name in ("lpips", "fid", "fvd"):
+            if getattr(paths, name) is not None:
+                self.models[name] = _torchscript(getattr(paths, name)).to(self.device)
+        for name in ("dinov2", "clip"):
+            if getattr(paths, name) is not None:
+                self.models[name] = _transformers_model(getattr(paths, name), name).to(self.device)
+        self.values: dict[str, list[torch.Tensor]] = {name: [] for name in ("lpips", "dinov2", "clip")}
+        self.features: dict[str, list[torch.Tensor]] = {f"{n}_{s}": [] for n in ("fid", "fvd") for s in ("pred", "gt")}
+
+    @torch.no_grad()
+    def per_image(self, pred: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``{metric: (N,)}`` for images ``(N, 3, H, W)`` in [0, 1] (LPIPS, DINOv2 L2, CLIP cosine)."""
+        out = {}
+        size = self.paths.resize_to
+        if "lpips" in self.models:
+            x, y = _resize(pred, size) * 2 - 1, _resize(target, size) * 2 - 1
+            out["lpips"] = self.models["lpips"](x, y).reshape(len(pred)).float()
+        if "dinov2" in self.models:
+            model = self.models["dinov2"]
+
+            def cls(images):
+                return model(pixel_values=_normalise(_resize(images, 224), _IMAGENET_MEAN, _IMAGENET_STD)
+                             ).last_hidden_state[:, 0]
+            out["dinov2"] = (cls(pred) - cls(target)).norm(dim=1).float()
+        if "clip" in self.models:
+            model = self.models["clip"]
+            size_clip = model.config.vision_config.image_size
+
+            def embed(images):
+                features = model.get_image_features(
+                    pixel_values=_normalise(_resize(images, size_clip), _CLIP_MEAN, _CLIP_STD))
+                # transformers >= 5 returns the vision output with the projected embedding as pooler_output
+                features = features if torch.is_tensor(features) else features.pooler_output
+                return F.normalize(features, dim=-1)
+            out["clip"] = (embed(pred) * embed(target)).sum(-1).float()
+        return out
+
+    @torch.no_grad()
+    def update(self, pred: torch.Tensor, target: torch.Tensor) -> None:
+        """Add videos ``(B, T, 3, H, W)`` in [0, 1]."""
+        if pred.shape != target.shape or pred.ndim != 5:
+            raise ValueError(f"videos must be (B, T, 3, H, W) of one shape, got {tuple(pred.shape)}, {tuple(target.shape)}")
+        pred, target = pred.to(self.device).float(), target.to(self.device).float()
+        images_p, images_t = pred.flatten(0, 1), target.flatten(0, 1)
+        for name, values in self.per_image(images_p, images_t).items():
+            self.values[name].append(values.cpu())
+        size = self.paths.resize_to
+        if "fid" in self.models:
+            self.features["fid_pred"].append(self.models["fid"](_resize(images_p, size)).flatten(1).cpu())
+            self.features["fid_gt"].append(self.models["fid"](_resize(images_t, size)).flatten(1).cpu())
+        if "fvd" in self.models:
+            B, T = pred.shape[:2]
+
+            def video(v):
+                return _resize(v.flatten(0, 1), size).unflatten(0, (B, T)).transpose(1, 2)
+            self.features["fvd_pred"].append(self.models["fvd"](video(pred)).flatten(1).cpu())
+            self.features["fvd_gt"].append(self.models["fvd"](video(target)).flatten(1).cpu())
+
+    def compute(self) -> dict[str, float]:
+        """The metrics accumulated so far (only those with weights)."""
+        out = {name: float(torch.cat(v).mean()) for name, v in self.values.items() if v}
+        for name in ("fid", "fvd"):
+            if self.features[f"{name}_pred"]:
+                out[name] = frechet_distance(torch.cat(self.features[f"{name}_pred"]),
+                                             torch.cat(self.features[f"{name}_gt"]))
+        return out

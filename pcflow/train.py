@@ -1,0 +1,516 @@
+"""Training world models: ``pcflow train`` (AdamW, mixed precision, logs, atomic checkpoints, exact resume, DDP).
+
+One job, :func:`train`, configured by :class:`TrainConfig`::
+
+    pcflow train --preset flowdreamer --data data/push --out runs/fd --steps 2000
+    torchrun --nproc-per-node 2 -m pcflow.cli train --preset flowdreamer --data data/push --out runs/fd
+
+Determinism and resume. Everything random in a step is a function of
+``(seed, step)``: the data order comes from :class:`StepBatchSampler` (a seeded
+permutation per epoch, indexed by step), and the diffusion noise and timesteps
+of every micro-batch come from a generator seeded by ``(seed, step, global
+micro-batch index)``. A checkpoint therefore needs only the step, the weights,
+the optimiser and scheduler states (plus torch/numpy/python RNG states for
+anything else that draws), and a resumed run continues exactly as the
+uninterrupted one would.
+
+Data parallelism. The global batch of a step is ``batch_size * world_size``
+samples, cut into ``world_size * grad_accum`` micro-batches in a fixed order;
+rank ``r`` takes micro-batches ``r * grad_accum ...``. So the update does not
+depend on how the global batch is spread over processes: 2 processes of batch
+``B`` equal 1 process of batch ``2B`` with ``grad_accum=2``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import random
+import shutil
+import time
+from collections.abc import Iterator
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.utils.data import DataLoader, Sampler
+
+from pcflow.data.batch import TransitionBatch
+from pcflow.io import atomic_write_bytes
+
+__all__ = ["TrainConfig", "StepBatchSampler", "TrainResult", "train", "micro_batch_seed", "latest_checkpoint",
+           "load_checkpoint_model"]
+
+CHECKPOINTS = "checkpoints"
+LATEST = "latest"
+STATE_JSON = "trainer_state.json"
+STATE_TENSORS = "trainer_state.safetensors"
+MODEL_DIR = "model"
+LOG_CSV = "log.csv"
+
+
+@dataclass
+class TrainConfig:
+    """Options of :func:`train` (``pcflow train --help``).
+
+    Attributes:
+        data: an episode store or a paper-format folder (its train split is used).
+        out: run folder: ``log.csv``, ``config.json``, ``checkpoints/``, ``model/`` (final weights).
+        preset: world-model variant (``flowdreamer``, ``septrain``, ``vanilla``, ``minknet``, ``gtflow``).
+        size: model size (``tiny`` for tests, ``small`` the CPU default, ``sd21`` with ``pretrained_path``).
+        pretrained_path: a local Stable Diffusion 2.1 diffusers folder (``size=sd21``).
+        steps: optimiser steps (the paper: 60k).
+        batch_size: samples per process per step (the paper: 16 per GPU).
+        grad_accum: micro-batches per process per step (``batch_size`` must divide by it).
+        lr: AdamW learning rate (the paper: 1e-4 constant).
+        weight_decay: AdamW weight decay.
+        warmup_steps: linear warm-up steps before the constant rate (0: constant from the start, as the paper).
+        grad_clip_norm: global gradient-norm clip (0: none).
+        alpha: weight of the flow loss in ``L_diff + alpha L_flow``.
+        stage1_steps: SepTrain's flow-only steps before the diffusion stage (0: same as ``steps``).
+        seed: model initialisation, data order and diffusion noise.
+        precision: ``auto`` = bf16 autocast on CUDA, fp32 elsewhere.
+        device: ``auto`` = the local CUDA device of the rank if there is one, else CPU.
+        threads: CPU threads of torch's intra-op pool (0: torch's default). On a busy or shared
+            CPU, 1 thread per process avoids oversubscription (measured here: 10x faster).
+        num_workers: data-loader worker processes.
+        log_every: steps between log rows.
+        checkpoint_every: steps between checkpoints (the last step is always saved).
+        keep_checkpoints: how many recent checkpoints to keep.
+        resume: continue from ``out/checkpoints/latest`` when it exists.
+        max_steps_this_run: stop (with a checkpoint) after this many steps of this invocation,
+            e.g. to fit a job's time limit; 0: no limit.
+        progress: show a progress bar (rank 0).
+        tensorboard: also log to TensorBoard when it is installed.
+    """
+
+    data: Path = Path("data/push")
+    out: Path = Path("runs/flowdreamer")
+    preset: Literal["flowdreamer", "septrain", "vanilla", "minknet", "gtflow"] = "flowdreamer"
+    size: Literal["tiny", "small", "sd21"] = "small"
+    pretrained_path: Path | None = None
+    steps: int = 1000
+    batch_size: int = 8
+    grad_accum: int = 1
+    lr: float = 1e-4
+    weight_decay: float = 1e-2
+    warmup_steps: int = 0
+    grad_clip_norm: float = 1.0
+    alpha: float = 1.0
+    stage1_steps: int = 0
+    seed: int = 0
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    device: str = "auto"
+    threads: int = 0
+    num_workers: int = 0
+    log_every: int = 10
+    checkpoint_every: int = 100
+    keep_checkpoints: int = 2
+    resume: bool = True
+    max_steps_this_run: int = 0
+    progress: bool = True
+    tensorboard: bool = True
+
+    def __post_init__(self) -> None:
+        self.data, self.out = Path(self.data), Path(self.out)
+        for name in ("steps", "batch_size", "grad_accum", "log_every", "checkpoint_every", "keep_checkpoints"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if self.batch_size % self.grad_accum:
+            raise ValueError(f"batch_size ({self.batch_size}) must be divisible by grad_accum ({self.grad_accum})")
+        if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip_norm < 0 or self.warmup_steps < 0:
+            raise ValueError("lr must be > 0 and weight_decay, grad_clip_norm, warmup_steps >= 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns (rank 0 has the paths; every rank the same step).
+
+    Attributes:
+        out: the run folder.
+        model_dir: final weights (``WorldModel.from_pretrained``), written when the run reached ``steps``.
+        step: optimiser steps done in total.
+        history: per-step losses of this invocation (rank-0 view, averaged over ranks).
+        samples_per_second: global training throughput of this invocation (excluding start-up).
+        finished: whether ``step == steps``.
+    """
+
+    out: Path
+    model_dir: Path | None
+    step: int
+    history: list[dict[str, float]] = field(default_factory=list)
+    samples_per_second: float = 0.0
+    finished: bool = False
+
+
+def micro_batch_seed(seed: int, step: int, micro_batch: int) -> int:
+    """The seed of the diffusion noise of one micro-batch: a fixed mix of its three integers."""
+    return (int(seed) * 1_000_003 + int(step) * 10_007 + int(micro_batch)) % (2**63 - 1)
+
+
+class StepBatchSampler(Sampler[list[int]]):
+    """This rank's sample indices for every step from ``start_step``: the data order as a function of the step.
+
+    Epoch ``e`` is a permutation of the ``n`` samples drawn from a generator
+    seeded with ``(seed, e)``; step ``s`` takes global batch ``s mod
+    batches_per_epoch`` of epoch ``s // batches_per_epoch`` (the tail that does
+    not fill a global batch is dropped), and rank ``r`` its slice ``r * B ...
+    (r + 1) * B``. Resuming at step ``s`` continues exactly where the run was.
+    """
+
+    def __init__(self, n: int, batch_size: int, seed: int, start_step: int, end_step: int, rank: int = 0,
+                 world_size: int = 1) -> None:
+        self.n, self.batch_size, self.seed = n, batch_size, seed
+        self.start_step, self.end_step, self.rank, self.world_size = start_step, end_step, rank, world_size
+        self.global_batch = batch_size * world_size
+        if n < self.global_batch:
+            raise ValueError(f"the data set has {n} samples, fewer than one global batch "
+                             f"({batch_size} x {world_size} processes)")
+        self.batches_per_epoch = n // self.global_batch
+
+    def __len__(self) -> int:
+        return max(0, self.end_step - self.start_step)
+
+    def indices(self, step: int) -> list[int]:
+        epoch, k = divmod(step, self.batches_per_epoch)
+        generator = torch.Generator().manual_seed(self.seed * 7919 + epoch)
+        order = torch.randperm(self.n, generator=generator)
+        begin = k * self.global_batch + self.rank * self.batch_size
+        return order[begin:begin + self.batch_size].tolist()
+
+    def __iter__(self) -> Iterator[list[int]]:
+        for step in range(self.start_step, self.end_step):
+            yield self.indices(step)
+
+
+# ------------------------------------------------------------------ distributed
+def _distributed() -> tuple[int, int, int]:
+    """``(rank, world_size, local_rank)``, initialising the process group under torchrun."""
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    if world_size == 1:
+        return 0, 1, 0
+    if not dist.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        dist.init_process_group(backend)
+    return dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0"))
+
+
+def _device(config: TrainConfig, local_rank: int) -> torch.device:
+    if config.device != "auto":
+        return torch.device(config.device)
+    if torch.cuda.is_available():
+        torch.cuda.set_device(local_rank)
+        return torch.device("cuda", local_rank)
+    return torch.device("cpu")
+
+
+def _autocast(precision: str, device: torch.device):
+    """bf16 autocast on CUDA (``auto`` or ``bf16``); fp32 on CPU, where bf16 is slow and hurts accuracy."""
+    if precision == "bf16" or (precision == "auto" and device.type == "cuda"):
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    return nullcontext()
+
+
+class _StepModule(nn.Module):
+    """``forward(batch, generator) -> losses``: DDP hooks its gradient reduction on ``forward``."""
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: TransitionBatch, generator: torch.Generator) -> dict[str, torch.Tensor]:
+        return self.model.training_step(batch, generator=generator)
+
+
+# ------------------------------------------------------------------ checkpoints
+def latest_checkpoint(out: Path) -> Path | None:
+    """The checkpoint folder named by ``out/checkpoints/latest``, or None."""
+    pointer = Path(out) / CHECKPOINTS / LATEST
+    if not pointer.is_file():
+        return None
+    path = pointer.parent / pointer.read_text().strip()
+    return path if (path / STATE_JSON).is_file() else None
+
+
+def _optimizer_to_tensors(state: dict) -> tuple[dict[str, torch.Tensor], dict]:
+    """Split an optimiser ``state_dict`` into safetensors-able tensors and a JSON-able rest."""
+    tensors, plain = {}, {"param_groups": state["param_groups"], "state": {}}
+    for index, values in state["state"].items():
+        plain["state"][str(index)] = []
+        for name, value in values.items():
+            if torch.is_tensor(value):
+                tensors[f"optimizer.{index}.{name}"] = value.detach().cpu().contiguous()
+                plain["state"][str(index)].append(name)
+    return tensors, plain
+
+
+def _optimizer_from_tensors(tensors: dict[str, torch.Tensor], plain: dict) -> dict:
+    state = {int(index): {name: tensors[f"optimizer.{index}.{name}"] for name in names}
+             for index, names in plain["state"].items()}
+    return {"state": state, "param_groups": plain["param_groups"]}
+
+
+def _save_checkpoint(out: Path, step: int, model, optimizer, scheduler, config: TrainConfig, keep: int) -> Path:
+    """Write ``checkpoints/step_{step:08d}`` atomically (a temp folder renamed), then point ``latest`` at it."""
+    from safetensors.torch import save_file
+
+    root = out / CHECKPOINTS
+    name = f"step_{step:08d}"
+    tmp = root / f".{name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    model.save_pretrained(tmp / MODEL_DIR)
+    tensors, plain = _optimizer_to_tensors(optimizer.state_dict())
+    tensors["rng.torch"] = torch.get_rng_state()
+    if torch.cuda.is_available():
+        for i, s in enumerate(torch.cuda.get_rng_state_all()):
+            tensors[f"rng.cuda.{i}"] = s
+    save_file(tensors, str(tmp / STATE_TENSORS))
+    np_state = np.random.get_state()
+    py_state = random.getstate()
+    document = {
+        "step": step, "config": config.to_dict(), "optimizer": plain, "scheduler": scheduler.state_dict(),
+        "rng": {"numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]],
+                "python": [py_state[0], list(py_state[1]), py_state[2]]},
+    }
+    atomic_write_bytes(tmp / STATE_JSON, json.dumps(document).encode())
+    final = root / name
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(tmp, final)
+    atomic_write_bytes(root / LATEST, name.encode())
+    for old in sorted(p for p in root.glob("step_*") if p.is_dir())[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def _load_checkpoint(path: Path, model, optimizer, scheduler) -> int:
+    """Restore weights, optimiser, scheduler and RNG states from ``path``; returns its step."""
+    from safetensors.torch import load_file
+
+    from pcflow.models import WorldModel
+
+    document = json.loads((path / STATE_JSON).read_text())
+    saved = WorldModel.from_pretrained(path / MODEL_DIR)
+    model.load_weights(saved.state_dict(), source=str(path / MODEL_DIR))
+    tensors = load_file(str(path / STATE_TENSORS))
+    optimizer.load_state_dict(_optimizer_from_tensors(tensors, document["optimizer"]))
+    scheduler.load_state_dict(document["scheduler"])
+    torch.set_rng_state(tensors["rng.torch"])
+    if torch.cuda.is_available():
+        states = [tensors[k] for k in sorted(k for k in tensors if k.startswith("rng.cuda."))]
+        if len(states) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all(states)
+    kind, keys, pos, has_gauss, gauss = document["rng"]["numpy"]
+    np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, gauss))
+    version, internal, gauss_next = document["rng"]["python"]
+    random.setstate((version, tuple(internal), gauss_next))
+    return int(document["step"])
+
+
+def load_checkpoint_model(path: str | Path, map_location: str | torch.device = "cpu"):
+    """A :class:`~pcflow.models.WorldModel` from a run folder (its final ``model/`` or latest checkpoint),
+    a checkpoint folder, or a ``save_pretrained`` folder."""
+    from pcflow.models import WorldModel
+
+    path = Path(path)
+    latest = latest_checkpoint(path)
+    for candidate in (path / MODEL_DIR, path, None if latest is None else latest / MODEL_DIR):
+        if candidate is not None and (candidate / "model.safetensors").is_file():
+            return WorldModel.from_pretrained(candidate, map_location)
+    raise FileNotFoundError(f"{str(path)!r} holds no world model: expected a run folder (model/ or checkpoints/), "
+                            "a checkpoint folder or a save_pretrained folder")
+
+
+# ------------------------------------------------------------------ logging
+class _Logger:
+    """CSV rows (and TensorBoard scalars when installed), rank 0 only; a resumed run drops rows past its step."""
+
+    FIELDS = ("step", "loss", "diffusion", "flow", "lr", "samples_per_s", "elapsed_s")
+
+    def __init__(self, out: Path, start_step: int, tensorboard: bool) -> None:
+        self.path = out / LOG_CSV
+        rows = []
+        if self.path.is_file() and start_step > 0:
+            with self.path.open() as f:
+                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= start_step]
+        text = ",".join(self.FIELDS) + "\n" + "".join(",".join(r.get(k, "") for k in self.FIELDS) + "\n" for r in rows)
+        atomic_write_bytes(self.path, text.encode())
+        self.file = self.path.open("a")
+        self.writer = None
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self.writer = SummaryWriter(str(out / "tensorboard"), purge_step=start_step + 1)
+            except ImportError:  # tensorboard not installed: the CSV is the log
+                self.writer = None
+
+    def log(self, row: dict[str, float]) -> None:
+        self.file.write(",".join("" if row.get(k) is None else f"{row[k]:.6g}" for k in self.FIELDS) + "\n")
+        self.file.flush()
+        if self.writer is not None:
+            for key, value in row.items():
+                if key != "step" and value is not None:
+                    self.writer.add_scalar(f"train/{key}", value, int(row["step"]))
+
+    def close(self) -> None:
+        self.file.close()
+        if self.writer is not None:
+            self.writer.close()
+
+
+# ------------------------------------------------------------------ the job
+def _build_model(config: TrainConfig, action_dim: int):
+    from pcflow.models import WorldModel, world_model_config
+
+    torch.manual_seed(config.seed)  # identical initial weights on every rank and every fresh run
+    wm_config = world_model_config(config.preset, size=config.size, action_dim=action_dim,
+                                   pretrained_path=None if config.pretrained_path is None else str(config.pretrained_path),
+                                   alpha=config.alpha)
+    return WorldModel(wm_config)
+
+
+def _stage1(model, dataset, config: TrainConfig, device: torch.device, rank: int, world_size: int) -> None:
+    """SepTrain's first stage, before any checkpoint exists (a kill here repeats it on restart)."""
+    steps = config.stage1_steps or config.steps
+    # a different seed than stage 2's data order, so stage 1 is not the same sample sequence
+    sampler = StepBatchSampler(len(dataset), config.batch_size, config.seed + 1, 0, steps, rank, world_size)
+    loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=dataset.collate, num_workers=config.num_workers)
+    batches = (b.to(device) for b in loader)
+    if world_size > 1:
+        # the backbone trains on each rank's shard; averaging the weights afterwards keeps ranks identical
+        model.train_stage1(batches, steps, lr=config.lr, seed=config.seed)
+        for p in model.backbone.parameters():
+            dist.all_reduce(p.data)
+            p.data /= world_size
+    else:
+        model.train_stage1(batches, steps, lr=config.lr, seed=config.seed)
+
+
+def train(config: TrainConfig) -> TrainResult:
+    """Train a world model (see the module docstring); resumable, single- or multi-process."""
+    from tqdm import tqdm
+
+    from pcflow.data.datasets import TransitionDataset, open_source
+
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    rank, world_size, local_rank = _distributed()
+    device = _device(config, local_rank)
+    out = config.out
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(out / "config.json", json.dumps(config.to_dict(), indent=2).encode())
+    dataset = TransitionDataset(open_source(config.data), "train")
+    if len(dataset) == 0:
+        raise ValueError(f"{config.data} has no training transitions")
+    action_dim = int(dataset[0].actions.shape[-1])
+    model = _build_model(config, action_dim).to(device)
+    parameters = model.trainable_parameters()
+    optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
+    warmup = config.warmup_steps
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: min(1.0, (s + 1) / warmup) if warmup else 1.0)
+
+    checkpoint = latest_checkpoint(out) if config.resume else None
+    start = _load_checkpoint(checkpoint, model, optimizer, scheduler) if checkpoint is not None else 0
+    if checkpoint is None and model.frozen_stage1:
+        _stage1(model, dataset, config, device, rank, world_size)
+    end = config.steps if not config.max_steps_this_run else min(config.steps, start + config.max_steps_this_run)
+
+    step_module = _StepModule(model)
+    if world_size > 1:
+        step_module = nn.parallel.DistributedDataParallel(
+            step_module, device_ids=[device.index] if device.type == "cuda" else None)
+    sampler = StepBatchSampler(len(dataset), config.batch_size, config.seed, start, end, rank, world_size)
+    loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=dataset.collate, num_workers=config.num_workers,
+                        pin_memory=device.type == "cuda")
+    logger = _Logger(out, start, config.tensorboard) if rank == 0 else None
+    micro = config.batch_size // config.grad_accum
+    history: list[dict[str, float]] = []
+    bar = tqdm(total=config.steps, initial=start, desc=f"train {config.preset}", unit="step",
+               disable=rank != 0 or not config.progress, dynamic_ncols=True)
+    model.train()
+    step, t0, timed_from = start, time.perf_counter(), None
+    try:
+        for batch in loader:
+            if step == start + 1:
+                timed_from = time.perf_counter()  # the first step pays for allocation and worker start-up
+            batch = batch.to(device)
+            optimizer.zero_grad(set_to_none=True)
+            sums: dict[str, float] = {}
+            for j in range(config.grad_accum):
+                part = _slice(batch, j * micro, (j + 1) * micro)
+                generator = torch.Generator(device=device).manual_seed(
+                    micro_batch_seed(config.seed, step, rank * config.grad_accum + j))
+                sync = world_size == 1 or j == config.grad_accum - 1
+                with (nullcontext() if sync else step_module.no_sync()), _autocast(config.precision, device):
+                    losses = step_module(part, generator)
+                (losses["loss"] / config.grad_accum).backward()
+                for key, value in losses.items():
+                    sums[key] = sums.get(key, 0.0) + float(value.detach()) / config.grad_accum
+            if config.grad_clip_norm > 0:
+                torch.nn.utils.clip_grad_norm_(parameters, config.grad_clip_norm)
+            optimizer.step()
+            scheduler.step()
+            step += 1
+            if world_size > 1:  # report the global mean of the losses
+                keys = sorted(sums)
+                values = torch.tensor([sums[k] for k in keys], dtype=torch.float64, device=device)
+                dist.all_reduce(values)
+                sums = dict(zip(keys, (values / world_size).tolist()))
+            history.append(sums)
+            bar.update(1)
+            bar.set_postfix({k: f"{v:.4f}" for k, v in sums.items()})
+            if logger is not None and (step % config.log_every == 0 or step == end):
+                rate = _rate(timed_from, step - start - 1, config.batch_size * world_size)
+                logger.log({"step": step, **sums, "lr": scheduler.get_last_lr()[0], "samples_per_s": rate,
+                            "elapsed_s": time.perf_counter() - t0})
+            if step % config.checkpoint_every == 0 or step == end:
+                if rank == 0:
+                    _save_checkpoint(out, step, model, optimizer, scheduler, config, config.keep_checkpoints)
+                if world_size > 1:
+                    dist.barrier()
+    finally:
+        bar.close()
+        if logger is not None:
+            logger.close()
+    model_dir = None
+    if step == config.steps and rank == 0:
+        model_dir = model.save_pretrained(out / MODEL_DIR)
+    if world_size > 1:
+        dist.barrier()
+    return TrainResult(out=out, model_dir=model_dir, step=step, history=history,
+                       samples_per_second=_rate(timed_from, step - start - 1, config.batch_size * world_size),
+                       finished=step == config.steps)
+
+
+def _rate(timed_from: float | None, steps: int, global_batch: int) -> float:
+    if timed_from is None or steps <= 0:
+        return math.nan
+    return steps * global_batch / (time.perf_counter() - timed_from)
+
+
+def _slice(batch: TransitionBatch, start: int, stop: int) -> TransitionBatch:
+    """Samples ``start:stop`` of a batch (a micro-batch)."""
+    if start == 0 and stop == batch.batch_size:
+        return batch
+    from pcflow.frames import RGBDFrame
+
+    def frame(f: RGBDFrame) -> RGBDFrame:
+        intrinsics = f.intrinsics[start:stop] if isinstance(f.intrinsics, tuple) else f.intrinsics
+        return RGBDFrame(f.rgb[start:stop], f.depth[start:stop], intrinsics, f.T_world_camera[start:stop])
+
+    return TransitionBatch(frame(batch.frame), batch.actions[start:stop], batch.flow[start:stop],
+                           batch.flow_valid[start:stop], frame(batch.next_frame))

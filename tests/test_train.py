@@ -1,0 +1,137 @@
+"""pcflow.train: exact resume after a kill, DDP (2 gloo processes) == one process with the combined batch."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from pcflow.data.collect import collect
+from pcflow.data.datasets import TransitionDataset
+from pcflow.train import StepBatchSampler, TrainConfig, _build_model, latest_checkpoint, train
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """A tiny ray-cast store: 3 train episodes of 6 transitions at 32x32 (no MuJoCo needed)."""
+    root = tmp_path_factory.mktemp("train_data") / "store"
+    collect(root, "raycast-tabletop", 6, num_steps=6, seed=0, workers=1, image_size=32,
+            split_fractions=(0.5, 0.25, 0.25))
+    return root
+
+
+def tiny(data, out, **overrides) -> TrainConfig:
+    options = dict(data=data, out=out, preset="flowdreamer", size="tiny", steps=4, batch_size=2, log_every=1,
+                   checkpoint_every=1, progress=False, tensorboard=False, seed=3, threads=1)
+    options.update(overrides)
+    return TrainConfig(**options)
+
+
+def weights(run: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(run / "model" / "model.safetensors"))
+
+
+def cli_args(config: TrainConfig) -> list[str]:
+    args = []
+    for key, value in config.to_dict().items():
+        flag = "--" + key.replace("_", "-")
+        if isinstance(value, bool):
+            args.append(flag if value else "--no-" + key.replace("_", "-"))
+        elif value is not None:
+            args += [flag, str(value)]
+    return args
+
+
+def test_sampler_order_is_a_function_of_the_step():
+    full = list(StepBatchSampler(10, 3, seed=1, start_step=0, end_step=7))
+    resumed = list(StepBatchSampler(10, 3, seed=1, start_step=4, end_step=7))
+    assert resumed == full[4:]
+    assert sorted(sum(full[:3], [])) == sorted(set(sum(full[:3], [])))  # one epoch draws no sample twice
+    ranks = [list(StepBatchSampler(10, 2, seed=1, start_step=0, end_step=3, rank=r, world_size=2)) for r in (0, 1)]
+    combined = list(StepBatchSampler(10, 4, seed=1, start_step=0, end_step=3))
+    assert [a + b for a, b in zip(*ranks)] == combined
+
+
+def test_resume_after_kill_equals_uninterrupted_run(data, tmp_path):
+    reference = train(tiny(data, tmp_path / "reference"))
+    assert reference.finished and len(reference.history) == 4
+
+    killed = tiny(data, tmp_path / "killed")
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    process = subprocess.Popen([sys.executable, "-m", "pcflow.cli", "train", *cli_args(killed)], env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 150
+    try:
+        while time.time() < deadline and process.poll() is None:
+            latest = latest_checkpoint(killed.out)
+            if latest is not None and latest.name >= "step_00000002":
+                break
+            time.sleep(0.05)
+        assert process.poll() is None, "the run ended before it could be killed: " + process.stderr.read().decode()
+        process.send_signal(signal.SIGKILL)
+    finally:
+        process.wait()
+    interrupted_at = latest_checkpoint(killed.out)
+    assert interrupted_at is not None and not (killed.out / "model").exists()
+
+    resumed = train(killed)
+    assert resumed.finished and len(resumed.history) == 4 - int(interrupted_at.name.split("_")[1])
+    # the resumed steps see the same losses and end with the same weights as the uninterrupted run
+    for a, b in zip(resumed.history, reference.history[-len(resumed.history):]):
+        assert a == pytest.approx(b, rel=1e-5, abs=1e-7)
+    expected, got = weights(reference.out), weights(killed.out)
+    assert expected.keys() == got.keys()
+    for key in expected:
+        torch.testing.assert_close(got[key], expected[key], rtol=0, atol=1e-6, msg=key)
+    rows = (killed.out / "log.csv").read_text().strip().splitlines()
+    assert [int(r.split(",")[0]) for r in rows[1:]] == [1, 2, 3, 4]
+
+
+def test_resume_restores_the_optimiser(data, tmp_path):
+    """Dropping the optimiser state on resume (a fresh AdamW) must change the result: the test above can fail."""
+    reference = train(tiny(data, tmp_path / "reference", steps=2))
+    first = train(tiny(data, tmp_path / "restart", steps=2, max_steps_this_run=1))
+    assert not first.finished and first.step == 1
+    checkpoint = latest_checkpoint(tmp_path / "restart")
+    state = checkpoint / "trainer_state.safetensors"
+    tensors = {k: v for k, v in load_file(str(state)).items() if not k.startswith("optimizer.")}
+    # forge a checkpoint whose optimiser lost its moments
+    document = json.loads((checkpoint / "trainer_state.json").read_text())
+    document["optimizer"]["state"] = {}
+    (checkpoint / "trainer_state.json").write_text(json.dumps(document))
+    save_file(tensors, str(state))
+    train(tiny(data, tmp_path / "restart", steps=2))
+    differs = any(not torch.allclose(a, b, atol=1e-6) for a, b in
+                  zip(weights(reference.out).values(), weights(tmp_path / "restart").values()))
+    assert differs
+
+
+def test_two_process_ddp_step_equals_one_process_with_the_combined_batch(data, tmp_path):
+    single = train(tiny(data, tmp_path / "single", steps=2, batch_size=4, grad_accum=2))
+    ddp = tiny(data, tmp_path / "ddp", steps=2, batch_size=2)
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    torchrun = Path(sys.executable).with_name("torchrun")
+    result = subprocess.run([str(torchrun), "--nproc-per-node", "2", "--master-port", "29517", "-m", "pcflow.cli",
+                             "train", *cli_args(ddp)], env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    action_dim = int(TransitionDataset(data, "train")[0].actions.shape[-1])
+    start = {k: v.detach() for k, v in _build_model(ddp, action_dim).state_dict().items()}
+    expected, got = weights(single.out), weights(ddp.out)
+    # Adam divides by sqrt(v): a gradient within round-off of 0 (the two runs sum in different orders) can
+    # flip an element's update, at most lr per step; a different batch or noise moves nearly every element
+    atol = 0.05 * ddp.lr * ddp.steps
+    moved = 0
+    for key in expected:
+        torch.testing.assert_close(got[key], expected[key], rtol=0, atol=atol, msg=key)
+        moved += int(((expected[key] - start[key]).abs() > atol).sum())
+    assert moved > 0.5 * sum(v.numel() for v in expected.values()), moved
+    rows = (ddp.out / "log.csv").read_text().strip().splitlines()[1:]
+    assert float(rows[-1].split(",")[1]) == pytest.approx(single.history[-1]["loss"], rel=1e-5)
