@@ -222,6 +222,12 @@ class GeneratorConfig:
         action_hidden: width of the action MLPs.
         action_time_embedding: also add the action to the timestep embedding.
         flow_scale: flow enters ``c_t`` as ``flow * flow_scale`` (100: cm).
+        residual: diffuse the change ``z_{t+1} - z_t`` instead of ``z_{t+1}``
+            (the sample is added back to ``z_t``). Consecutive frames differ
+            only where things move, so an under-trained denoiser then degrades
+            towards copying the frame instead of towards noise; this is what
+            makes short CPU training budgets usable. Off for Stable Diffusion
+            (the paper's formulation, whose prior is over whole latents).
     """
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}  # filled below the class
@@ -239,6 +245,7 @@ class GeneratorConfig:
     action_hidden: int = 256
     action_time_embedding: bool = True
     flow_scale: float = 100.0
+    residual: bool = True
 
     def __post_init__(self) -> None:
         self.condition_channels = tuple(int(c) for c in self.condition_channels)
@@ -296,7 +303,7 @@ GeneratorConfig.PRESETS = {
         "action_hidden": 32,
     },
     # Stable Diffusion 2.1(-base) from a local folder: pass pretrained_path=...; the paper's c_t stack
-    "sd21": {"latent": "vae", "condition_channels": (16, 32, 96, 256), "unet": {}, "scheduler": {}},
+    "sd21": {"latent": "vae", "condition_channels": (16, 32, 96, 256), "unet": {}, "scheduler": {}, "residual": False},
 }
 
 
@@ -409,11 +416,12 @@ class FlowConditionedGenerator(nn.Module):
         T = self.noise_scheduler.config.num_train_timesteps
         timesteps = torch.randint(0, T, (B,), device=z_next.device, generator=generator)
         noise = torch.randn(z_next.shape, device=z_next.device, dtype=z_next.dtype, generator=generator)
-        noisy = self.noise_scheduler.add_noise(z_next, noise, timesteps)
+        clean = z_next - z_t if self.config.residual else z_next
+        noisy = self.noise_scheduler.add_noise(clean, noise, timesteps)
         if self.prediction_type == "epsilon":
             target = noise
         else:
-            target = self.noise_scheduler.get_velocity(z_next, noise, timesteps)
+            target = self.noise_scheduler.get_velocity(clean, noise, timesteps)
         return F.mse_loss(self.denoise(noisy, timesteps, z_t, depth, flow, actions), target)
 
     # ------------------------------------------------------------- sampling
@@ -442,4 +450,7 @@ class FlowConditionedGenerator(nn.Module):
             model_input = sampler.scale_model_input(x, t)
             output = self._unet(model_input, t.expand(x.shape[0]), z_t, *cond)
             x = sampler.step(output, t, x).prev_sample
-        return x
+        z_next = z_t + x if self.config.residual else x
+        if isinstance(self.latent, PixelLatent):  # pixel latents are images in [-1, 1]
+            z_next = z_next.clamp(-1.0, 1.0)
+        return z_next

@@ -1,0 +1,104 @@
+"""Planning seconds per environment step, for each model and cost, at a planner preset.
+
+One MPPI step (sample, imagine through the model, score, update) from a push
+observation, timed for: the simulator oracle (3-D cost on true poses, and
+pixel cost on rendered frames), stage-1 point advection (FlowDreamer's
+backbone, the 3-D flow cost) and diffusion rollouts of the small Vanilla and
+FlowDreamer world models (pixel cost). Untrained weights time the same as
+trained ones. Random actions cost nothing and are left out.
+
+Run: ``.venv/bin/python benchmarks/planning.py`` (``--help`` for options;
+``--preset vp2`` times VP2's 200 samples x horizon 10 with 20 sampler steps).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+if __package__ in (None, ""):  # run as a file, this folder would come first and shadow the `backbones` package
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
+
+import torch  # noqa: E402
+import tyro  # noqa: E402
+
+import pcflow.sim  # noqa: E402, F401  (before mujoco: the headless GL backend)
+from pcflow.planning import (  # noqa: E402
+    FlowAdvection,
+    Observation,
+    PlanningController,
+    SimulatorModel,
+    WorldModelPixels,
+    goal_bodies,
+    make_cost,
+    make_planner,
+    planner_config,
+    render_goal,
+)
+from pcflow.planning.runner import INFERENCE_STEPS  # noqa: E402
+
+
+@dataclass
+class Options:
+    """Benchmark options.
+
+    Attributes:
+        preset: planner preset (``cpu`` or ``vp2``).
+        image_size: render size.
+        steps: timed planning steps per row (after one warm-up step).
+        rows: which rows to time.
+    """
+
+    preset: Literal["cpu", "vp2"] = "cpu"
+    image_size: int = 64
+    steps: int = 2
+    rows: tuple[str, ...] = ("simulator-flow", "simulator-pixel", "flowdreamer-flow", "vanilla-pixel",
+                             "flowdreamer-pixel")
+
+
+def time_row(row: str, env, options: Options) -> float:
+    from pcflow.models import WorldModel, world_model_config
+
+    model_name, cost_name = row.rsplit("-", 1)
+    torch.manual_seed(0)
+    if model_name == "simulator":
+        model = SimulatorModel(env)
+    else:
+        world_model = WorldModel(world_model_config(model_name, size="small", action_dim=env.action_dim))
+        model = (FlowAdvection(world_model.backbone) if cost_name == "flow"
+                 else WorldModelPixels(world_model, num_inference_steps=INFERENCE_STEPS[options.preset]))
+    goal = render_goal(env)
+    controller = PlanningController(model, make_cost(cost_name, goal),
+                                    make_planner(planner_config("mppi", options.preset), env.action_low,
+                                                 env.action_high), goal_bodies(env)[0])
+    controller.reset(0)
+    observation = Observation(env.render(), env.get_state())
+    controller.act(observation)
+    start = time.perf_counter()
+    for _ in range(options.steps):
+        controller.act(observation)
+    return (time.perf_counter() - start) / options.steps
+
+
+def main(options: Options) -> None:
+    from pcflow.sim import make_env
+
+    env = make_env("push", seed=1000, image_size=options.image_size, num_blocks=1)
+    config = planner_config("mppi", options.preset)
+    print(f"MPPI {options.preset}: {config.num_samples} samples x horizon {config.horizon}, "
+          f"{INFERENCE_STEPS[options.preset]} DDIM steps, push {options.image_size}x{options.image_size}, "
+          f"torch threads {torch.get_num_threads()}")
+    print("| model | cost | planning s/step |\n|---|---|---|")
+    try:
+        for row in options.rows:
+            model_name, cost_name = row.rsplit("-", 1)
+            print(f"| {model_name} | {cost_name} | {time_row(row, env, options):.3f} |", flush=True)
+    finally:
+        env.close()
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Options))

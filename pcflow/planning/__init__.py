@@ -1,0 +1,37 @@
+"""Visual planning with world models: MPPI / CEM (VP2 defaults), pixel and 3-D flow costs, ``pcflow plan``.
+
+Example::
+
+    from pcflow.planning import PlanConfig, run_planning
+
+    report = run_planning(PlanConfig(model="simulator", task="push", episodes=5, seeds=(0, 1, 2)))
+    report["success_mean"], report["seconds_per_step"]
+
+Pieces: :mod:`~pcflow.planning.planners` (MPPI, CEM),
+:mod:`~pcflow.planning.costs` (pixel MSE, per-body 3-D cost),
+:mod:`~pcflow.planning.models` (simulator oracle, world-model rollouts, stage-1
+point advection), :mod:`~pcflow.planning.goals` (goal rendering),
+:mod:`~pcflow.planning.runner` (episodes, report). See ``docs/planning.md``.
+Importing this package imports neither MuJoCo nor diffusers.
+"""
+
+from pcflow.planning.costs import COSTS, BodyCost, Cost, PixelCost, make_cost
+from pcflow.planning.goals import Goal, Observation, body_centroids, goal_bodies, goal_state, render_goal
+from pcflow.planning.models import FlowAdvection, Imagination, PlanningModel, SimulatorModel, WorldModelPixels
+from pcflow.planning.planners import CEM, MPPI, CEMConfig, MPPIConfig, Planner, PlannerConfig, make_planner, planner_config
+from pcflow.planning.runner import (
+    PlanConfig,
+    PlanningController,
+    RandomController,
+    load_planning_model,
+    markdown_table,
+    run_planning,
+)
+
+__all__ = [
+    "BodyCost", "CEM", "CEMConfig", "COSTS", "Cost", "FlowAdvection", "Goal", "Imagination", "MPPI", "MPPIConfig",
+    "Observation", "PixelCost", "PlanConfig", "PlanningController", "PlanningModel", "Planner", "PlannerConfig",
+    "RandomController", "SimulatorModel", "WorldModelPixels", "body_centroids", "goal_bodies", "goal_state",
+    "load_planning_model", "make_cost", "make_planner", "markdown_table", "planner_config", "render_goal",
+    "run_planning",
+]

@@ -1,0 +1,188 @@
+"""Goal observations for planning: render a task's goal configuration in the simulator.
+
+VP2 plans toward a goal *image*. The built-in tasks define goals as object
+positions (push: block centres; drawer: an opening), so the goal image and the
+goal point cloud are rendered from a copy of the current state with the
+objects moved to their goals and the end-effector where a straight push or
+pull would leave it (VP2's goal images likewise come from the end of a
+scripted episode, robot included). The real state is restored afterwards,
+exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from pcflow.frames import RGBDFrame
+
+__all__ = ["Goal", "Observation", "body_centroids", "goal_bodies", "goal_state", "render_goal", "to_rgbd"]
+
+EFFECTOR = "effector"
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What a planning model sees at one step.
+
+    Attributes:
+        frame: the rendered :class:`~pcflow.sim.SimFrame` (rgb, depth, segmentation, camera).
+        state: ``(S,)`` the simulator state; only the simulator oracle reads it.
+    """
+
+    frame: object
+    state: np.ndarray
+
+
+@dataclass(frozen=True)
+class Goal:
+    """A goal observation and its per-body summary.
+
+    Attributes:
+        rgb: ``(3, H, W)`` float goal image in ``[0, 1]``.
+        frame: the goal :class:`~pcflow.sim.SimFrame`.
+        body_ids: ``(K,)`` the bodies the 3-D cost tracks: the goal objects, then the effector.
+        body_weights: ``(K,)`` their weights in the 3-D cost.
+        body_positions: ``(K, 3)`` world positions of those bodies in the goal state (the oracle's target).
+        body_centroids: ``(K, 3)`` centroids of their *visible* goal points, world frame
+            (a learned model's target: it only knows points); NaN where a body is not seen.
+        cloud: ``(P, 3)`` the goal point cloud in the world frame.
+        push_offset: for pushing tasks, how far behind an object (away from its goal, in
+            the table plane) the effector should be to push it there, metres; None
+            (drawer): the effector is drawn toward its place in the goal configuration.
+    """
+
+    rgb: torch.Tensor
+    frame: object
+    body_ids: np.ndarray
+    body_weights: np.ndarray
+    body_positions: np.ndarray
+    body_centroids: np.ndarray
+    cloud: torch.Tensor
+    push_offset: float | None = None
+
+
+def to_rgbd(frame) -> RGBDFrame:
+    """A one-sample :class:`RGBDFrame` from a :class:`~pcflow.sim.SimFrame`."""
+    return RGBDFrame.from_numpy(frame.rgb, frame.depth, frame.intrinsics, frame.T_world_camera)
+
+
+def body_centroids(frame, body_ids: np.ndarray) -> np.ndarray:
+    """``(K, 3)`` world-frame centroid of each body's visible points in ``frame`` (NaN if unseen)."""
+    rgbd = to_rgbd(frame)
+    cloud = rgbd.to_points(with_colors=False)
+    world = cloud.to_world().positions.double().numpy()
+    labels = frame.segmentation.reshape(-1)[cloud.pixel_idx.numpy()]
+    out = np.full((len(body_ids), 3), np.nan)
+    for k, body in enumerate(body_ids):
+        mask = labels == body
+        if mask.any():
+            out[k] = world[mask].mean(axis=0)
+    return out
+
+
+def goal_bodies(env) -> tuple[np.ndarray, np.ndarray]:
+    """``(body_ids, weights)`` the 3-D cost tracks for a built-in task: its objects (weight 1), the effector.
+
+    The effector's term (see :class:`~pcflow.planning.costs.BodyCost`) guides it
+    to where it can move an object while no sampled sequence moves one yet, as
+    the robot in a VP2 goal image does; weight 0.5 keeps it below the objects'.
+    """
+    from pcflow.sim import DrawerEnv, PushEnv
+
+    if isinstance(env, PushEnv):
+        names = [f"block{i}" for i in range(env.config.num_blocks)]
+    elif isinstance(env, DrawerEnv):
+        names = ["drawer"]
+    else:
+        raise ValueError(f"no goal bodies known for {type(env).__name__}; built-in tasks: push, drawer")
+    ids = [env.body_names.index(name) for name in [*names, EFFECTOR]]
+    return np.array(ids), np.array([1.0] * len(names) + [0.5])
+
+
+def _state_slices(env) -> dict[str, slice]:
+    """Where qpos and mocap_pos sit in :meth:`MujocoTaskEnv.get_state` (time, qpos, qvel, act, warm start, ctrl, mocap)."""
+    m = env.model
+    qpos = 1
+    mocap = 1 + m.nq + m.nv + m.na + m.nv + m.nu
+    return {"qpos": slice(qpos, qpos + m.nq), "mocap_pos": slice(mocap, mocap + 3 * m.nmocap)}
+
+
+def goal_state(env) -> np.ndarray:
+    """``(S,)`` the current state with the task's objects at their goals and the effector beside them."""
+    from pcflow.sim import DrawerEnv, PushEnv
+    from pcflow.sim import drawer as drawer_task
+    from pcflow.sim import push as push_task
+
+    state = env.get_state()
+    where = _state_slices(env)
+    qpos = state[where["qpos"]]
+    mocap = state[where["mocap_pos"]].reshape(-1, 3)
+    m = env.model
+    effector_mocap = int(m.body_mocapid[env.body_names.index(EFFECTOR)])
+    effector = mocap[effector_mocap].copy()
+    qvel = slice(where["qpos"].stop, where["qpos"].stop + m.nv)
+    state[qvel] = 0.0
+    if isinstance(env, PushEnv):
+        goals, blocks = env.goal(), env.block_positions()
+        for i, goal in enumerate(goals):
+            body = env.body_names.index(f"block{i}")
+            address = int(m.jnt_qposadr[m.body_jntadr[body]])
+            qpos[address: address + 2] = goal
+        # behind the last block, on its push line, touching it
+        direction = goals[-1] - blocks[-1]
+        direction /= max(np.linalg.norm(direction), 1e-9)
+        contact = env.config.block_half_size + push_task.PUSHER_RADIUS + 0.005
+        effector[:2] = np.clip(goals[-1] - direction * contact, env.effector_low, env.effector_high)
+    elif isinstance(env, DrawerEnv):
+        goal, opening = float(env.goal()[0]), env.opening()
+        joint = m.joint("drawer_slide").id
+        qpos[int(m.jnt_qposadr[joint])] = goal
+        face = drawer_task.FRONT_Y - goal
+        if goal >= opening:  # pulled open: in the gap behind the handle bar
+            y = face - drawer_task.HANDLE_OFFSET / 2
+        else:  # pushed closed: in front of the bar
+            y = face - drawer_task.HANDLE_OFFSET - drawer_task.HANDLE_RADIUS - drawer_task.EFFECTOR_RADIUS - 0.003
+        effector[:] = np.clip([0.0, y, drawer_task.DRAWER_Z], env.effector_low, env.effector_high)
+    else:
+        raise ValueError(f"no goal configuration known for {type(env).__name__}; built-in tasks: push, drawer")
+    mocap[effector_mocap] = effector
+    state[where["qpos"]] = qpos
+    state[where["mocap_pos"]] = mocap.reshape(-1)
+    return state
+
+
+def render_goal(env) -> Goal:
+    """Render the goal configuration of ``env``'s current episode; ``env``'s state is restored exactly."""
+    body_ids, weights = goal_bodies(env)
+    current = env.get_state()
+    try:
+        env.set_state(goal_state(env))
+        frame = env.render()
+        from pcflow.sim import body_poses
+
+        positions = body_poses(env.data)[body_ids, :3, 3].copy()
+    finally:
+        env.set_state(current)
+    rgbd = to_rgbd(frame)
+    return Goal(
+        rgb=rgbd.rgb[0],
+        frame=frame,
+        body_ids=body_ids,
+        body_weights=weights,
+        body_positions=positions,
+        body_centroids=body_centroids(frame, body_ids),
+        cloud=rgbd.to_points(with_colors=False).to_world().positions,
+        push_offset=_push_offset(env),
+    )
+
+
+def _push_offset(env) -> float | None:
+    from pcflow.sim import PushEnv
+    from pcflow.sim import push as push_task
+
+    if isinstance(env, PushEnv):  # centre distance of pusher and block when touching a face
+        return env.config.block_half_size + push_task.PUSHER_RADIUS + 0.005
+    return None

@@ -1,0 +1,241 @@
+"""Sampling-based MPC planners over action sequences: MPPI and CEM, VP2 defaults.
+
+A planner minimises a batched cost ``cost_fn(actions (N, H, A)) -> (N,)`` over
+action sequences inside box bounds. It keeps a warm-start mean plan between
+calls: :meth:`Planner.plan` returns the ``(H, A)`` plan for the current step,
+the caller executes its first action and calls ``plan`` again at the next step
+(replanning every step, as VP2); the kept mean is shifted by one step first.
+
+VP2 (github: s-tian/vp2) plans with MPPI: 200 samples, horizon 10,
+``gamma = 0.05``, correlated noise ``beta = 0.5``, a fixed sampling std; its
+CEM option uses 200 samples, 3 iterations and 5% elites. Those are the
+``"vp2"`` presets here; the ``"cpu"`` presets shrink samples and horizon so a
+diffusion world model can plan on a laptop CPU (see ``docs/planning.md``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import ClassVar, Literal
+
+import numpy as np
+
+__all__ = ["CEM", "CEMConfig", "MPPI", "MPPIConfig", "Planner", "PlannerConfig", "make_planner", "planner_config"]
+
+#: ``actions (N, H, A) -> costs (N,)``, lower is better.
+CostFn = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Options shared by the planners.
+
+    Attributes:
+        num_samples: ``N`` action sequences scored per iteration (one batched cost call).
+        horizon: ``H`` steps per sequence.
+        std: sampling std as a fraction of the action half-range ``(high - low) / 2``
+            (fixed for MPPI, the initial std for CEM).
+    """
+
+    PRESETS: ClassVar[dict[str, dict]] = {}
+
+    num_samples: int = 200
+    horizon: int = 10
+    std: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("num_samples", "horizon"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{type(self).__name__}.{name} must be a positive integer, got {value!r}")
+        if not (np.isfinite(self.std) and self.std > 0):
+            raise ValueError(f"{type(self).__name__}.std must be > 0, got {self.std!r}")
+
+
+@dataclass(frozen=True)
+class MPPIConfig(PlannerConfig):
+    """MPPI (the PDDM / VP2 variant: filtered noise, exponentiated-cost weighting).
+
+    Attributes:
+        temperature: VP2's ``gamma = 0.05``. The weights are
+            ``exp(-(c - c_min) / (temperature * (c_max - c_min)))``: costs are
+            normalised by their spread in the batch first, so one value works for
+            pixel MSE and for metric 3-D costs (VP2 applies gamma to raw rewards,
+            whose scale depends on the cost).
+        beta: noise correlation, ``u_h = beta * n_h + (1 - beta) * u_{h-1}`` (VP2 0.5).
+        iterations: refinement rounds per step (VP2 1).
+    """
+
+    temperature: float = 0.05
+    beta: float = 0.5
+    iterations: int = 1
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.temperature > 0:
+            raise ValueError(f"MPPIConfig.temperature must be > 0, got {self.temperature!r}")
+        if not 0 < self.beta <= 1:
+            raise ValueError(f"MPPIConfig.beta must lie in (0, 1], got {self.beta!r}")
+        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or self.iterations < 1:
+            raise ValueError(f"MPPIConfig.iterations must be a positive integer, got {self.iterations!r}")
+
+
+@dataclass(frozen=True)
+class CEMConfig(PlannerConfig):
+    """Cross-entropy method: refit a diagonal Gaussian to the elites each iteration.
+
+    Attributes:
+        iterations: refits per step (VP2 3).
+        elite_fraction: share of samples kept as elites (VP2 5%; at least 2 are kept).
+        min_std: std floor (fraction of the half-range), so the search never collapses to a point.
+    """
+
+    iterations: int = 3
+    elite_fraction: float = 0.05
+    min_std: float = 0.05
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or self.iterations < 1:
+            raise ValueError(f"CEMConfig.iterations must be a positive integer, got {self.iterations!r}")
+        if not 0 < self.elite_fraction <= 1:
+            raise ValueError(f"CEMConfig.elite_fraction must lie in (0, 1], got {self.elite_fraction!r}")
+        if not 0 <= self.min_std <= self.std:
+            raise ValueError(f"CEMConfig.min_std must lie in [0, std], got {self.min_std!r}")
+
+    @property
+    def num_elites(self) -> int:
+        return max(2, int(round(self.elite_fraction * self.num_samples)))
+
+
+# VP2's settings, and the CPU ones: a batch of 32 x 5 steps keeps a small diffusion
+# world model (4 DDIM steps) at seconds per environment step on two cores.
+MPPIConfig.PRESETS = {"vp2": {}, "cpu": {"num_samples": 32, "horizon": 5}}
+CEMConfig.PRESETS = {"vp2": {}, "cpu": {"num_samples": 32, "horizon": 5, "iterations": 2, "elite_fraction": 0.125}}
+
+PLANNERS: dict[str, type[PlannerConfig]] = {"mppi": MPPIConfig, "cem": CEMConfig}
+
+
+def planner_config(name: Literal["mppi", "cem"] = "mppi", preset: str = "vp2", **overrides) -> PlannerConfig:
+    """The config of planner ``name`` from a preset (``"vp2"`` or ``"cpu"``) and field overrides."""
+    if name not in PLANNERS:
+        raise ValueError(f"unknown planner {name!r}; planners: {sorted(PLANNERS)}")
+    config_class = PLANNERS[name]
+    if preset not in config_class.PRESETS:
+        raise ValueError(f"planner {name!r} has no preset {preset!r}; presets: {sorted(config_class.PRESETS)}")
+    fields = {f.name for f in dataclasses.fields(config_class)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"unknown option(s) {unknown} for planner {name!r}; options: {sorted(fields)}")
+    return config_class(**{**config_class.PRESETS[preset], **overrides})
+
+
+class Planner:
+    """Base: bounds, seeded sampling, the warm-start mean, input and cost checks."""
+
+    def __init__(self, config: PlannerConfig, action_low, action_high, seed: int = 0) -> None:
+        low = np.asarray(action_low, dtype=np.float64).reshape(-1)
+        high = np.asarray(action_high, dtype=np.float64).reshape(-1)
+        if low.shape != high.shape or not len(low) or not (np.isfinite(low).all() and np.isfinite(high).all()):
+            raise ValueError(f"action bounds must be finite vectors of one length, got {low} and {high}")
+        if not (high > low).all():
+            raise ValueError(f"action_high must exceed action_low on every axis, got {low} and {high}")
+        self.config = config
+        self.low, self.high = low, high
+        self.center, self.half_range = (high + low) / 2, (high - low) / 2
+        self.reset(seed)
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.low)
+
+    def reset(self, seed: int) -> None:
+        """Forget the warm start and reseed (call at every episode start)."""
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        self.rng = np.random.default_rng(int(seed))
+        self.mean = np.tile(self.center, (self.config.horizon, 1))
+        self._warm = False
+
+    def _shift(self) -> None:
+        # receding horizon: drop the executed step, repeat the last one
+        if self._warm:
+            self.mean = np.concatenate([self.mean[1:], self.mean[-1:]])
+        self._warm = True
+
+    def _score(self, cost_fn: CostFn, actions: np.ndarray) -> np.ndarray:
+        costs = np.asarray(cost_fn(actions), dtype=np.float64)
+        if costs.shape != (len(actions),):
+            raise ValueError(f"cost_fn must return ({len(actions)},) costs, got shape {costs.shape}")
+        if not np.isfinite(costs).all():
+            raise ValueError(f"cost_fn returned non-finite costs ({int((~np.isfinite(costs)).sum())} of {len(costs)})")
+        return costs
+
+    def plan(self, cost_fn: CostFn) -> np.ndarray:
+        """``(H, A)`` the planned actions (inside the bounds) for the current step."""
+        self._shift()
+        self.mean = np.clip(self._optimise(cost_fn), self.low, self.high)
+        return self.mean.copy()
+
+    def _optimise(self, cost_fn: CostFn) -> np.ndarray:
+        raise NotImplementedError
+
+
+class MPPI(Planner):
+    """MPPI with time-correlated noise around the warm-start mean (see :class:`MPPIConfig`)."""
+
+    config: MPPIConfig
+
+    def _noise(self) -> np.ndarray:
+        """``(N, H, A)`` filtered Gaussian noise, std ``config.std`` x half-range per raw draw."""
+        c = self.config
+        raw = self.rng.standard_normal((c.num_samples, c.horizon, self.action_dim)) * (c.std * self.half_range)
+        noise = np.empty_like(raw)
+        previous = np.zeros_like(raw[:, 0])
+        for h in range(c.horizon):
+            previous = c.beta * raw[:, h] + (1 - c.beta) * previous
+            noise[:, h] = previous
+        return noise
+
+    def _optimise(self, cost_fn: CostFn) -> np.ndarray:
+        mean = self.mean
+        for _ in range(self.config.iterations):
+            actions = np.clip(mean + self._noise(), self.low, self.high)
+            costs = self._score(cost_fn, actions)
+            spread = costs.max() - costs.min()
+            if spread <= 0:  # a flat cost carries no information: keep the mean
+                continue
+            weights = np.exp(-(costs - costs.min()) / (self.config.temperature * spread))
+            mean = np.einsum("n,nha->ha", weights / weights.sum(), actions)
+        return mean
+
+
+class CEM(Planner):
+    """CEM with a diagonal Gaussian per step, reset to ``config.std`` every env step."""
+
+    config: CEMConfig
+
+    def _optimise(self, cost_fn: CostFn) -> np.ndarray:
+        c = self.config
+        mean = self.mean
+        std = np.full_like(mean, c.std) * self.half_range
+        for _ in range(c.iterations):
+            noise = self.rng.standard_normal((c.num_samples, c.horizon, self.action_dim))
+            actions = np.clip(mean + noise * std, self.low, self.high)
+            costs = self._score(cost_fn, actions)
+            # stable sort: ties keep sample order, so a seed fixes the result
+            elites = actions[np.argsort(costs, kind="stable")[: c.num_elites]]
+            mean = elites.mean(axis=0)
+            std = np.maximum(elites.std(axis=0), c.min_std * self.half_range)
+        return mean
+
+
+def make_planner(config: PlannerConfig, action_low, action_high, seed: int = 0) -> Planner:
+    """The planner for ``config`` (an :class:`MPPIConfig` or :class:`CEMConfig`)."""
+    if isinstance(config, MPPIConfig):
+        return MPPI(config, action_low, action_high, seed)
+    if isinstance(config, CEMConfig):
+        return CEM(config, action_low, action_high, seed)
+    raise ValueError(f"config must be an MPPIConfig or CEMConfig, got {type(config).__name__}")

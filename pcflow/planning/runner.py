@@ -1,0 +1,293 @@
+"""Closed-loop visual planning episodes: ``pcflow plan``.
+
+For every seed, the same ``episodes`` task layouts are run (layout seed
+``task_seed + e``, as VP2 evaluates one fixed task set per seed); each step the
+controller plans from the rendered observation, executes the first action and
+replans. Success (every object within the task's tolerance) is read at the end
+of the episode. Reports the success rate per seed and its mean, min and max
+over seeds (VP2's summary), the final goal distance and the planning seconds
+per environment step; writes ``results.json``, ``results.md`` and GIFs of
+executed episodes beside the imagined next frames.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from pcflow.planning.costs import Cost, make_cost
+from pcflow.planning.goals import Observation, goal_bodies, render_goal
+from pcflow.planning.models import FlowAdvection, PlanningModel, SimulatorModel, WorldModelPixels
+from pcflow.planning.planners import Planner, make_planner, planner_config
+
+__all__ = ["PlanConfig", "PlanningController", "RandomController", "load_planning_model", "run_planning"]
+
+#: DDIM steps per predicted frame by preset (VP2 plans with each model's own sampler; 20 is the paper's)
+INFERENCE_STEPS = {"cpu": 4, "vp2": 20}
+
+
+@dataclass
+class PlanConfig:
+    """Options of ``pcflow plan``.
+
+    Attributes:
+        model: ``simulator`` (oracle), ``random`` (floor) or a world-model checkpoint folder.
+        task: a built-in task (``push``, ``drawer``).
+        cost: ``pixel`` (VP2: MSE of predicted frames to the goal image) or ``flow`` (3-D:
+            per-body distance of the predicted points, or the simulator's true bodies, to the goal).
+        planner: ``mppi`` (VP2's default) or ``cem``.
+        preset: ``cpu`` (32 samples, horizon 5, 4 DDIM steps) or ``vp2`` (200 samples, horizon 10, 20 steps).
+        episodes: episodes per seed.
+        seeds: planner/model seeds; the success rate is reported per seed.
+        steps: actions per episode. VP2 runs 15; here the pusher starts anywhere on the board
+            and the scripted expert needs 10-57 steps on 1-block layouts (26 at most on 1000-1003), so 30.
+        image_size: square render size (VP2: 64).
+        num_blocks: blocks of the push task.
+        task_seed: episode ``e`` uses layout seed ``task_seed + e`` for every seed.
+        samples, horizon: override the preset's ``num_samples`` / ``horizon``.
+        num_inference_steps: override the preset's sampler steps (diffusion models).
+        batch_size: sequences per model call.
+        gif_episodes: GIFs for this many episodes of the first seed.
+        label: the row name in the table (default: from the model and cost).
+        out: output folder.
+        device: torch device of a learned model.
+    """
+
+    model: str = "simulator"
+    task: str = "push"
+    cost: Literal["pixel", "flow"] = "flow"
+    planner: Literal["mppi", "cem"] = "mppi"
+    preset: Literal["cpu", "vp2"] = "cpu"
+    episodes: int = 5
+    seeds: tuple[int, ...] = (0, 1, 2)
+    steps: int = 30
+    image_size: int = 64
+    num_blocks: int = 1
+    task_seed: int = 1000
+    samples: int | None = None
+    horizon: int | None = None
+    num_inference_steps: int | None = None
+    batch_size: int = 64
+    gif_episodes: int = 1
+    label: str | None = None
+    out: Path = Path("outputs/plan")
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        from pcflow.sim import TASKS
+
+        if self.task not in TASKS:
+            raise ValueError(f"unknown task {self.task!r}; tasks: {sorted(TASKS)}")
+        for name in ("episodes", "steps", "image_size", "batch_size"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        for name in ("samples", "horizon", "num_inference_steps"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if not self.seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in self.seeds):
+            raise ValueError(f"seeds must be non-empty non-negative integers, got {self.seeds!r}")
+        if self.gif_episodes < 0:
+            raise ValueError(f"gif_episodes must be >= 0, got {self.gif_episodes}")
+        if self.task != "push" and self.num_blocks != 1:
+            raise ValueError(f"num_blocks is a push option; task {self.task!r} has none")
+
+    def task_options(self) -> dict:
+        return {"num_blocks": self.num_blocks} if self.task == "push" else {}
+
+    def planner_options(self) -> dict:
+        return {k: v for k, v in (("num_samples", self.samples), ("horizon", self.horizon)) if v is not None}
+
+    def row_label(self) -> str:
+        if self.label:
+            return self.label
+        if self.model == "random":
+            return "random"
+        return f"{Path(self.model).name} ({self.cost} cost)"
+
+
+class RandomController:
+    """The floor: uniform random actions inside the bounds, seeded."""
+
+    def __init__(self, low: np.ndarray, high: np.ndarray) -> None:
+        self.low, self.high = low, high
+        self.reset(0)
+
+    def reset(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, observation: Observation, imagine: bool = False) -> tuple[np.ndarray, torch.Tensor | None]:
+        """A uniform action; nothing is imagined."""
+        return self.rng.uniform(self.low, self.high), None
+
+
+class PlanningController:
+    """Plan with ``planner`` through ``model`` under ``cost``; execute the first action."""
+
+    def __init__(self, model: PlanningModel, cost: Cost, planner: Planner, body_ids: np.ndarray) -> None:
+        missing = sorted(cost.requires - model.outputs)
+        if missing:
+            raise ValueError(f"the {type(cost).__name__} needs {missing}, which {model.name} does not predict "
+                             f"(it predicts {sorted(model.outputs)})")
+        self.model, self.cost, self.planner, self.body_ids = model, cost, planner, body_ids
+        self.imagines = "rgb" in model.outputs
+
+    def reset(self, seed: int) -> None:
+        self.planner.reset(seed)
+        self.model.reset(seed)
+
+    def cost_fn(self, observation: Observation):
+        def evaluate(actions: np.ndarray) -> np.ndarray:
+            return self.cost(self.model.predict_batch(observation, actions, self.body_ids, self.cost.requires))
+        return evaluate
+
+    def act(self, observation: Observation, imagine: bool = False) -> tuple[np.ndarray, torch.Tensor | None]:
+        """The first planned action and (if ``imagine``) the imagined next frame ``(3, H, W)`` for it."""
+        plan = self.planner.plan(self.cost_fn(observation))
+        imagined = None
+        if imagine and self.imagines:
+            imagined = self.model.predict_batch(observation, plan[None, :1], self.body_ids, frozenset({"rgb"})).rgb[0, 0]
+        return plan[0], imagined
+
+
+def load_planning_model(name: str, cost: str, env, config: PlanConfig) -> PlanningModel | None:
+    """``simulator`` / ``random`` (None) / a world-model checkpoint folder adapted to ``cost``."""
+    if name == "random":
+        return None
+    if name == "simulator":
+        return SimulatorModel(env)
+    path = Path(name)
+    if not path.is_dir():
+        raise ValueError(f"--model must be 'simulator', 'random' or a world-model checkpoint folder; "
+                         f"{name!r} is none of these")
+    from pcflow.models import WorldModel
+
+    model = WorldModel.from_pretrained(path, map_location=config.device)
+    if model.config.action_dim != env.action_dim:
+        raise ValueError(f"{name!r} takes {model.config.action_dim}-D actions but task {config.task!r} "
+                         f"has {env.action_dim}-D actions")
+    if cost == "flow":
+        if model.backbone is None:
+            raise ValueError(f"the flow cost advects points by stage 1's flow; the {model.variant} world model "
+                             "has no stage 1 (use --cost pixel)")
+        return FlowAdvection(model.backbone, batch_size=config.batch_size, name=f"{model.variant} stage 1")
+    steps = config.num_inference_steps or INFERENCE_STEPS[config.preset]
+    return WorldModelPixels(model, num_inference_steps=steps, scheduler="ddim", batch_size=config.batch_size)
+
+
+def _seed(*parts: int) -> int:
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0])
+
+
+def _to_uint8(image: torch.Tensor) -> np.ndarray:
+    return (image.clamp(0, 1).permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+
+
+def _write_gif(path: Path, executed: list[np.ndarray], imagined: list[np.ndarray | None], goal: np.ndarray) -> None:
+    """Frames side by side: executed | imagined next frame (if any) | goal; 2x nearest upscaling."""
+    from PIL import Image
+
+    frames = []
+    for real, dream in zip(executed, imagined, strict=True):
+        panels = [real] + ([dream] if dream is not None else []) + [goal]
+        row = np.concatenate(panels, axis=1).repeat(2, axis=0).repeat(2, axis=1)
+        frames.append(Image.fromarray(row))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=300, loop=0)
+
+
+def run_planning(config: PlanConfig) -> dict:
+    """Run ``config.episodes`` x ``len(config.seeds)`` planning episodes; write the report to ``config.out``.
+
+    Returns the report dict (also ``results.json``): per-seed success rates,
+    their mean/min/max, mean final goal distance (m) and planning s/step.
+    """
+    from pcflow.planning.goals import to_rgbd
+    from pcflow.sim import make_env
+
+    env = make_env(config.task, seed=config.task_seed, image_size=config.image_size, **config.task_options())
+    out = Path(config.out)
+    try:
+        model = load_planning_model(config.model, config.cost, env, config)
+        planner_cfg = planner_config(config.planner, config.preset, **config.planner_options())
+        body_ids, _ = goal_bodies(env)
+        per_seed, episodes = [], []
+        for seed in config.seeds:
+            successes = []
+            for e in range(config.episodes):
+                env.reset(config.task_seed + e)
+                goal = render_goal(env)
+                if model is None:
+                    controller = RandomController(env.action_low, env.action_high)
+                else:
+                    controller = PlanningController(model, make_cost(config.cost, goal),
+                                                    make_planner(planner_cfg, env.action_low, env.action_high),
+                                                    body_ids)
+                controller.reset(_seed(seed, e))
+                gif = seed == config.seeds[0] and e < config.gif_episodes
+                executed, imagined, seconds, actions = [], [], [], []
+                frame = env.render()
+                for _ in range(config.steps):
+                    observation = Observation(frame, env.get_state())
+                    start = time.perf_counter()
+                    action, dream = controller.act(observation, imagine=gif)
+                    seconds.append(time.perf_counter() - start)
+                    env.step(action)
+                    actions.append(np.asarray(action).tolist())
+                    frame = env.render()
+                    if gif:
+                        executed.append(frame.rgb)
+                        imagined.append(None if dream is None else _to_uint8(dream))
+                success = env.success()
+                successes.append(success)
+                episodes.append({"seed": seed, "episode": e, "layout_seed": config.task_seed + e, "success": success,
+                                 "final_goal_distance": env.goal_distance().tolist(),
+                                 "seconds_per_step": float(np.mean(seconds)), "actions": actions})
+                if gif:
+                    _write_gif(out / "gifs" / f"seed{seed}_episode{e}.gif", executed, imagined,
+                               _to_uint8(to_rgbd(goal.frame).rgb[0]))
+            per_seed.append(float(np.mean(successes)))
+    finally:
+        env.close()
+    report = {
+        "label": config.row_label(),
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()},
+        "planner": dataclasses.asdict(planner_cfg),
+        "num_inference_steps": (config.num_inference_steps or INFERENCE_STEPS[config.preset])
+        if isinstance(model, WorldModelPixels) else None,
+        "success_per_seed": per_seed,
+        "success_mean": float(np.mean(per_seed)),
+        "success_min": float(np.min(per_seed)),
+        "success_max": float(np.max(per_seed)),
+        "final_goal_distance_m": float(np.mean([np.mean(e["final_goal_distance"]) for e in episodes])),
+        "seconds_per_step": float(np.mean([e["seconds_per_step"] for e in episodes])),
+        "episodes": episodes,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(report, indent=2))
+    (out / "results.md").write_text(markdown_table([report]))
+    return report
+
+
+def markdown_table(reports: list[dict]) -> str:
+    """A VP2-style table: success mean [min, max] over seeds, final distance, planning s/step."""
+    lines = ["| model | planner | success mean [min, max] | final goal distance (m) | planning s/step | runs |",
+             "|---|---|---|---|---|---|"]
+    for r in reports:
+        c, p = r["config"], r["planner"]
+        planner = f"{c['planner']} {c['preset']} ({p['num_samples']} x H{p['horizon']}"
+        planner += f", {r['num_inference_steps']} DDIM)" if r.get("num_inference_steps") else ")"
+        if c["model"] == "random":
+            planner = "-"
+        lines.append(f"| {r['label']} | {planner} | {r['success_mean']:.2f} [{r['success_min']:.2f}, "
+                     f"{r['success_max']:.2f}] | {r['final_goal_distance_m']:.3f} | {r['seconds_per_step']:.3f} | "
+                     f"{c['episodes']} ep x {len(c['seeds'])} seeds |")
+    return "\n".join(lines) + "\n"

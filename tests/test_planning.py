@@ -1,0 +1,175 @@
+"""Planning: MPPI / CEM on analytic costs, goals, costs, the simulator oracle on push, errors."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from pcflow.planning import (
+    CEM,
+    MPPI,
+    BodyCost,
+    Imagination,
+    PixelCost,
+    PlanConfig,
+    load_planning_model,
+    make_planner,
+    planner_config,
+    render_goal,
+    run_planning,
+)
+
+LOW, HIGH = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+
+
+def quadratic(target: np.ndarray, seen: list | None = None):
+    """``sum_h |a_h - target_h|^2``: minimised exactly at ``target`` (clipped into the bounds)."""
+
+    def cost(actions: np.ndarray) -> np.ndarray:
+        if seen is not None:
+            seen.append(actions)
+        return ((actions - target) ** 2).sum(axis=(1, 2))
+
+    return cost
+
+
+@pytest.mark.parametrize("name", ["mppi", "cem"])
+def test_planners_find_the_minimiser_of_a_quadratic(name):
+    # a different optimum per step, refined within one plan call (VP2 samples, more iterations)
+    target = np.random.default_rng(1).uniform(-0.6, 0.6, (10, 2))
+    planner = make_planner(planner_config(name, "vp2", iterations=12), LOW, HIGH, seed=0)
+    plan = planner.plan(quadratic(target))
+    # the start (the box centre) is off by up to 0.6; MPPI's fixed std limits its precision, not CEM's
+    error = np.abs(plan - target)
+    assert error.max() < 0.15 and error.mean() < 0.06, error
+
+
+@pytest.mark.parametrize("name", ["mppi", "cem"])
+def test_planners_respect_bounds_and_clip_to_a_boundary_optimum(name):
+    target = np.tile([2.0, -0.3], (5, 1))  # x lies outside the box: the optimum is x = 1
+    seen: list[np.ndarray] = []
+    planner = make_planner(planner_config(name, "cpu"), LOW, HIGH, seed=3)
+    for _ in range(10):
+        plan = planner.plan(quadratic(target, seen))
+    samples = np.concatenate(seen)
+    assert samples.min() >= -1.0 and samples.max() <= 1.0
+    assert plan.min() >= -1.0 and plan.max() <= 1.0
+    # the CPU preset's 32 samples: the bound is reached, the free axis found to within sampling noise
+    assert np.abs(plan[:, 0] - 1.0).max() < 0.1 and np.abs(plan[:, 1] + 0.3).mean() < 0.1
+
+
+@pytest.mark.parametrize("planner_class", [MPPI, CEM])
+def test_same_seed_same_plan_other_seed_other_plan(planner_class):
+    name = "mppi" if planner_class is MPPI else "cem"
+    target = np.full((5, 2), 0.2)
+
+    def run(seed):
+        planner = make_planner(planner_config(name, "cpu"), LOW, HIGH, seed=seed)
+        return np.stack([planner.plan(quadratic(target)) for _ in range(3)])
+
+    np.testing.assert_array_equal(run(7), run(7))
+    assert not np.array_equal(run(7), run(8))
+
+
+def test_mppi_noise_is_correlated_in_time():
+    planner = make_planner(planner_config("mppi", "vp2", num_samples=4000), LOW, HIGH, seed=0)
+    noise = planner._noise()
+    lag1 = np.corrcoef(noise[:, 4, 0], noise[:, 5, 0])[0, 1]
+    # u_h = beta n_h + (1 - beta) u_{h-1} with beta = 0.5: the lag-1 correlation tends to 1 - beta = 0.5
+    assert 0.4 < lag1 < 0.6
+
+
+def test_planner_config_errors():
+    with pytest.raises(ValueError, match="horizon"):
+        planner_config("mppi", "cpu", horizon=0)
+    with pytest.raises(ValueError, match="unknown planner"):
+        planner_config("ilqr")
+    with pytest.raises(ValueError, match="no preset"):
+        planner_config("cem", "gpu")
+    with pytest.raises(ValueError, match="unknown option"):
+        planner_config("mppi", "cpu", elites=3)
+    with pytest.raises(ValueError, match="action_high must exceed"):
+        make_planner(planner_config("mppi"), HIGH, LOW)
+    planner = make_planner(planner_config("mppi", "cpu"), LOW, HIGH)
+    with pytest.raises(ValueError, match="costs"):
+        planner.plan(lambda a: np.zeros(3))
+    with pytest.raises(ValueError, match="non-finite"):
+        planner.plan(lambda a: np.full(len(a), np.nan))
+
+
+@pytest.fixture(scope="module")
+def push_env():
+    from pcflow.sim import make_env
+
+    env = make_env("push", seed=1000, image_size=32, num_blocks=1)
+    yield env
+    env.close()
+
+
+def test_goal_render_puts_blocks_at_goals_and_restores_the_state(push_env):
+    before = push_env.get_state()
+    goal = render_goal(push_env)
+    np.testing.assert_array_equal(push_env.get_state(), before)
+    np.testing.assert_allclose(goal.body_positions[0, :2], push_env.goal()[0], atol=1e-9)
+    # the visible-point centroid of the block sits near its centre (top and front faces seen)
+    assert np.linalg.norm(goal.body_centroids[0, :2] - push_env.goal()[0]) < 0.03
+    assert goal.rgb.shape == (3, 32, 32) and not torch.equal(goal.rgb, torch.from_numpy(push_env.render().rgb))
+
+
+def test_costs_are_zero_at_the_goal_and_rank_closer_futures_lower(push_env):
+    goal = render_goal(push_env)
+    far = torch.rand(1, 2, 3, 32, 32)
+    rgb = torch.cat([goal.rgb.expand(1, 2, 3, 32, 32), far])
+    assert PixelCost(goal)(Imagination(rgb=rgb)).tolist()[0] == 0.0
+    assert PixelCost(goal)(Imagination(rgb=rgb))[1] > 0
+    at_goal = torch.from_numpy(goal.body_positions).float()
+    bodies = torch.stack([at_goal, at_goal + torch.tensor([0.1, 0.0, 0.0])])[:, None]  # (2, 1, K, 3)
+    costs = BodyCost(goal)(Imagination(bodies=bodies, body_reference="pose"))
+    assert costs[0] < costs[1]
+    with pytest.raises(ValueError, match="body positions"):
+        BodyCost(goal)(Imagination(bodies=bodies[:, :, :1]))
+
+
+def test_simulator_oracle_pushes_the_block_to_its_goal(tmp_path):
+    # Layouts 1000-1003 need the scripted expert 14, 26, 10 and 21 steps (docs/sim.md's expert);
+    # with 30 steps the exact-physics planner has slack, so only sampling can fail it: demand 3 of 4.
+    config = PlanConfig(model="simulator", task="push", cost="flow", episodes=4, seeds=(0,), steps=30,
+                        image_size=32, samples=16, horizon=5, out=tmp_path, gif_episodes=1)
+    report = run_planning(config)
+    assert report["success_mean"] >= 0.75, report["episodes"]
+    assert (tmp_path / "results.md").read_text().count("|") > 10
+    assert (tmp_path / "gifs" / "seed0_episode0.gif").is_file()
+    assert report["seconds_per_step"] > 0
+
+
+def test_random_floor_and_seeding(tmp_path):
+    config = PlanConfig(model="random", episodes=2, seeds=(0, 1), steps=3, image_size=32, out=tmp_path,
+                        gif_episodes=0)
+    first, second = run_planning(config), run_planning(config)
+    assert [e["actions"] for e in first["episodes"]] == [e["actions"] for e in second["episodes"]]
+    assert first["episodes"][0]["actions"] != first["episodes"][2]["actions"]  # seeds 0 and 1 differ
+    assert all(abs(a) <= 0.03 for e in first["episodes"] for step in e["actions"] for a in step)
+
+
+def test_bad_inputs_give_clear_errors(tmp_path, push_env):
+    with pytest.raises(ValueError, match="unknown task"):
+        PlanConfig(task="stack")
+    with pytest.raises(ValueError, match="steps"):
+        PlanConfig(steps=0)
+    with pytest.raises(ValueError, match="horizon"):
+        PlanConfig(horizon=0)
+    with pytest.raises(ValueError, match="seeds"):
+        PlanConfig(seeds=())
+    with pytest.raises(ValueError, match="num_blocks is a push option"):
+        PlanConfig(task="drawer", num_blocks=2)
+    with pytest.raises(ValueError, match="none of these"):
+        load_planning_model(str(tmp_path / "missing"), "pixel", push_env, PlanConfig())
+    with pytest.raises(ValueError, match="unknown cost"):
+        from pcflow.planning import make_cost
+
+        make_cost("lpips", render_goal(push_env))
+    config = dataclasses.replace(PlanConfig(), samples=2)
+    assert config.planner_options() == {"num_samples": 2}
