@@ -47,8 +47,11 @@ test: setup
 demo: setup
 	$(VENV)/bin/pcflow demo
 
+# Every benchmark, each printing its figures beside a reference run (docs/benchmarks.md).
 bench: setup
-	$(PY) benchmarks/geometry.py
+	for script in geometry backbones world_model data training planning; do \
+		OMP_NUM_THREADS=1 GOMP_SPINCOUNT=0 $(PY) benchmarks/$$script.py; \
+	done
 
 lint: python-deps
 	$(VENV)/bin/ruff check pcflow backbones viz tests benchmarks

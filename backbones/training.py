@@ -2,25 +2,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 
 import torch
 
 from backbones.base import FlowBackbone, point_errors
-from pcflow.data.batch import TransitionBatch
+from pcflow.data.batch import TransitionBatch, cycle_batches
 
 __all__ = ["evaluate_backbone", "train_backbone"]
-
-
-def _cycle(batches: Iterable[TransitionBatch]) -> Iterator[TransitionBatch]:
-    """Repeat a re-iterable (list, DataLoader) forever; a one-shot iterator ends when exhausted."""
-    while True:
-        empty = True
-        for batch in batches:
-            empty = False
-            yield batch
-        if empty:
-            return
 
 
 def train_backbone(
@@ -57,7 +46,7 @@ def train_backbone(
     backbone.train()
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(seed)
-        for batch in _cycle(batches):
+        for batch in cycle_batches(batches):
             if len(history) == steps:
                 break
             batch = batch.to(device)

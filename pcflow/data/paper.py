@@ -43,7 +43,7 @@ import numpy as np
 
 from pcflow.camera import CameraIntrinsics
 from pcflow.data.episode import Episode
-from pcflow.data.store import SPLITS, EpisodeStoreError
+from pcflow.data.store import SPLITS, EpisodeStoreError, episode_folders
 from pcflow.data.window import Window, check_window_range
 from pcflow.io import atomic_write_bytes
 
@@ -302,12 +302,7 @@ class PaperFormat:
         self._open: OrderedDict[tuple[str, str], _PaperEpisode] = OrderedDict()
 
     def episode_ids(self, split: str) -> list[str]:
-        if split not in SPLITS:
-            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-        folder = self.root / split
-        if not folder.is_dir():
-            return []
-        return sorted(p.name for p in folder.iterdir() if p.is_dir() and not p.name.startswith("."))
+        return episode_folders(self.root, split)
 
     def _episode(self, split: str, episode_id: str) -> _PaperEpisode:
         key = (split, episode_id)

@@ -106,6 +106,16 @@ def _check_fractions(fractions: Sequence[float]) -> np.ndarray:
     return f
 
 
+def episode_folders(root: Path, split: str) -> list[str]:
+    """Sorted names of the episode folders ``root/split/*`` (hidden ``.partial`` ones excluded)."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    folder = Path(root) / split
+    if not folder.is_dir():
+        return []
+    return sorted(p.name for p in folder.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+
 def is_store(path: str | Path) -> bool:
     """Whether ``path`` is the root of an episode store."""
     meta = Path(path) / "zarr.json"
@@ -225,12 +235,7 @@ class EpisodeStore:
 
     def episode_ids(self, split: str) -> list[str]:
         """Sorted ids of the complete episodes of ``split``."""
-        if split not in SPLITS:
-            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-        folder = self.root / split
-        if not folder.is_dir():
-            return []
-        return sorted(p.name for p in folder.iterdir() if p.is_dir() and not p.name.startswith("."))
+        return episode_folders(self.root, split)
 
     def episodes(self) -> list[tuple[str, str]]:
         """``(split, episode_id)`` of every complete episode."""

@@ -190,7 +190,12 @@ PIXEL_SCHEDULE: dict[str, Any] = {
     "beta_start": 0.0001,
     "beta_end": 0.02,
     "prediction_type": "epsilon",
-    "clip_sample": False,
+    # DDIM clips its x0 estimate to the data range: an under-trained denoiser's
+    # x0 at high noise is its epsilon error amplified ~150x (1/sqrt(alpha_bar)),
+    # which otherwise saturates every sample (measured: 4.6 dB -> 17 dB PSNR
+    # after 200 steps). PNDM has no such option.
+    "clip_sample": True,
+    "clip_sample_range": 1.0,
     "set_alpha_to_one": False,
     "steps_offset": 1,
 }

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
@@ -41,7 +41,7 @@ import torch
 from torch import nn
 
 from pcflow._checks import check_tensor
-from pcflow.data.batch import TransitionBatch
+from pcflow.data.batch import TransitionBatch, cycle_batches
 from pcflow.frames import RGBDFrame
 from pcflow.io import atomic_write_bytes
 from pcflow.models.depth import geometric_next_depth
@@ -459,17 +459,6 @@ class WorldModel(nn.Module):
         self.load_state_dict(state)
 
 
-def _cycle(batches: Iterable[TransitionBatch]) -> Iterator[TransitionBatch]:
-    """Repeat a re-iterable (list, DataLoader) forever; a one-shot iterator ends when exhausted."""
-    while True:
-        empty = True
-        for batch in batches:
-            empty = False
-            yield batch
-        if empty:
-            return
-
-
 def train_world_model(model: WorldModel, batches: Iterable[TransitionBatch], steps: int, lr: float = 1e-4,
                       weight_decay: float = 1e-2, grad_clip_norm: float | None = 1.0,
                       seed: int = 0) -> list[dict[str, float]]:
@@ -486,7 +475,7 @@ def train_world_model(model: WorldModel, batches: Iterable[TransitionBatch], ste
     rng = torch.Generator(device=device).manual_seed(seed)
     history: list[dict[str, float]] = []
     model.train()
-    for batch in _cycle(batches):
+    for batch in cycle_batches(batches):
         if len(history) == steps:
             break
         losses = model.training_step(batch.to(device), generator=rng)
