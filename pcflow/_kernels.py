@@ -35,6 +35,9 @@ if numba is not None:
 
     @numba.njit(cache=True, nogil=True)
     def _fill_valid(depth, rays, rays_per_image, rgb, positions, colors, batch_idx, pixel_idx):
+        # Branch-free: every pixel is written at slot k and k advances only for
+        # valid ones, so the next pixel overwrites an invalid one. Randomly
+        # invalid pixels would otherwise mispredict the branch ~10% of the time.
         batch_size, hw = depth.shape
         with_colors = colors.shape[0] > 0
         k = 0
@@ -42,18 +45,17 @@ if numba is not None:
             ray_offset = b * hw if rays_per_image else 0
             for p in range(hw):
                 d = depth[b, p]
-                if d > 0:
-                    q = ray_offset + p
-                    positions[k, 0] = d * rays[q, 0]
-                    positions[k, 1] = d * rays[q, 1]
-                    positions[k, 2] = d * rays[q, 2]
-                    if with_colors:
-                        colors[k, 0] = rgb[b, 0, p]
-                        colors[k, 1] = rgb[b, 1, p]
-                        colors[k, 2] = rgb[b, 2, p]
-                    batch_idx[k] = b
-                    pixel_idx[k] = p
-                    k += 1
+                q = ray_offset + p
+                positions[k, 0] = d * rays[q, 0]
+                positions[k, 1] = d * rays[q, 1]
+                positions[k, 2] = d * rays[q, 2]
+                if with_colors:
+                    colors[k, 0] = rgb[b, 0, p]
+                    colors[k, 1] = rgb[b, 1, p]
+                    colors[k, 2] = rgb[b, 2, p]
+                batch_idx[k] = b
+                pixel_idx[k] = p
+                k += d > 0
         return k
 
     @numba.njit(cache=True, nogil=True)

@@ -50,7 +50,7 @@ def info() -> None:
 
 
 def demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 32, episodes: int = 8,
-         train_steps: int = 60, geometry_only: bool = False) -> None:
+         train_steps: int = 400, geometry_only: bool = False) -> None:
     """The end-to-end demo: collect a push data set, train FlowDreamer briefly, evaluate, write a report folder.
 
     A few minutes on 2 CPU cores. With --geometry-only: the geometry demo alone

@@ -142,7 +142,7 @@ def run_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 128, s
 
 
 def run_world_model_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 32, episodes: int = 8,
-                         episode_steps: int = 20, train_steps: int = 60, batch_size: int = 4,
+                         episode_steps: int = 20, train_steps: int = 400, batch_size: int = 4,
                          lr: float = 1e-3, threads: int = 1) -> dict:
     """Collect -> train FlowDreamer -> evaluate -> report, in a few minutes on 2 CPU cores.
 
