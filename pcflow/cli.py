@@ -187,6 +187,8 @@ def view(
     port: int = 8080,
     fps: float = 4.0,
     max_arrows: int = 1500,
+    ckpt: Path | None = None,
+    num_inference_steps: int | None = None,
     screenshot: Path | None = None,
 ) -> None:
     """Open the viser 3D viewer on a data set: point clouds with their 3D scene flow.
@@ -200,11 +202,20 @@ def view(
         port: first port to try.
         fps: playback rate of the Play checkbox.
         max_arrows: flow segments drawn per overlay.
+        ckpt: a trained world model (``pcflow train`` output or its ``model/`` folder): shows its
+            predicted flow, the flow error and the predicted next frame for every step.
+        num_inference_steps: sampler steps for those predictions (default: the model's).
         screenshot: write a headless-Chromium screenshot of the viewer to this PNG and exit.
     """
-    from viz.app import browse_data
+    from viz.app import browse_data, world_model_predictor
 
-    browser = browse_data(path, host=host, port=port, fps=fps, max_arrows=max_arrows)
+    predictor = None
+    if ckpt is not None:
+        from pcflow.models.world_model import WorldModel
+
+        folder = Path(ckpt) / "model" if (Path(ckpt) / "model" / "config.json").is_file() else Path(ckpt)
+        predictor = world_model_predictor(WorldModel.from_pretrained(folder), num_inference_steps=num_inference_steps)
+    browser = browse_data(path, predictor=predictor, host=host, port=port, fps=fps, max_arrows=max_arrows)
     if screenshot is not None:
         from viz.browser import screenshot as take_screenshot
 

@@ -146,3 +146,29 @@ def test_pcflow_view_on_a_collected_store(tmp_path):
                              "--screenshot", str(shot)], capture_output=True, text=True, timeout=180)
     assert result.returncode == 0, result.stderr[-2000:]
     assert shot.stat().st_size > 10_000
+
+
+def test_checkpoint_predictions_are_shown(tmp_path):
+    """`pcflow view DATA --ckpt RUN`: a saved world model's flow and next frame reach the scene."""
+    from pcflow.frames import RGBDFrame
+    from pcflow.models.world_model import WorldModel, world_model_config
+    from viz.app import world_model_predictor
+
+    episode = raycast_episode(seed=5, num_steps=2, image_size=32)
+    torch.manual_seed(0)
+    model = WorldModel(world_model_config("flowdreamer", "tiny", action_dim=episode.action_dim, num_inference_steps=2))
+    model.save_pretrained(tmp_path / "model")
+    loaded = WorldModel.from_pretrained(tmp_path / "model")
+    app = EpisodeBrowser(["ep"], lambda name: episode, predictor=world_model_predictor(loaded), port=18600,
+                         verbose=False)
+    try:
+        frame = RGBDFrame.from_numpy(episode.rgb[1], episode.depth[1], episode.intrinsics,
+                                     T_world_camera=episode.T_world_camera[1])
+        next_rgb, flow, _ = model.predict(frame, torch.from_numpy(episode.actions[1:2]), seed=1)
+        app.frame_slider.value = 1
+        valid = episode.flow_valid[1] & (episode.depth[1] > 0)
+        expected = flow[0].permute(1, 2, 0).numpy()[valid] @ episode.T_world_camera[1][:3, :3].T
+        assert np.allclose(app.scene.flows()["pred"], expected, atol=1e-5)
+        assert np.array_equal(app.image_pred.image, (next_rgb[0].permute(1, 2, 0) * 255).round().byte().numpy())
+    finally:
+        app.close()

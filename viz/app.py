@@ -27,7 +27,7 @@ from pcflow.data.episode import Episode
 from pcflow.frames import RGBDFrame
 from viz.scene import FlowFrame, FlowScene, flow_frame_from_rgbd
 
-__all__ = ["EpisodeBrowser", "FlowViewer", "Prediction", "browse_data", "show_flow"]
+__all__ = ["EpisodeBrowser", "FlowViewer", "Prediction", "browse_data", "show_flow", "world_model_predictor"]
 
 
 def _viser():
@@ -213,6 +213,29 @@ class EpisodeBrowser(FlowViewer):
             pass
         finally:
             self.close()
+
+
+def world_model_predictor(model, seed: int = 0, num_inference_steps: int | None = None) -> Predictor:
+    """A :data:`Predictor` from a trained ``pcflow.models.WorldModel``: one-step
+    predictions from the ground-truth frame t (teacher forcing), seeded per step."""
+    cache: dict[tuple[int, int], Prediction] = {}
+
+    def predict(episode: Episode, t: int) -> Prediction:
+        key = (id(episode), t)
+        if key not in cache:
+            frame = RGBDFrame.from_numpy(episode.rgb[t], episode.depth[t], episode.intrinsics,
+                                         T_world_camera=episode.T_world_camera[t])
+            actions = torch.from_numpy(episode.actions[t : t + 1])
+            next_rgb, flow, _ = model.predict(frame, actions, seed=seed + t, num_inference_steps=num_inference_steps)
+            if len(cache) > 256:  # bound the memory of a long browsing session
+                cache.clear()
+            cache[key] = Prediction(
+                flow=flow[0].permute(1, 2, 0).numpy(),
+                next_rgb=(next_rgb[0].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().numpy(),
+            )
+        return cache[key]
+
+    return predict
 
 
 def browse_data(path, predictor: Predictor | None = None, splits: Sequence[str] | None = None,
