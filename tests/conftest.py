@@ -8,11 +8,11 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
+from pcflow import CameraIntrinsics, RGBDFrame  # noqa: E402
+
 # make test runs two xdist workers on two cores: one intra-op thread each, or
 # every torch call oversubscribes the machine
 torch.set_num_threads(1)
-
-from pcflow import CameraIntrinsics, RGBDFrame
 
 
 @pytest.fixture

@@ -1,6 +1,6 @@
 import numpy as np
-import pytest
 import open3d as o3d
+import pytest
 import torch
 from conftest import random_frame
 from hypothesis import given, settings

@@ -86,7 +86,7 @@ class FlowViewer:
     def close(self) -> None:
         self.server.stop()
 
-    def __enter__(self) -> "FlowViewer":
+    def __enter__(self) -> FlowViewer:
         return self
 
     def __exit__(self, *exc) -> None:
