@@ -113,7 +113,7 @@ def unproject_valid(
     # prefix. np.empty only reserves address space, so the unused tail costs nothing.
     capacity = flat_depth.size
     positions = np.empty((capacity, 3), dtype)
-    colors = np.empty((capacity if rgb is not None else 0, 3), dtype)
+    colors = np.empty((capacity if rgb is not None else 0, 3), rgb.numpy().dtype if rgb is not None else dtype)
     rgb_np = rgb.detach().contiguous().numpy().reshape(B, 3, H * W) if rgb is not None else np.empty((0, 3, 0), dtype)
     batch_idx = np.empty(capacity, np.int64)
     pixel_idx = np.empty(capacity, np.int64)

@@ -145,13 +145,13 @@ def _copy_baseline(config: AblationConfig) -> dict[str, float]:
     """PSNR / SSIM of predicting "nothing moves" (the context frame repeated) on the evaluation windows:
     the level a world model must beat to have learned anything."""
     from pcflow.data.datasets import WindowDataset, open_source
-    from pcflow.metrics import psnr, ssim
+    from pcflow.metrics import PSNR_CAP_DB, psnr, ssim
 
     dataset = WindowDataset(open_source(config.data), "test", length=config.window, stride=config.window)
     windows = dataset.collate([dataset[i] for i in range(len(dataset))])
     gt = windows.rgb[:, 1:].flatten(0, 1)
     copy = windows.rgb[:, :1].expand_as(windows.rgb[:, 1:]).flatten(0, 1)
-    return {"psnr": float(psnr(copy, gt).clamp(max=100).mean()), "ssim": float(ssim(copy, gt).mean()),
+    return {"psnr": float(psnr(copy, gt).clamp(max=PSNR_CAP_DB).mean()), "ssim": float(ssim(copy, gt).mean()),
             "windows": len(dataset)}
 
 

@@ -22,6 +22,7 @@ import dataclasses
 import io
 import json
 import math
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -30,7 +31,7 @@ import numpy as np
 import torch
 
 from pcflow.io import atomic_write_bytes, save_png
-from pcflow.metrics import FeatureMetricPaths, FeatureMetrics, flow_epe, psnr, ssim
+from pcflow.metrics import PSNR_CAP_DB, FeatureMetricPaths, FeatureMetrics, flow_epe, psnr, ssim
 
 __all__ = ["EvalConfig", "evaluate", "rollout_windows", "markdown_table", "METRIC_COLUMNS"]
 
@@ -200,6 +201,8 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
                          "collect longer episodes or lower --window")
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
+    # the rollout store is appended to window batch by window batch: start it afresh
+    shutil.rmtree(out / "rollouts", ignore_errors=True)
     features = FeatureMetrics(config.metrics, device) if config.metrics.any else None
     has_stage1 = model.backbone is not None
     per_window: dict[str, list] = {"episode": [], "start": [], "psnr": [], "ssim": [], "flow_epe": []}
@@ -212,7 +215,7 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
         rollout = type(rollout)(*(x.cpu() for x in rollout))
         gt = windows.rgb[:, 1:]
         B, L = gt.shape[:2]
-        p = psnr(rollout.rgb.flatten(0, 1).clamp(0, 1), gt.flatten(0, 1)).view(B, L)
+        p = psnr(rollout.rgb.flatten(0, 1).clamp(0, 1), gt.flatten(0, 1)).clamp(max=PSNR_CAP_DB).view(B, L)
         s = ssim(rollout.rgb.flatten(0, 1).clamp(0, 1), gt.flatten(0, 1)).view(B, L)
         per_step_psnr.append(p)
         per_step_ssim.append(s)

@@ -199,7 +199,8 @@ class RGBDFrame:
 
     def __getitem__(self, index) -> RGBDFrame:
         """Sub-batch by int, slice or index tensor (stays batched)."""
-        if isinstance(index, int):
+        if isinstance(index, (int, np.integer)):
+            index = int(index)
             index = slice(index, index + 1 if index != -1 else None)
         if isinstance(self.intrinsics, CameraIntrinsics):
             intrinsics = self.intrinsics

@@ -42,6 +42,11 @@ def _check_images(pred: torch.Tensor, target: torch.Tensor) -> None:
                          f"and {tuple(target.shape)}")
 
 
+#: Reported PSNRs are capped here, so that a perfectly predicted frame (inf dB)
+#: does not turn a mean into inf.
+PSNR_CAP_DB = 100.0
+
+
 def psnr(pred: torch.Tensor, target: torch.Tensor, data_range: float = 1.0) -> torch.Tensor:
     """Peak signal-to-noise ratio in dB per image, ``(B,)``; identical images give ``inf``."""
     _check_images(pred, target)

@@ -16,6 +16,7 @@ The padded form ``(B, N_max, C)`` with a ``(B, N_max)`` mask is available from
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
@@ -86,6 +87,8 @@ class PointCloud:
 
     def __post_init__(self) -> None:
         check_tensor("positions", self.positions, ("P", 3), floating=True)
+        if not bool(torch.isfinite(self.positions).all()):
+            raise ValueError("positions must be finite (drop NaN/inf points first)")
         P = self.positions.shape[0]
         check_tensor("batch_idx", self.batch_idx, (P,), dtypes=(torch.int64,))
         if isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int) or self.batch_size <= 0:
@@ -254,7 +257,7 @@ class PointCloud:
         """Padded ``(B, N_max, ...)`` values and the ``(B, N_max)`` bool mask of real points."""
         values = self._values(values)
         counts = self.num_points_per_cloud()
-        n_max = int(counts.max()) if self.batch_size else 0
+        n_max = int(counts.max())
         offsets = torch.cat([counts.new_zeros(1), counts.cumsum(0)[:-1]])
         slot = torch.arange(self.num_points, device=self.device) - offsets[self.batch_idx]
         out = values.new_full((self.batch_size, n_max, *values.shape[1:]), fill)
@@ -318,7 +321,7 @@ class PointCloud:
         g = grid - lo
         # One int64 key per (batch, i, j, k): unique on a 1-D key is much faster
         # than unique over rows.
-        if float(self.batch_size) * float(span.prod()) >= 2.0**62:
+        if self.batch_size * math.prod(span.tolist()) >= 2**62:  # Python ints: no int64 overflow
             raise ValueError(f"voxel grid too large ({span.tolist()} voxels per cloud); use a larger voxel_size")
         key = ((self.batch_idx * span[0] + g[:, 0]) * span[1] + g[:, 1]) * span[2] + g[:, 2]
         unique_key, point_to_voxel, counts = torch.unique(key, return_inverse=True, return_counts=True)
@@ -351,7 +354,7 @@ class PointCloud:
         Positions must be in that camera's frame. Returns ``(B, 1, H, W)`` depth
         (0 where empty) and the ``(B, 1, H, W)`` hit mask.
         """
-        intrinsics = intrinsics or self.intrinsics
+        intrinsics = intrinsics if intrinsics is not None else self.intrinsics
         if intrinsics is None:
             raise ValueError("render_depth needs intrinsics (none given and the cloud carries none)")
         _, hit, depth = splat_zbuffer(self.positions, self.positions[:, 2:], self.batch_idx, self.batch_size, intrinsics)

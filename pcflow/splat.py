@@ -21,12 +21,22 @@ from pcflow.camera import CameraIntrinsics
 __all__ = ["splat_pixels", "splat_zbuffer", "sample_depth", "intrinsics_matrices"]
 
 
-def _check_indices(values: torch.Tensor, batch_idx: torch.Tensor, batch_size: int) -> None:
-    if values.ndim != 2:
-        raise ValueError(f"values must have shape (P, C), got {tuple(values.shape)}")
-    check_tensor("batch_idx", batch_idx, (values.shape[0],), dtypes=(torch.int64,))
+def _check_batch_idx(batch_idx: torch.Tensor, num_points: int, batch_size: int, check_range: bool = True) -> None:
+    check_tensor("batch_idx", batch_idx, (num_points,), dtypes=(torch.int64,))
     if batch_size <= 0:
         raise ValueError(f"batch_size must be > 0, got {batch_size}")
+    if check_range and num_points:
+        lo, hi = torch.aminmax(batch_idx)
+        if int(lo) < 0 or int(hi) >= batch_size:
+            raise ValueError(f"batch_idx must lie in [0, {batch_size}), got [{int(lo)}, {int(hi)}]")
+
+
+def _check_indices(values: torch.Tensor, batch_idx: torch.Tensor, batch_size: int, check_range: bool = True) -> None:
+    if values.ndim != 2:
+        raise ValueError(f"values must have shape (P, C), got {tuple(values.shape)}")
+    _check_batch_idx(batch_idx, values.shape[0], batch_size, check_range)
+    if batch_idx.device != values.device:
+        raise ValueError(f"batch_idx is on {batch_idx.device} but values on {values.device}")
 
 
 def splat_pixels(
@@ -52,8 +62,13 @@ def splat_pixels(
         If two points share a pixel, one of them wins (unspecified which); use
         :func:`splat_zbuffer` when points can collide.
     """
-    _check_indices(values, batch_idx, batch_size)
+    # index ranges are checked below, in the same pass as the writes where possible
+    _check_indices(values, batch_idx, batch_size, check_range=False)
     check_tensor("pixel_idx", pixel_idx, (values.shape[0],), dtypes=(torch.int64,))
+    if pixel_idx.device != values.device:
+        raise ValueError(f"pixel_idx is on {pixel_idx.device} but values on {values.device}")
+    if height <= 0 or width <= 0:
+        raise ValueError(f"height and width must be > 0, got {height}x{width}")
     if _kernels.available(values):
         return _kernels.splat_pixels(values, batch_idx, pixel_idx, batch_size, height, width, fill)
     if values.shape[0]:
@@ -119,6 +134,8 @@ def splat_zbuffer(
     _check_indices(values, batch_idx, batch_size)
     if values.shape[0] != points.shape[0]:
         raise ValueError(f"values must have {points.shape[0]} rows (one per point), got {values.shape[0]}")
+    if not isinstance(intrinsics, CameraIntrinsics) and len(intrinsics) == 0:
+        raise ValueError("intrinsics must be a CameraIntrinsics or a non-empty sequence of them")
     camera = intrinsics if isinstance(intrinsics, CameraIntrinsics) else intrinsics[0]
     if not isinstance(intrinsics, CameraIntrinsics) and any(c.size != camera.size for c in intrinsics):
         raise ValueError("all intrinsics of a batch must share one image size")
@@ -166,7 +183,7 @@ def sample_depth(
     """
     check_tensor("depth", depth, ("B", 1, "H", "W"), floating=True)
     check_tensor("uv", uv, ("P", 2), floating=True)
-    check_tensor("batch_idx", batch_idx, (uv.shape[0],), dtypes=(torch.int64,))
+    _check_batch_idx(batch_idx, uv.shape[0], depth.shape[0])
     B, _, H, W = depth.shape
     u0 = torch.floor(uv[:, 0])
     v0 = torch.floor(uv[:, 1])

@@ -294,6 +294,22 @@ def _save_checkpoint(out: Path, step: int, model, optimizer, scheduler, config: 
     return final
 
 
+#: Options that may change between an interrupted run and its resumption.
+_RESUME_MAY_CHANGE = {"out", "steps", "max_steps_this_run", "progress", "tensorboard", "threads", "num_workers",
+                      "log_every", "checkpoint_every", "keep_checkpoints", "resume", "device"}
+
+
+def _check_resumable(saved: dict, config, checkpoint: Path) -> None:
+    """Refuse to resume with options that would make the run differ from an uninterrupted one."""
+    current = json.loads(json.dumps(config.to_dict(), default=str))
+    changed = sorted(k for k in set(saved) | set(current)
+                     if k not in _RESUME_MAY_CHANGE and saved.get(k) != current.get(k))
+    if changed:
+        details = ", ".join(f"{k}: {saved.get(k)!r} -> {current.get(k)!r}" for k in changed)
+        raise ValueError(f"cannot resume {checkpoint} with different options ({details}); "
+                         "use the original options or a new --out")
+
+
 def _load_checkpoint(path: Path, model, optimizer, scheduler) -> int:
     """Restore weights, optimiser, scheduler and RNG states from ``path``; returns its step."""
     from safetensors.torch import load_file
@@ -308,7 +324,8 @@ def _load_checkpoint(path: Path, model, optimizer, scheduler) -> int:
     scheduler.load_state_dict(document["scheduler"])
     torch.set_rng_state(tensors["rng.torch"])
     if torch.cuda.is_available():
-        states = [tensors[k] for k in sorted(k for k in tensors if k.startswith("rng.cuda."))]
+        keys = sorted((k for k in tensors if k.startswith("rng.cuda.")), key=lambda k: int(k.rsplit(".", 1)[1]))
+        states = [tensors[k] for k in keys]
         if len(states) == torch.cuda.device_count():
             torch.cuda.set_rng_state_all(states)
     kind, keys, pos, has_gauss, gauss = document["rng"]["numpy"]
@@ -388,14 +405,14 @@ def _stage1(model, dataset, config: TrainConfig, device: torch.device, rank: int
     sampler = StepBatchSampler(len(dataset), config.batch_size, config.seed + 1, 0, steps, rank, world_size)
     loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=dataset.collate, num_workers=config.num_workers)
     batches = (b.to(device) for b in loader)
+    model.train_stage1(batches, steps, lr=config.lr, seed=config.seed)
     if world_size > 1:
-        # the backbone trains on each rank's shard; averaging the weights afterwards keeps ranks identical
-        model.train_stage1(batches, steps, lr=config.lr, seed=config.seed)
+        # Each rank trained the backbone on its own shard; averaging the weights keeps
+        # the ranks identical. This is model averaging, not one run on the combined
+        # batch: unlike stage 2, SepTrain's stage 1 is not step-exact under DDP.
         for p in model.backbone.parameters():
             dist.all_reduce(p.data)
             p.data /= world_size
-    else:
-        model.train_stage1(batches, steps, lr=config.lr, seed=config.seed)
 
 
 def train(config: TrainConfig) -> TrainResult:
@@ -424,6 +441,10 @@ def train(config: TrainConfig) -> TrainResult:
         optimizer, lambda s: min(1.0, (s + 1) / warmup) if warmup else 1.0)
 
     checkpoint = latest_checkpoint(out) if config.resume else None
+    if not config.resume and (latest_checkpoint(out) is not None or (out / MODEL_DIR).exists()):
+        raise ValueError(f"{out} already holds a run; pass a new --out (or resume it) instead of overwriting it")
+    if checkpoint is not None:
+        _check_resumable(json.loads((checkpoint / STATE_JSON).read_text())["config"], config, checkpoint)
     start = _load_checkpoint(checkpoint, model, optimizer, scheduler) if checkpoint is not None else 0
     if checkpoint is None and model.frozen_stage1:
         _stage1(model, dataset, config, device, rank, world_size)
@@ -506,11 +527,6 @@ def _slice(batch: TransitionBatch, start: int, stop: int) -> TransitionBatch:
     """Samples ``start:stop`` of a batch (a micro-batch)."""
     if start == 0 and stop == batch.batch_size:
         return batch
-    from pcflow.frames import RGBDFrame
-
-    def frame(f: RGBDFrame) -> RGBDFrame:
-        intrinsics = f.intrinsics[start:stop] if isinstance(f.intrinsics, tuple) else f.intrinsics
-        return RGBDFrame(f.rgb[start:stop], f.depth[start:stop], intrinsics, f.T_world_camera[start:stop])
-
-    return TransitionBatch(frame(batch.frame), batch.actions[start:stop], batch.flow[start:stop],
-                           batch.flow_valid[start:stop], frame(batch.next_frame))
+    window = slice(start, stop)
+    return TransitionBatch(batch.frame[window], batch.actions[window], batch.flow[window],
+                           batch.flow_valid[window], batch.next_frame[window])

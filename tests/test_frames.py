@@ -139,3 +139,10 @@ def test_unprojection_is_differentiable(rng):
     cloud = RGBDFrame(frame.rgb, depth, frame.intrinsics).to_points()
     cloud.positions[:, 2].sum().backward()
     assert torch.equal(depth.grad, frame.valid_mask.float())  # dz/dD = 1 on valid pixels
+
+
+def test_numpy_index_and_colour_dtype(rng):
+    frame = random_frame(rng, batch=2)
+    assert frame[np.int64(1)].batch_size == 1 and torch.equal(frame[np.int64(1)].depth, frame.depth[1:])
+    wide = RGBDFrame(frame.rgb.double(), frame.depth, frame.intrinsics)
+    assert wide.to_points()["colors"].dtype == torch.float64  # same on the fused and the torch path

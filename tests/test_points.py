@@ -119,3 +119,11 @@ def test_bad_point_clouds():
         pc["flow"]
     with pytest.raises(ValueError, match="last row"):
         pc.transform(torch.ones(4, 4))
+
+
+def test_review_edge_cases():
+    with pytest.raises(ValueError, match="positions must be finite"):
+        PointCloud(torch.tensor([[0.0, float("nan"), 1.0]]), torch.zeros(1, dtype=torch.long), 1)
+    far = PointCloud(torch.tensor([[0.0, 0.0, 0.0], [1e4, 1e4, 1e4]]), torch.zeros(2, dtype=torch.long), 1)
+    with pytest.raises(ValueError, match="voxel grid too large"):  # int64 would overflow silently
+        far.voxelize(1e-3)

@@ -107,3 +107,16 @@ def test_splat_is_differentiable_and_checks_indices(rng):
     assert torch.equal(values.grad, torch.full_like(values, 2.0))
     with pytest.raises(ValueError, match="out of range"):
         splat_pixels(values, cloud.batch_idx, cloud.pixel_idx + 10_000, 2, *cloud.image_size)
+
+
+def test_bad_batch_indices_are_rejected():
+    cam = CameraIntrinsics.from_fov(60.0, 4, 4)
+    points = torch.tensor([[0.0, 0.0, 1.0], [0.1, 0.0, 1.0]])
+    with pytest.raises(ValueError, match=r"batch_idx must lie in \[0, 1\)"):
+        splat_zbuffer(points, points[:, 2:], torch.tensor([0, -1]), 1, cam)
+    with pytest.raises(ValueError, match=r"batch_idx must lie in \[0, 1\)"):
+        sample_depth(torch.ones(1, 1, 4, 4), torch.ones(2, 2), torch.tensor([0, 1]))
+    with pytest.raises(ValueError, match="non-empty"):
+        splat_zbuffer(points, points[:, 2:], torch.zeros(2, dtype=torch.long), 1, ())
+    with pytest.raises(ValueError, match="height and width must be > 0"):
+        splat_pixels(points, torch.zeros(2, dtype=torch.long), torch.zeros(2, dtype=torch.long), 1, 0, 4)

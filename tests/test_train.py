@@ -135,3 +135,14 @@ def test_two_process_ddp_step_equals_one_process_with_the_combined_batch(data, t
     assert moved > 0.5 * sum(v.numel() for v in expected.values()), moved
     rows = (ddp.out / "log.csv").read_text().strip().splitlines()[1:]
     assert float(rows[-1].split(",")[1]) == pytest.approx(single.history[-1]["loss"], rel=1e-5)
+
+
+def test_resume_refuses_changed_options_and_fresh_runs_refuse_an_old_folder(data, tmp_path):
+    out = tmp_path / "run"
+    train(tiny(data, out, steps=2))
+    with pytest.raises(ValueError, match=r"cannot resume .* \(lr: "):
+        train(tiny(data, out, steps=3, lr=5e-4))
+    with pytest.raises(ValueError, match="already holds a run"):
+        train(tiny(data, out, steps=2, resume=False))
+    train(tiny(data, out, steps=3))  # the same options resume fine
+    assert json.loads((latest_checkpoint(out) / "trainer_state.json").read_text())["step"] == 3

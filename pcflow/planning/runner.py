@@ -168,9 +168,9 @@ def load_planning_model(name: str, cost: str, env, config: PlanConfig) -> Planni
     if not path.is_dir():
         raise ValueError(f"--model must be 'simulator', 'random' or a world-model checkpoint folder; "
                          f"{name!r} is none of these")
-    from pcflow.models import WorldModel
+    from pcflow.train import load_checkpoint_model
 
-    model = WorldModel.from_pretrained(path, map_location=config.device)
+    model = load_checkpoint_model(path, map_location=config.device)  # a run folder or a model folder
     if model.config.action_dim != env.action_dim:
         raise ValueError(f"{name!r} takes {model.config.action_dim}-D actions but task {config.task!r} "
                          f"has {env.action_dim}-D actions")
