@@ -130,3 +130,23 @@ def test_collection_config_must_match(tmp_path):
     EpisodeStore(tmp_path / "s", mode="a", collection={"task": "push", "seed": 0})
     with pytest.raises(EpisodeStoreError, match=r"differs in \['seed'\]"):
         EpisodeStore(tmp_path / "s", mode="a", collection={"task": "push", "seed": 1})
+
+
+def test_interrupted_creation_leaves_nothing_behind(tmp_path, monkeypatch):
+    """A kill just before the new store is published leaves no half-made zarr folder."""
+    import pcflow.data.store as store_module
+
+    real_rename = os.rename
+
+    def interrupted(src, dst):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(store_module.os, "rename", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        EpisodeStore(tmp_path / "s", mode="a", collection={"task": "push"})
+    monkeypatch.setattr(store_module.os, "rename", real_rename)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    (tmp_path / "s").mkdir()  # an empty folder is a fine place for a new store
+    EpisodeStore(tmp_path / "s", mode="a", collection={"task": "push"})
+    assert EpisodeStore(tmp_path / "s").attrs["collection"] == {"task": "push"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s"]

@@ -188,13 +188,25 @@ class EpisodeStore:
         if self.root.exists() and any(self.root.iterdir()):
             raise EpisodeStoreError(f"{self.root} exists and is not an episode store (no zarr.json); "
                                     "choose an empty or new folder")
-        group = zarr.open_group(str(self.root), mode="w", zarr_format=3)
-        for split in SPLITS:
-            group.create_group(split)
-        # The attributes go last: zarr.json with them marks the store as made.
-        group.attrs.update({"format": STORE_FORMAT, "version": STORE_VERSION,
-                            "pcflow_version": pcflow.__version__,
-                            "collection": json.loads(json.dumps(collection))})
+        # Built beside its final place and renamed in, so a kill during creation never leaves a
+        # zarr folder without the attributes that mark it as a store (and readers never see one).
+        self.root.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.root.parent / f".{self.root.name}.creating-{uuid.uuid4().hex}"
+        try:
+            group = zarr.open_group(str(tmp), mode="w", zarr_format=3)
+            for split in SPLITS:
+                group.create_group(split)
+            group.attrs.update({"format": STORE_FORMAT, "version": STORE_VERSION,
+                                "pcflow_version": pcflow.__version__,
+                                "collection": json.loads(json.dumps(collection))})
+            try:
+                os.rename(tmp, self.root)  # POSIX: replaces an empty folder, fails on a non-empty one
+            except OSError:
+                if not (self.root / "zarr.json").is_file():
+                    raise
+                # another process created the store first; _check_root/_check_collection judge it
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
 
     def _check_root(self) -> dict:
         meta = self.root / "zarr.json"
