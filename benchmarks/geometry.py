@@ -22,34 +22,41 @@ import numpy as np
 import torch
 
 
-def best_time(fn, repeats: int) -> float:
-    """Best wall time of ``repeats`` calls after one warm-up (noise only adds time)."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+def best_times(fns: dict, repeats: int) -> dict[str, float]:
+    """Best wall time of each function over ``repeats`` rounds that call every function once.
+
+    Interleaving puts the implementations under the same background load, so
+    their ratio stays meaningful on a shared machine.
+    """
+    for fn in fns.values():
         fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
+    times = {name: float("inf") for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name] = min(times[name], time.perf_counter() - start)
+    return times
 
 
-def copy_bandwidth(megabytes: int = 256, repeats: int = 5) -> float:
-    """Bytes/s of a large tensor copy (each byte read once and written once)."""
+def copy_task(megabytes: int = 256):
+    """A large tensor copy (each byte read once, written once) and the bytes it moves."""
     src = torch.empty(megabytes * 2**20 // 4, dtype=torch.float32).uniform_()
     dst = torch.empty_like(src)
-    t = best_time(lambda: dst.copy_(src), repeats)
-    return 2 * src.numel() * 4 / t
+    return (lambda: dst.copy_(src)), 2 * src.numel() * 4
 
 
-def main(batch: int = 16, size: int = 256, invalid_fraction: float = 0.1, repeats: int = 15, seed: int = 0) -> dict:
+def main(batch: int = 16, size: int = 256, invalid_fraction: float = 0.1, repeats: int = 30, seed: int = 0,
+         threads: int | None = None) -> dict:
     """Print points/s for each implementation, their ratios and the bandwidth bound.
 
     Args:
         batch: frames per batch.
         size: image width and height.
         invalid_fraction: fraction of pixels with depth 0.
-        repeats: timed repetitions (best is reported).
+        repeats: timed rounds, each running every implementation once (best is reported).
         seed: random depth.
+        threads: torch threads, which pcflow's CPU kernels also use (default: torch's, one per core).
     """
     import open3d as o3d
 
@@ -57,6 +64,8 @@ def main(batch: int = 16, size: int = 256, invalid_fraction: float = 0.1, repeat
     from pcflow.frames import unproject_valid_torch
     from pcflow.splat import splat_pixels_torch
 
+    if threads is not None:
+        torch.set_num_threads(threads)
     rng = np.random.default_rng(seed)
     intrinsics = CameraIntrinsics.from_fov(60.0, size, size)
     depth = rng.uniform(0.3, 3.0, (batch, size, size)).astype(np.float32)
@@ -98,14 +107,16 @@ def main(batch: int = 16, size: int = 256, invalid_fraction: float = 0.1, repeat
             out.append(pcd.project_to_depth_image(size, size, K, depth_scale=1.0, depth_max=10.0))
         return out
 
-    rows = {
-        "pcflow unproject": best_time(pcflow_unproject, repeats),
-        "pcflow unproject + splat": best_time(pcflow_round_trip, repeats),
-        "pcflow torch-ops unproject + splat": best_time(torch_ops_round_trip, repeats),
-        "open3d legacy unproject": best_time(open3d_legacy_unproject, repeats),
-        "open3d tensor unproject + project": best_time(open3d_tensor_round_trip, repeats),
-    }
-    bandwidth = copy_bandwidth()
+    copy, copy_bytes = copy_task()
+    rows = best_times({
+        "memory copy": copy,
+        "pcflow unproject": pcflow_unproject,
+        "pcflow unproject + splat": pcflow_round_trip,
+        "pcflow torch-ops unproject + splat": torch_ops_round_trip,
+        "open3d legacy unproject": open3d_legacy_unproject,
+        "open3d tensor unproject + project": open3d_tensor_round_trip,
+    }, repeats)
+    bandwidth = copy_bytes / rows.pop("memory copy")
     pixels = batch * size * size
     # Bytes the round trip must move, per point (pixels averaged in):
     #   unproject: read depth (4 B/pixel), write xyz (12 B), batch_idx + pixel_idx (16 B)

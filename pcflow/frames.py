@@ -233,6 +233,7 @@ class RGBDFrame:
         return PointCloud(
             positions=positions, batch_idx=batch_idx, batch_size=B, pixel_idx=pixel_idx, image_size=(H, W),
             attributes=attributes, intrinsics=self.intrinsics, T_world_camera=self.T_world_camera,
+            check_invariants=False,  # finite depth (checked) times finite rays, grouped by image by construction
         )
 
     def to_open3d(self, index: int = 0):

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 
 import numpy as np
 import torch
@@ -74,6 +74,11 @@ class PointCloud:
 
     ``intrinsics`` and ``T_world_camera`` are carried along when the cloud came
     from an :class:`~pcflow.RGBDFrame`: positions are then in that camera's frame.
+
+    ``check_invariants=False`` skips the checks that read every point (finite
+    positions, ``batch_idx`` sorted and in range), as ``torch.sparse_coo_tensor``
+    does; pcflow passes it only for tensors it derived from checked ones (they
+    cost more than unprojection itself). Shapes and dtypes are always checked.
     """
 
     positions: torch.Tensor
@@ -84,20 +89,22 @@ class PointCloud:
     attributes: dict[str, torch.Tensor] = field(default_factory=dict)
     intrinsics: CameraIntrinsics | tuple[CameraIntrinsics, ...] | None = None
     T_world_camera: torch.Tensor | None = None
+    check_invariants: InitVar[bool] = True
 
-    def __post_init__(self) -> None:
+    def __post_init__(self, check_invariants: bool) -> None:
         check_tensor("positions", self.positions, ("P", 3), floating=True)
-        if not bool(torch.isfinite(self.positions).all()):
-            raise ValueError("positions must be finite (drop NaN/inf points first)")
         P = self.positions.shape[0]
         check_tensor("batch_idx", self.batch_idx, (P,), dtypes=(torch.int64,))
         if isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int) or self.batch_size <= 0:
             raise ValueError(f"batch_size must be a positive int, got {self.batch_size!r}")
-        if P and (int(self.batch_idx[0]) < 0 or int(self.batch_idx[-1]) >= self.batch_size):
-            raise ValueError(f"batch_idx must lie in [0, {self.batch_size}), got range "
-                             f"[{int(self.batch_idx.min())}, {int(self.batch_idx.max())}]")
-        if P > 1 and bool((self.batch_idx[1:] < self.batch_idx[:-1]).any()):
-            raise ValueError("batch_idx must be non-decreasing (points grouped by cloud)")
+        if check_invariants:
+            if not bool(torch.isfinite(self.positions).all()):
+                raise ValueError("positions must be finite (drop NaN/inf points first)")
+            if P and (int(self.batch_idx[0]) < 0 or int(self.batch_idx[-1]) >= self.batch_size):
+                raise ValueError(f"batch_idx must lie in [0, {self.batch_size}), got range "
+                                 f"[{int(self.batch_idx.min())}, {int(self.batch_idx.max())}]")
+            if P > 1 and bool((self.batch_idx[1:] < self.batch_idx[:-1]).any()):
+                raise ValueError("batch_idx must be non-decreasing (points grouped by cloud)")
         if self.pixel_idx is not None:
             check_tensor("pixel_idx", self.pixel_idx, (P,), dtypes=(torch.int64,))
             if self.image_size is None:
@@ -212,7 +219,8 @@ class PointCloud:
             intrinsics=self.intrinsics, T_world_camera=self.T_world_camera,
         )
         fields.update(changes)
-        return PointCloud(**fields)
+        geometry_changed = bool({"positions", "batch_idx", "batch_size"} & changes.keys())
+        return PointCloud(**fields, check_invariants=geometry_changed)
 
     def with_attributes(self, **attributes: torch.Tensor) -> PointCloud:
         """A copy with attributes added or replaced."""
@@ -247,6 +255,7 @@ class PointCloud:
             positions=self.positions[sl], batch_idx=torch.zeros_like(self.batch_idx[sl]), batch_size=1,
             pixel_idx=None if self.pixel_idx is None else self.pixel_idx[sl], image_size=self.image_size,
             attributes={k: v[sl] for k, v in self.attributes.items()}, intrinsics=intrinsics, T_world_camera=T,
+            check_invariants=False,
         )
 
     def split(self, values: torch.Tensor | str = "positions") -> list[torch.Tensor]:

@@ -114,10 +114,11 @@ def test_bad_numpy_inputs():
         RGBDFrame.from_numpy(np.zeros((4, 4, 3), np.uint8), np.ones((4, 4)), cam, depth_scale=0)
 
 
+@pytest.mark.parametrize("threads", [1, 2, 5])
 @pytest.mark.parametrize("per_sample", [False, True])
 @pytest.mark.parametrize("invalid", [0.0, 0.3, 1.0])
-def test_fused_kernel_matches_torch(rng, per_sample, invalid):
-    """The numba CPU kernel and the torch implementation give identical clouds."""
+def test_fused_kernel_matches_torch(rng, per_sample, invalid, threads):
+    """The numba CPU kernel (on any number of threads) and the torch implementation give identical clouds."""
     from pcflow import _kernels
     from pcflow.camera import pixel_rays
     from pcflow.frames import unproject_valid_torch
@@ -127,7 +128,7 @@ def test_fused_kernel_matches_torch(rng, per_sample, invalid):
     cams = tuple(CameraIntrinsics(30.0 + i, 28.0, 15.2, 11.7 - i, 32, 24) for i in range(3))
     rays = torch.cat([pixel_rays(c) for c in cams]) if per_sample else pixel_rays(frame.intrinsics)
     for rgb in (frame.rgb, None):
-        fused = _kernels.unproject_valid(frame.depth, rays, rgb)
+        fused = _kernels.unproject_valid(frame.depth, rays, rgb, threads=threads)
         reference = unproject_valid_torch(frame.depth, rays, rgb)
         for a, b in zip(fused, reference):
             assert (a is None and b is None) or torch.equal(a, b)

@@ -88,15 +88,57 @@ def test_sample_depth_bilinear_and_edges():
     assert torch.allclose(value[valid], expected[valid], atol=1e-6)
 
 
-def test_fused_splat_matches_torch(rng):
+@pytest.mark.parametrize("threads", [1, 2, 5])
+def test_fused_splat_matches_torch(rng, threads):
     from pcflow import _kernels
     from pcflow.splat import splat_pixels_torch
 
     cloud = random_frame(rng, batch=3, invalid=0.4).to_points()
     for values in (cloud["colors"], cloud.positions[:, 2:], torch.zeros(cloud.num_points, 5, dtype=torch.float64)):
         args = (values, cloud.batch_idx, cloud.pixel_idx, 3, *cloud.image_size, -2.0)
-        fused, reference = _kernels.splat_pixels(*args), splat_pixels_torch(*args)
+        fused, reference = _kernels.splat_pixels(*args, threads=threads), splat_pixels_torch(*args)
         assert all(torch.equal(a, b) for a, b in zip(fused, reference))
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_fused_splat_of_unsorted_colliding_points_is_sequential(rng, threads):
+    """Points out of batch order, several per pixel: the threaded kernel gives the sequential last-wins answer."""
+    from pcflow import _kernels
+
+    B, H, W, P = 3, 4, 5, 200
+    batch_idx = torch.from_numpy(rng.integers(0, B, P))
+    pixel_idx = torch.from_numpy(rng.integers(0, H * W, P))
+    values = torch.from_numpy(rng.normal(size=(P, 2)).astype(np.float32))
+    image, mask = _kernels.splat_pixels(values, batch_idx, pixel_idx, B, H, W, 0.0, threads=threads)
+    expected = torch.zeros(B, 2, H * W)
+    hit = torch.zeros(B, H * W, dtype=torch.bool)
+    for k in range(P):  # naive reference
+        expected[batch_idx[k], :, pixel_idx[k]] = values[k]
+        hit[batch_idx[k], pixel_idx[k]] = True
+    assert torch.equal(image, expected.view(B, 2, H, W)) and torch.equal(mask, hit.view(B, 1, H, W))
+    with pytest.raises(ValueError, match="1 batch_idx/pixel_idx pairs out of range"):
+        _kernels.splat_pixels(values, torch.cat([batch_idx[:-1], torch.tensor([B])]), pixel_idx, B, H, W, 0.0,
+                              threads=threads)
+
+
+def test_kernel_buffers_are_recycled_but_never_shared():
+    """Freed outputs are reused; outputs still alive are never handed out again."""
+    from pcflow._kernels import BufferPool
+
+    pool = BufferPool(max_bytes=64 << 20, min_bytes=1 << 16)
+    first = torch.from_numpy(pool.empty((100_000, 3), np.float32))
+    first.fill_(1.0)
+    address = first.data_ptr()
+    second = torch.from_numpy(pool.empty((100_000, 3), np.float32))
+    assert second.data_ptr() != address
+    second.fill_(2.0)
+    assert bool((first == 1.0).all())
+    del first
+    third = pool.empty((99_000, 3), np.float32)  # same size class
+    assert third.ctypes.data == address
+    small = pool.empty((10,), np.int64)
+    assert small.shape == (10,) and small.dtype == np.int64
+    pool.clear()
 
 
 def test_splat_is_differentiable_and_checks_indices(rng):
