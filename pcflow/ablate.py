@@ -43,7 +43,8 @@ class AblationConfig:
     """Options of :func:`ablate` (``pcflow ablate --help``); the defaults fit a 2-core CPU.
 
     Attributes:
-        data: the episode store; collected first if it does not exist.
+        data: the episode store; collected first if it does not exist (default:
+            ``data/ablation_{task}{image_size}``).
         out: the ablation folder.
         task: simulator task to collect when ``data`` is missing.
         episodes: episodes to collect (split 70/10/20 train/val/test).
@@ -67,16 +68,16 @@ class AblationConfig:
         metrics: local weights of the learned metrics (LPIPS etc.), if any.
     """
 
-    data: Path = Path("data/ablation_push32")
+    data: Path | None = None
     out: Path = Path("outputs/ablation")
     task: str = "push"
     episodes: int = 12
     episode_steps: int = 30
-    image_size: int = 32
+    image_size: int = 64
     collect_workers: int = 2
     variants: tuple[str, ...] = ("flowdreamer", "vanilla", "septrain", "gtflow", "minknet")
     seeds: tuple[int, ...] = (0, 1, 2)
-    steps: int = 100
+    steps: int = 800
     stage1_steps: int = 0
     batch_size: int = 4
     lr: float = 1e-3
@@ -91,7 +92,8 @@ class AblationConfig:
     metrics: FeatureMetricPaths = field(default_factory=FeatureMetricPaths)
 
     def __post_init__(self) -> None:
-        self.data, self.out = Path(self.data), Path(self.out)
+        self.data = Path(self.data if self.data is not None else f"data/ablation_{self.task}{self.image_size}")
+        self.out = Path(self.out)
         unknown = set(self.variants) - set(ORDER)
         if unknown:
             raise ValueError(f"unknown variant(s) {sorted(unknown)}; variants: {list(ORDER)}")

@@ -71,6 +71,30 @@ def test_denoiser_output_depends_on_flow_depth_and_action():
             assert (changed - base).abs().max() > 1e-4, f"the denoiser ignores the {name}"
 
 
+@pytest.mark.parametrize("scheduler", ["ddim", "pndm"])
+def test_clean_target_prediction_samples_what_the_unet_predicts(scheduler):
+    """A ``"sample"``-predicting UNet whose output is a constant x0 = c: the sampler's result is z_t + c.
+
+    This pins the x0 -> noise conversion the samplers are fed (a wrong sign or
+    alpha lands elsewhere). The last step keeps sqrt(1 - alpha_bar_0) = 1 % of
+    the initial noise (``set_alpha_to_one=False``), hence the per-pixel tolerance.
+    """
+    torch.manual_seed(0)
+    gen = GeneratorConfig(**GeneratorConfig.PRESETS["tiny"]).build(action_dim=2, use_flow=True).eval()
+    assert gen.prediction_type == "sample"  # the pixel presets' default
+    change = torch.tensor([0.3, -0.2, 0.1, 0.05] * (gen.latent.channels // 4))
+    with torch.no_grad():
+        gen.unet.conv_out.weight.zero_()
+        gen.unet.conv_out.bias.copy_(change)
+    B, C, h = 2, gen.latent.channels, SIZE // gen.latent.factor
+    z_t = torch.rand(B, C, h, h) * 0.5 - 0.25
+    depth, flow, actions = torch.rand(B, 1, SIZE, SIZE) + 0.5, torch.zeros(B, 3, SIZE, SIZE), torch.randn(B, 2)
+    z_next = gen.sample(z_t, depth, flow, actions, num_inference_steps=10, scheduler=scheduler,
+                        generator=torch.Generator().manual_seed(0))
+    error = z_next - z_t - change[None, :, None, None]
+    assert error.mean((0, 2, 3)).abs().max() < 5e-3 and error.abs().max() < 0.06
+
+
 def test_vanilla_generator_takes_depth_only(batches):
     model = tiny("vanilla")
     assert model.backbone is None and model.generator.condition_in_channels == 1

@@ -182,6 +182,8 @@ SMALL_UNET: dict[str, Any] = {
     "attention_head_dim": 32,
 }
 
+PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
+
 #: DDPM's linear schedule (Ho et al.), the usual one for pixel-space diffusion;
 #: SD's "scaled_linear" schedule is tuned for its VAE latents and comes with its folder.
 PIXEL_SCHEDULE: dict[str, Any] = {
@@ -189,7 +191,10 @@ PIXEL_SCHEDULE: dict[str, Any] = {
     "beta_schedule": "linear",
     "beta_start": 0.0001,
     "beta_end": 0.02,
-    "prediction_type": "epsilon",
+    # The UNet predicts the clean target (with ``residual``: the frame change). Predicting
+    # noise, as SD does, left FlowDreamer at 10 dB after 400 CPU steps where copying the
+    # frame scores 25 dB; predicting the target reached 24 dB with the same budget.
+    "prediction_type": "sample",
     # DDIM clips its x0 estimate to the data range: an under-trained denoiser's
     # x0 at high noise is its epsilon error amplified ~150x (1/sqrt(alpha_bar)),
     # which otherwise saturates every sample (measured: 4.6 dB -> 17 dB PSNR
@@ -217,8 +222,11 @@ class GeneratorConfig:
             a pretrained path: a small VAE trained separately, or loaded).
         vae_scaling_factor: latent scale (None: the VAE config's).
         scheduler: noise-schedule config shared by training (DDPM) and the
-            samplers (PNDM, DDIM); ``prediction_type`` is ``"epsilon"`` or
-            ``"v_prediction"``.
+            samplers (PNDM, DDIM); ``prediction_type`` is ``"epsilon"``,
+            ``"v_prediction"`` or ``"sample"`` (the UNet predicts the clean
+            target, with ``residual`` the frame change, which is near zero
+            almost everywhere and so learnt in few steps; samplers are given
+            the noise it implies).
         condition_channels: widths of the depth/flow conv stack; one stride-2
             step per entry after the first, so ``2^(len-1)`` must equal the
             latent's downsampling factor (paper: 16-32-96-256 for SD's 8).
@@ -269,8 +277,8 @@ class GeneratorConfig:
         if bad:
             raise ValueError(f"unet config must not set {sorted(bad)}: they follow from the latent and c_t")
         prediction = self.scheduler.get("prediction_type", "epsilon")
-        if prediction not in ("epsilon", "v_prediction"):
-            raise ValueError(f"scheduler prediction_type must be 'epsilon' or 'v_prediction', got {prediction!r}")
+        if prediction not in PREDICTION_TYPES:
+            raise ValueError(f"scheduler prediction_type must be one of {PREDICTION_TYPES}, got {prediction!r}")
         if not self.flow_scale > 0:
             raise ValueError(f"flow_scale must be > 0, got {self.flow_scale!r}")
 
@@ -352,8 +360,8 @@ class FlowConditionedGenerator(nn.Module):
         self.scheduler_config = scheduler
         self.noise_scheduler = diffusers.DDPMScheduler.from_config(scheduler)
         self.prediction_type = self.noise_scheduler.config.prediction_type
-        if self.prediction_type not in ("epsilon", "v_prediction"):
-            raise ValueError(f"prediction_type must be 'epsilon' or 'v_prediction', got {self.prediction_type!r}")
+        if self.prediction_type not in PREDICTION_TYPES:
+            raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
         steps = len(config.condition_channels) - 1
         if 2**steps != latent.factor:
             raise ValueError(f"condition_channels {config.condition_channels} downsample by {2**steps} "
@@ -404,7 +412,7 @@ class FlowConditionedGenerator(nn.Module):
 
     def denoise(self, noisy: torch.Tensor, timesteps: torch.Tensor, z_t: torch.Tensor, depth: torch.Tensor,
                 flow: torch.Tensor | None, actions: torch.Tensor) -> torch.Tensor:
-        """The UNet's prediction (noise or v) ``(B, C, h, w)`` for ``noisy`` latents at ``timesteps`` ``(B,)``."""
+        """The UNet's prediction (noise, v or clean target) ``(B, C, h, w)`` for ``noisy`` latents at ``timesteps`` ``(B,)``."""
         return self._unet(noisy, timesteps, z_t, *self.conditioning(depth, flow, actions))
 
     def _unet(self, noisy, timesteps, z_t, c, tokens, labels) -> torch.Tensor:
@@ -416,7 +424,7 @@ class FlowConditionedGenerator(nn.Module):
     # ------------------------------------------------------------- training
     def loss(self, z_next: torch.Tensor, z_t: torch.Tensor, depth: torch.Tensor, flow: torch.Tensor | None,
              actions: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """``L_diff``: MSE of the predicted noise (or v) at a random step per sample. Scalar."""
+        """``L_diff``: MSE of the predicted noise (or v, or clean target) at a random step per sample. Scalar."""
         B = z_next.shape[0]
         T = self.noise_scheduler.config.num_train_timesteps
         timesteps = torch.randint(0, T, (B,), device=z_next.device, generator=generator)
@@ -425,18 +433,26 @@ class FlowConditionedGenerator(nn.Module):
         noisy = self.noise_scheduler.add_noise(clean, noise, timesteps)
         if self.prediction_type == "epsilon":
             target = noise
+        elif self.prediction_type == "sample":
+            target = clean
         else:
             target = self.noise_scheduler.get_velocity(clean, noise, timesteps)
         return F.mse_loss(self.denoise(noisy, timesteps, z_t, depth, flow, actions), target)
 
     # ------------------------------------------------------------- sampling
     def make_scheduler(self, kind: str = "pndm"):
-        """A fresh sampler (PNDM keeps state between steps, so one per sampling run)."""
+        """A fresh sampler (PNDM keeps state between steps, so one per sampling run).
+
+        A ``"sample"``-predicting model's samplers take noise: :meth:`sample` converts.
+        """
         diffusers = _import_diffusers()
+        config = dict(self.scheduler_config)
+        if config.get("prediction_type") == "sample":
+            config["prediction_type"] = "epsilon"
         if kind == "pndm":
-            return diffusers.PNDMScheduler.from_config({**self.scheduler_config, "skip_prk_steps": True})
+            return diffusers.PNDMScheduler.from_config({**config, "skip_prk_steps": True})
         if kind == "ddim":
-            return diffusers.DDIMScheduler.from_config(self.scheduler_config)
+            return diffusers.DDIMScheduler.from_config(config)
         raise ValueError(f"unknown scheduler {kind!r}; available: {list(SCHEDULERS)}")
 
     @torch.no_grad()
@@ -454,6 +470,9 @@ class FlowConditionedGenerator(nn.Module):
         for t in sampler.timesteps:
             model_input = sampler.scale_model_input(x, t)
             output = self._unet(model_input, t.expand(x.shape[0]), z_t, *cond)
+            if self.prediction_type == "sample":  # the noise that this clean estimate implies
+                alpha_bar = self.noise_scheduler.alphas_cumprod.to(x)[t]
+                output = (x - alpha_bar.sqrt() * output) / (1 - alpha_bar).sqrt()
             x = sampler.step(output, t, x).prev_sample
         z_next = z_t + x if self.config.residual else x
         if isinstance(self.latent, PixelLatent):  # pixel latents are images in [-1, 1]
