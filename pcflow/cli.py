@@ -87,19 +87,44 @@ def demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 32, episod
     print(f"inspect the data with ground-truth flow:     pcflow view {out / 'data'}")
 
 
-def train(config: tyro.conf.OmitArgPrefixes[TrainConfig]) -> None:
+def train(
+    config: tyro.conf.OmitArgPrefixes[TrainConfig],
+    view: bool = False,
+    view_every: int = 50,
+    view_host: str = "127.0.0.1",
+    view_port: int = 8080,
+) -> None:
     """Train a world model variant on an episode store (resumable; multi-process under torchrun).
 
     Re-running the same command resumes from OUT/checkpoints/latest. For
     several processes or machines: torchrun --nproc-per-node N -m pcflow.cli train ...
     (see docs/training.md).
+
+    Args:
+        view: watch the run live in the viser viewer (predicted vs GT flow in 3D, next frames, losses);
+            after training the viewer stays up until Ctrl-C.
+        view_every: steps between viewer updates.
+        view_host: interface the viewer binds (0.0.0.0 exposes it to the network).
+        view_port: first port the viewer tries.
     """
     from pcflow.train import train as run_train
 
-    result = run_train(config)
-    if result.model_dir is not None:
-        print(f"trained {config.preset} for {result.step} steps ({result.samples_per_second:.2f} samples/s): "
-              f"{result.model_dir.resolve()}; evaluate with: pcflow eval --ckpt {config.out} --data {config.data}")
+    live = None
+    if view:
+        from viz.app import TrainingView
+
+        live = TrainingView(every=view_every, host=view_host, port=view_port)
+        print(f"watch the training run live at {live.url}")
+    try:
+        result = run_train(config, step_callback=live)
+        if result.model_dir is not None:
+            print(f"trained {config.preset} for {result.step} steps ({result.samples_per_second:.2f} samples/s): "
+                  f"{result.model_dir.resolve()}; evaluate with: pcflow eval --ckpt {config.out} --data {config.data}")
+        if live is not None:
+            live.serve_forever()
+    finally:
+        if live is not None:
+            live.close()
 
 
 def evaluate(config: tyro.conf.OmitArgPrefixes[EvalConfig]) -> None:

@@ -31,7 +31,7 @@ import os
 import random
 import shutil
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -415,8 +415,17 @@ def _stage1(model, dataset, config: TrainConfig, device: torch.device, rank: int
             p.data /= world_size
 
 
-def train(config: TrainConfig) -> TrainResult:
-    """Train a world model (see the module docstring); resumable, single- or multi-process."""
+#: ``callback(step, model, batch, losses)`` after each optimiser step (rank 0 only), e.g. ``viz.TrainingView``.
+StepCallback = Callable[[int, nn.Module, TransitionBatch, dict[str, float]], None]
+
+
+def train(config: TrainConfig, step_callback: StepCallback | None = None) -> TrainResult:
+    """Train a world model (see the module docstring); resumable, single- or multi-process.
+
+    ``step_callback`` is called on rank 0 after every optimiser step with the
+    step number, the model, the step's batch and its losses; it must not touch
+    the random state training uses (``viz.TrainingView`` seeds its own).
+    """
     from tqdm import tqdm
 
     from pcflow.data.datasets import TransitionDataset, open_source
@@ -498,6 +507,8 @@ def train(config: TrainConfig) -> TrainResult:
                 rate = _rate(timed_from, step - start - 1, config.batch_size * world_size)
                 logger.log({"step": step, **sums, "lr": scheduler.get_last_lr()[0], "samples_per_s": rate,
                             "elapsed_s": time.perf_counter() - t0})
+            if step_callback is not None and rank == 0:
+                step_callback(step, model, batch, sums)
             if step % config.checkpoint_every == 0 or step == end:
                 if rank == 0:
                     _save_checkpoint(out, step, model, optimizer, scheduler, config, config.keep_checkpoints)

@@ -146,3 +146,38 @@ def test_resume_refuses_changed_options_and_fresh_runs_refuse_an_old_folder(data
         train(tiny(data, out, steps=2, resume=False))
     train(tiny(data, out, steps=3))  # the same options resume fine
     assert json.loads((latest_checkpoint(out) / "trainer_state.json").read_text())["step"] == 3
+
+
+def test_live_training_view_shows_the_model_and_leaves_training_unchanged(data, tmp_path):
+    """`pcflow train --view`: the viewer shows the trained model's flow; the run's weights are the same without it."""
+    import numpy as np
+
+    from pcflow.models.world_model import WorldModel
+    from viz.app import TrainingView
+
+    train(tiny(data, tmp_path / "plain"))
+    view = TrainingView(every=2, num_inference_steps=2, port=18720, verbose=False)
+    batches = []
+
+    def watch(step, model, batch, losses):
+        batches.append(batch)
+        view(step, model, batch, losses)
+
+    try:
+        train(tiny(data, tmp_path / "watched"), step_callback=watch)
+        assert view.updates == 2 and "step 4" in view.status.content
+        for name, tensor in weights(tmp_path / "plain").items():
+            assert torch.equal(tensor, weights(tmp_path / "watched")[name]), name
+        model = WorldModel.from_pretrained(tmp_path / "watched" / "model")
+        batch = batches[-1]
+        next_rgb, flow, _ = model.predict(batch.frame[0], batch.actions[:1], seed=0, num_inference_steps=2)
+        frame = batch.frame[0]
+        valid = (batch.flow_valid[0, 0] & (frame.depth[0, 0] > 0)).numpy()
+        expected = flow[0].permute(1, 2, 0).numpy()[valid] @ frame.T_world_camera[0, :3, :3].numpy().T
+        assert np.allclose(view.scene.flows()["pred"], expected, atol=1e-5)
+        gt = batch.flow[0].permute(1, 2, 0).numpy()[valid] @ frame.T_world_camera[0, :3, :3].numpy().T
+        assert np.allclose(view.scene.flows()["gt"], gt, atol=1e-5)
+        assert np.array_equal(view.images.predicted_next.image,
+                              (next_rgb[0].permute(1, 2, 0) * 255).round().byte().numpy())
+    finally:
+        view.close()

@@ -60,7 +60,7 @@ def test_slider_moves_points_and_arrows(browser, episode):
     assert browser.scene.cloud.points.shape == (valid.sum(), 3)
     assert not np.array_equal(browser.scene.cloud.points[: len(before)], before[: len(browser.scene.cloud.points)])
     assert np.allclose(browser.scene.flows()["gt"], flow, atol=1e-6)
-    assert np.array_equal(browser.image_gt.image, episode.rgb[3])
+    assert np.array_equal(browser.images.gt_next.image, episode.rgb[3])
     assert len(browser.server.scene._handle_from_node_name) == node_count  # updated in place, nothing added
     browser.episode_dropdown.value = "ep1"
     assert browser.episode.num_steps == 2 and browser.frame_slider.value == 0
@@ -169,6 +169,6 @@ def test_checkpoint_predictions_are_shown(tmp_path):
         valid = episode.flow_valid[1] & (episode.depth[1] > 0)
         expected = flow[0].permute(1, 2, 0).numpy()[valid] @ episode.T_world_camera[1][:3, :3].T
         assert np.allclose(app.scene.flows()["pred"], expected, atol=1e-5)
-        assert np.array_equal(app.image_pred.image, (next_rgb[0].permute(1, 2, 0) * 255).round().byte().numpy())
+        assert np.array_equal(app.images.predicted_next.image, (next_rgb[0].permute(1, 2, 0) * 255).round().byte().numpy())
     finally:
         app.close()

@@ -8,6 +8,8 @@ Two entry points:
 * :class:`EpisodeBrowser` — episodes with a frame slider, play/pause at a set
   fps, an episode dropdown, the camera frustum with the RGB image, and GT vs
   predicted next frames (when a predictor is given).
+* :class:`TrainingView` — a training run seen live: every few steps the
+  model's flow and next frame for a training sample (``pcflow train --view``).
 
 Servers bind to ``127.0.0.1`` unless told otherwise; a busy port moves on to
 the next free one (``viewer.port`` says which).
@@ -25,9 +27,11 @@ import torch
 
 from pcflow.data.episode import Episode
 from pcflow.frames import RGBDFrame
+from pcflow.io import to_uint8_image
 from viz.scene import FlowFrame, FlowScene, flow_frame_from_rgbd
 
-__all__ = ["EpisodeBrowser", "FlowViewer", "Prediction", "browse_data", "show_flow", "world_model_predictor"]
+__all__ = ["EpisodeBrowser", "FlowViewer", "Prediction", "TrainingView", "browse_data", "show_flow",
+           "world_model_predictor"]
 
 
 def _viser():
@@ -52,6 +56,7 @@ class FlowViewer:
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, max_arrows: int = 1500,
                  point_size: float = 0.004, seed: int = 0, verbose: bool = True) -> None:
         self.server = _viser().ViserServer(host=host, port=port, verbose=verbose)
+        self._closed = False
         self.scene = FlowScene(self.server, max_arrows=max_arrows, point_size=point_size, seed=seed)
 
     @property
@@ -84,7 +89,21 @@ class FlowViewer:
         self.scene.update(frame)
 
     def close(self) -> None:
-        self.server.stop()
+        """Stop the server (idempotent)."""
+        if not self._closed:
+            self._closed = True
+            self.server.stop()
+
+    def serve_forever(self) -> None:
+        """Block until interrupted (Ctrl-C), then stop the server."""
+        print(f"pcflow viewer at {self.url} (Ctrl-C to stop)")
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            self.close()
 
     def __enter__(self) -> FlowViewer:
         return self
@@ -119,6 +138,26 @@ class Prediction:
 Predictor = Callable[[Episode, int], Prediction]
 
 
+class _ImagePanel:
+    """The "Images" folder: frame t, GT frame t+1 and (optionally) the predicted frame t+1."""
+
+    def __init__(self, server, shape: tuple[int, int, int], predicted: bool) -> None:
+        self.server = server
+        blank = np.zeros(shape, np.uint8)
+        with server.gui.add_folder("Images"):
+            self.frame_t = server.gui.add_image(blank, label="frame t")
+            self.gt_next = server.gui.add_image(blank, label="GT frame t+1")
+            self.predicted_next = server.gui.add_image(blank, label="predicted frame t+1", visible=predicted)
+
+    def show(self, frame_t, gt_next, predicted_next=None) -> None:
+        """``(H, W, 3)`` uint8 or ``(3, H, W)`` float images in ``[0, 1]``."""
+        with self.server.atomic():
+            self.frame_t.image = to_uint8_image(frame_t)
+            self.gt_next.image = to_uint8_image(gt_next)
+            if predicted_next is not None:
+                self.predicted_next.image = to_uint8_image(predicted_next)
+
+
 class EpisodeBrowser(FlowViewer):
     """Browse episodes: frame slider, play/pause, fps, episode dropdown, images.
 
@@ -147,11 +186,7 @@ class EpisodeBrowser(FlowViewer):
                                                disabled=self.episode.num_steps == 1)
             self.playing = gui.add_checkbox("Play", False)
             self.fps = gui.add_slider("FPS", 0.5, 30.0, 0.5, fps)
-        with gui.add_folder("Images"):
-            blank = np.zeros_like(self.episode.rgb[0])
-            self.image_t = gui.add_image(blank, label="frame t")
-            self.image_gt = gui.add_image(blank, label="GT frame t+1")
-            self.image_pred = gui.add_image(blank, label="predicted frame t+1", visible=predictor is not None)
+        self.images = _ImagePanel(self.server, self.episode.rgb[0].shape, predicted=predictor is not None)
         self.episode_dropdown.on_update(lambda _: self._select_episode())
         self.frame_slider.on_update(lambda _: self.show_step(int(self.frame_slider.value)))
         self._player = threading.Thread(target=self._play, daemon=True, name="pcflow-viewer-play")
@@ -185,11 +220,7 @@ class EpisodeBrowser(FlowViewer):
             flow_valid=torch.from_numpy(episode.flow_valid[t])[None, None],
         )
         self.update(shown)
-        with self.server.atomic():
-            self.image_t.image = episode.rgb[t]
-            self.image_gt.image = episode.rgb[t + 1]
-            if prediction is not None and prediction.next_rgb is not None:
-                self.image_pred.image = prediction.next_rgb
+        self.images.show(episode.rgb[t], episode.rgb[t + 1], None if prediction is None else prediction.next_rgb)
         return shown
 
     def _play(self) -> None:
@@ -203,16 +234,57 @@ class EpisodeBrowser(FlowViewer):
         self._player.join(timeout=2.0)
         super().close()
 
-    def serve_forever(self) -> None:
-        """Block until interrupted (Ctrl-C), then stop the server."""
-        print(f"pcflow viewer at {self.url} (Ctrl-C to stop)")
-        try:
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            pass
-        finally:
-            self.close()
+
+class TrainingView(FlowViewer):
+    """A training run, live: the callback ``pcflow.train.train`` calls after each step.
+
+    Every ``every`` steps it predicts sample 0 of the step's batch with the
+    model being trained (seeded, so the noise is the same each time) and shows
+    its predicted flow against the ground truth in 3D, the predicted next frame
+    against the true one, and the step and losses. Training's own random
+    streams are untouched, so a run with the view trains exactly as one without.
+
+    Example::
+
+        view = viz.TrainingView(every=25)
+        print(view.url)
+        train(TrainConfig(data=..., out=...), step_callback=view)
+
+    Args:
+        every: steps between updates.
+        num_inference_steps: sampler steps of the predictions (default: the model's).
+        seed: sampling noise of the predictions.
+        Other arguments as :class:`FlowViewer`.
+    """
+
+    def __init__(self, every: int = 50, num_inference_steps: int | None = None, seed: int = 0,
+                 **viewer_kwargs) -> None:
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f"every must be a positive int, got {every!r}")
+        super().__init__(**viewer_kwargs)
+        self.every, self.num_inference_steps, self.seed = every, num_inference_steps, seed
+        self.status = self.server.gui.add_markdown("waiting for the first update ...")
+        self.images: _ImagePanel | None = None
+        self.updates = 0
+
+    def __call__(self, step: int, model, batch, losses: dict[str, float]) -> None:
+        if step % self.every == 0:
+            self.show(step, model, batch, losses)
+
+    def show(self, step: int, model, batch, losses: dict[str, float]) -> FlowFrame:
+        """Predict and show sample 0 of ``batch`` (a ``TransitionBatch``); returns what is shown."""
+        sample = batch.frame[0].to("cpu")
+        prediction = model.predict(batch.frame[0], batch.actions[:1], seed=self.seed,
+                                   num_inference_steps=self.num_inference_steps)
+        shown = flow_frame_from_rgbd(sample, gt_flow=batch.flow[:1].cpu(), pred_flow=prediction.flow.cpu(),
+                                     flow_valid=batch.flow_valid[:1].cpu())
+        self.update(shown)
+        if self.images is None:
+            self.images = _ImagePanel(self.server, (sample.height, sample.width, 3), predicted=True)
+        self.images.show(sample.rgb[0], batch.next_frame.rgb[0], prediction.next_rgb[0])
+        self.status.content = f"**step {step}** — " + ", ".join(f"{k} {v:.4f}" for k, v in sorted(losses.items()))
+        self.updates += 1
+        return shown
 
 
 def world_model_predictor(model, seed: int = 0, num_inference_steps: int | None = None) -> Predictor:
