@@ -62,6 +62,53 @@ def test_killed_collection_resumes_to_the_uninterrupted_result(tmp_path):
     assert len(seeds) == episodes
 
 
+def _collection_workers(pid: int) -> list[int]:
+    """Pids of the pool workers of process ``pid`` (its spawned children, not the resource tracker)."""
+    children = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{task}/children") as f:
+            children += [int(c) for c in f.read().split()]
+    workers = []
+    for child in children:
+        try:
+            with open(f"/proc/{child}/cmdline", "rb") as f:
+                cmdline = f.read()
+        except FileNotFoundError:
+            continue
+        if b"spawn_main" in cmdline and b"resource_tracker" not in cmdline:
+            workers.append(child)
+    return workers
+
+
+def test_killed_worker_fails_clearly_and_resume_completes(tmp_path):
+    """One worker killed mid-collection: a clear error, finished episodes intact, the same command completes."""
+    episodes = 16
+    out = tmp_path / "store"
+    command = [sys.executable, "-m", "pcflow.cli", "collect", *ARGS, "--episodes", str(episodes),
+               "--out", str(out), "--workers", "2"]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline, killed = time.monotonic() + 90, False
+    while time.monotonic() < deadline and process.poll() is None and not killed:
+        workers = _collection_workers(process.pid)
+        if workers and (out / "zarr.json").exists() and len(EpisodeStore(out).episodes()) >= 1:
+            os.kill(workers[0], signal.SIGKILL)
+            killed = True
+        time.sleep(0.02)
+    _, stderr = process.communicate(timeout=120)
+    assert killed, "the kill must land mid-way for this test to mean anything"
+    assert process.returncode != 0 and "a collection worker died" in stderr, stderr[-2000:]
+    store = EpisodeStore(out)
+    assert 1 <= len(store.episodes()) < episodes
+    for key in store.episodes():
+        assert store.read_episode(*key).num_steps == 2
+    main(["collect", *ARGS, "--episodes", str(episodes), "--out", str(out), "--workers", "2"])
+    resumed = EpisodeStore(out)
+    reference = collect(tmp_path / "reference", TASK, episodes, num_steps=2, seed=7, workers=1, image_size=32,
+                        progress=False)
+    assert reference.collected == episodes
+    assert_same_data(resumed, EpisodeStore(tmp_path / "reference"))
+
+
 def test_resume_skips_and_extends(tmp_path):
     first = collect(tmp_path / "s", TASK, 3, num_steps=1, image_size=16, progress=False)
     assert (first.collected, first.skipped) == (3, 0)
