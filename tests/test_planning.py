@@ -119,6 +119,26 @@ def test_goal_render_puts_blocks_at_goals_and_restores_the_state(push_env):
     assert goal.rgb.shape == (3, 32, 32) and not torch.equal(goal.rgb, torch.from_numpy(push_env.render().rgb))
 
 
+def test_goal_functions_read_the_task_and_name_a_task_without_goals(push_env):
+    from pcflow.planning import goal_bodies, goal_state
+    from pcflow.sim import MujocoTaskEnv
+
+    np.testing.assert_array_equal(goal_state(push_env), push_env.goal_state())
+    ids, weights = goal_bodies(push_env)
+    assert [push_env.body_names[i] for i in ids] == ["block0", "effector"] and weights.tolist() == [1.0, 0.5]
+
+    class NoGoal(MujocoTaskEnv):
+        def __init__(self):  # no scene needed: the goal hooks are the base class's
+            pass
+
+    with pytest.raises(ValueError, match="no goal configuration known for NoGoal"):
+        goal_state(NoGoal())
+    with pytest.raises(ValueError, match="no goal bodies known for NoGoal"):
+        goal_bodies(NoGoal())
+    with pytest.raises(NotImplementedError, match="NoGoal defines no goal configuration"):
+        NoGoal().goal_state()
+
+
 def test_costs_are_zero_at_the_goal_and_rank_closer_futures_lower(push_env):
     goal = render_goal(push_env)
     far = torch.rand(1, 2, 3, 32, 32)

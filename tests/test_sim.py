@@ -211,6 +211,42 @@ def test_set_state_reproduces_the_next_step_exactly(task):
     env.close()
 
 
+@pytest.mark.parametrize("task, options", [("push", {"num_blocks": 2}), ("drawer", {})])
+def test_goal_state_puts_the_objects_at_their_goals_and_leaves_the_state_alone(task, options):
+    env = make_env(task, image_size=16, **options)
+    policy = make_policy("expert", seed=0)
+    pulls = set()
+    for seed in range(4):  # drawer: seeds 0-3 hold goals both to open and to close
+        env.reset(seed)
+        for _ in range(5):  # moving: the goal state has its velocities zeroed
+            env.step(policy(env))
+        before, qpos, mocap = env.get_state(), env.data.qpos.copy(), env.data.mocap_pos.copy()
+        opening = env.opening() if task == "drawer" else None
+        goal = env.goal_state()
+        np.testing.assert_array_equal(env.get_state(), before)
+        np.testing.assert_array_equal(env.data.qpos, qpos)
+        np.testing.assert_array_equal(env.data.mocap_pos, mocap)
+        assert goal.shape == before.shape and not env.success()
+        env.set_state(goal)
+        assert env.success()
+        np.testing.assert_allclose(env.goal_distance(), 0.0, atol=1e-9)
+        assert not env.data.qvel.any()
+        assert len(env.goal_body_names) == len(env.goal_distance())
+        effector = env.effector_position()
+        assert np.all(effector >= env.effector_low) and np.all(effector <= env.effector_high)
+        if task == "push":  # behind the last block, on its push line, touching it
+            offset = env.goal()[-1] - effector
+            assert np.linalg.norm(offset) == pytest.approx(env.push_contact_distance)
+            np.testing.assert_allclose(env.block_positions(), env.goal(), atol=1e-9)
+        else:  # at the handle, at drawer height
+            assert effector[0] == 0.0 and effector[2] == pytest.approx(0.09)
+            pulls.add(bool(env.goal()[0] >= opening))
+        env.set_state(before)
+        np.testing.assert_array_equal(env.get_state(), before)
+    assert task == "push" or pulls == {True, False}
+    env.close()
+
+
 def success_rate(task: str, policy: str, steps: int, seeds: range, **options) -> float:
     env = make_env(task, image_size=16, **options)
     successes = 0

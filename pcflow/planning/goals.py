@@ -5,8 +5,9 @@ positions (push: block centres; drawer: an opening), so the goal image and the
 goal point cloud are rendered from a copy of the current state with the
 objects moved to their goals and the end-effector where a straight push or
 pull would leave it (VP2's goal images likewise come from the end of a
-scripted episode, robot included). The real state is restored afterwards,
-exactly.
+scripted episode, robot included). The task defines that configuration
+(:meth:`~pcflow.sim.MujocoTaskEnv.goal_state`, ``goal_body_names``); this
+module only renders it. The real state is restored afterwards, exactly.
 """
 
 from __future__ import annotations
@@ -19,8 +20,6 @@ import torch
 from pcflow.frames import RGBDFrame
 
 __all__ = ["Goal", "Observation", "body_centroids", "goal_bodies", "goal_state", "render_goal", "to_rgbd"]
-
-EFFECTOR = "effector"
 
 
 @dataclass(frozen=True)
@@ -83,75 +82,35 @@ def body_centroids(frame, body_ids: np.ndarray) -> np.ndarray:
     return out
 
 
+def _from_task(env, what: str, get):
+    """``get()``, with a task that does not define ``what`` reported as a ValueError naming its class."""
+    try:
+        return get()
+    except NotImplementedError as err:
+        from pcflow.sim import TASKS
+
+        raise ValueError(f"no {what} known for {type(env).__name__}; built-in tasks: {', '.join(TASKS)}") from err
+
+
 def goal_bodies(env) -> tuple[np.ndarray, np.ndarray]:
     """``(body_ids, weights)`` the 3-D cost tracks for a built-in task: its objects (weight 1), the effector.
 
+    The objects are the task's :attr:`~pcflow.sim.MujocoTaskEnv.goal_body_names`.
     The effector's term (see :class:`~pcflow.planning.costs.BodyCost`) guides it
     to where it can move an object while no sampled sequence moves one yet, as
     the robot in a VP2 goal image does; weight 0.5 keeps it below the objects'.
     """
-    from pcflow.sim import DrawerEnv, PushEnv
-
-    if isinstance(env, PushEnv):
-        names = [f"block{i}" for i in range(env.config.num_blocks)]
-    elif isinstance(env, DrawerEnv):
-        names = ["drawer"]
-    else:
-        raise ValueError(f"no goal bodies known for {type(env).__name__}; built-in tasks: push, drawer")
-    ids = [env.body_names.index(name) for name in [*names, EFFECTOR]]
+    names = list(_from_task(env, "goal bodies", lambda: env.goal_body_names))
+    ids = [env.body_names.index(name) for name in [*names, env.effector_body]]
     return np.array(ids), np.array([1.0] * len(names) + [0.5])
 
 
-def _state_slices(env) -> dict[str, slice]:
-    """Where qpos and mocap_pos sit in :meth:`MujocoTaskEnv.get_state` (time, qpos, qvel, act, warm start, ctrl, mocap)."""
-    m = env.model
-    qpos = 1
-    mocap = 1 + m.nq + m.nv + m.na + m.nv + m.nu
-    return {"qpos": slice(qpos, qpos + m.nq), "mocap_pos": slice(mocap, mocap + 3 * m.nmocap)}
-
-
 def goal_state(env) -> np.ndarray:
-    """``(S,)`` the current state with the task's objects at their goals and the effector beside them."""
-    from pcflow.sim import DrawerEnv, PushEnv
-    from pcflow.sim import drawer as drawer_task
-    from pcflow.sim import push as push_task
+    """``(S,)`` the current state with the task's objects at their goals and the effector beside them.
 
-    state = env.get_state()
-    where = _state_slices(env)
-    qpos = state[where["qpos"]]
-    mocap = state[where["mocap_pos"]].reshape(-1, 3)
-    m = env.model
-    effector_mocap = int(m.body_mocapid[env.body_names.index(EFFECTOR)])
-    effector = mocap[effector_mocap].copy()
-    qvel = slice(where["qpos"].stop, where["qpos"].stop + m.nv)
-    state[qvel] = 0.0
-    if isinstance(env, PushEnv):
-        goals, blocks = env.goal(), env.block_positions()
-        for i, goal in enumerate(goals):
-            body = env.body_names.index(f"block{i}")
-            address = int(m.jnt_qposadr[m.body_jntadr[body]])
-            qpos[address: address + 2] = goal
-        # behind the last block, on its push line, touching it
-        direction = goals[-1] - blocks[-1]
-        direction /= max(np.linalg.norm(direction), 1e-9)
-        contact = env.config.block_half_size + push_task.PUSHER_RADIUS + 0.005
-        effector[:2] = np.clip(goals[-1] - direction * contact, env.effector_low, env.effector_high)
-    elif isinstance(env, DrawerEnv):
-        goal, opening = float(env.goal()[0]), env.opening()
-        joint = m.joint("drawer_slide").id
-        qpos[int(m.jnt_qposadr[joint])] = goal
-        face = drawer_task.FRONT_Y - goal
-        if goal >= opening:  # pulled open: in the gap behind the handle bar
-            y = face - drawer_task.HANDLE_OFFSET / 2
-        else:  # pushed closed: in front of the bar
-            y = face - drawer_task.HANDLE_OFFSET - drawer_task.HANDLE_RADIUS - drawer_task.EFFECTOR_RADIUS - 0.003
-        effector[:] = np.clip([0.0, y, drawer_task.DRAWER_Z], env.effector_low, env.effector_high)
-    else:
-        raise ValueError(f"no goal configuration known for {type(env).__name__}; built-in tasks: push, drawer")
-    mocap[effector_mocap] = effector
-    state[where["qpos"]] = qpos
-    state[where["mocap_pos"]] = mocap.reshape(-1)
-    return state
+    See :meth:`~pcflow.sim.MujocoTaskEnv.goal_state`; ``env``'s state is left untouched.
+    """
+    return _from_task(env, "goal configuration", env.goal_state)
 
 
 def render_goal(env) -> Goal:
@@ -180,9 +139,5 @@ def render_goal(env) -> Goal:
 
 
 def _push_offset(env) -> float | None:
-    from pcflow.sim import PushEnv
-    from pcflow.sim import push as push_task
-
-    if isinstance(env, PushEnv):  # centre distance of pusher and block when touching a face
-        return env.config.block_half_size + push_task.PUSHER_RADIUS + 0.005
-    return None
+    """A pushing task's contact distance (see :attr:`Goal.push_offset`); None for other tasks."""
+    return getattr(env, "push_contact_distance", None)

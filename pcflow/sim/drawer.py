@@ -131,6 +131,22 @@ class DrawerEnv(MujocoTaskEnv):
     def goal_distance(self) -> np.ndarray:
         return np.array([abs(self.opening() - self._goal)])
 
+    @property
+    def goal_body_names(self) -> tuple[str, ...]:
+        return ("drawer",)
+
+    def goal_state(self) -> np.ndarray:
+        """The drawer at its goal opening; the effector at the handle, at drawer height: pulled
+        open, in the gap behind the bar; pushed closed, just in front of the bar."""
+        goal = float(self.goal()[0])
+        face = FRONT_Y - goal
+        if goal >= self.opening():  # pulled open: in the gap behind the handle bar
+            y = face - HANDLE_OFFSET / 2
+        else:  # pushed closed: in front of the bar
+            y = face - HANDLE_OFFSET - HANDLE_RADIUS - EFFECTOR_RADIUS - 0.003
+        effector = np.clip([0.0, y, DRAWER_Z], self.effector_low, self.effector_high)
+        return self._state_with({self._slide_qpos: goal}, effector)
+
     def success(self) -> bool:
         return bool(self.goal_distance()[0] <= self.config.success_tolerance)
 

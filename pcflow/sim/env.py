@@ -113,6 +113,19 @@ class MujocoTaskEnv:
         """The goal of the current episode (task-specific layout, float64)."""
         raise NotImplementedError
 
+    @property
+    def goal_body_names(self) -> tuple[str, ...]:
+        """The bodies :meth:`goal_distance` measures, in its order (names in :attr:`body_names`)."""
+        raise NotImplementedError(f"{type(self).__name__} defines no goal bodies")
+
+    def goal_state(self) -> np.ndarray:
+        """``(S,)`` the current state with the task's objects at their goals, velocities zero, the
+        effector where a straight push/pull would leave it; feed it to :meth:`set_state`.
+
+        The live state is left untouched (build it with :meth:`_state_with`).
+        """
+        raise NotImplementedError(f"{type(self).__name__} defines no goal configuration")
+
     # ------------------------------------------------------------------ API
     def reset(self, seed: int) -> None:
         """Reset to the seeded initial layout and goal (same seed, same episode)."""
@@ -157,6 +170,17 @@ class MujocoTaskEnv:
         """RGB, depth, segmentation, camera and body poses of the current state."""
         return self.camera.render(self.data)
 
+    def _state_slices(self) -> dict[str, slice]:
+        """Where each part of :meth:`get_state` sits, keyed by its ``MjData`` field, in order."""
+        m = self.model
+        sizes = {"time": 1, "qpos": m.nq, "qvel": m.nv, "act": m.na, "qacc_warmstart": m.nv, "ctrl": m.nu,
+                 "mocap_pos": 3 * m.nmocap, "mocap_quat": 4 * m.nmocap}
+        slices, start = {}, 0
+        for name, size in sizes.items():
+            slices[name] = slice(start, start + int(size))
+            start += int(size)
+        return slices
+
     def get_state(self) -> np.ndarray:
         """``(S,)`` float64 full simulator state: time, qpos, qvel, act, warm start, ctrl, mocap.
 
@@ -164,23 +188,50 @@ class MujocoTaskEnv:
         the following steps bitwise.
         """
         d = self.data
-        return np.concatenate([[d.time], d.qpos, d.qvel, d.act, d.qacc_warmstart, d.ctrl,
-                               d.mocap_pos.ravel(), d.mocap_quat.ravel()]).astype(np.float64)
+        return np.concatenate([np.ravel(getattr(d, name)) for name in self._state_slices()]).astype(np.float64)
 
     def set_state(self, state) -> None:
         """Restore a state from :meth:`get_state` (of an env of the same task and config)."""
         state = np.asarray(state, dtype=np.float64)
         m, d = self.model, self.data
-        sizes = [1, m.nq, m.nv, m.na, m.nv, m.nu, 3 * m.nmocap, 4 * m.nmocap]
-        if state.shape != (sum(sizes),):
-            raise ValueError(f"state must have shape ({sum(sizes)},) for this task, got {state.shape}")
-        parts = np.split(state, np.cumsum(sizes)[:-1])
-        d.time = parts[0][0]
-        for target, part in zip((d.qpos, d.qvel, d.act, d.qacc_warmstart, d.ctrl), parts[1:6], strict=True):
-            target[:] = part
-        d.mocap_pos[:] = parts[6].reshape(-1, 3)
-        d.mocap_quat[:] = parts[7].reshape(-1, 4)
+        where = self._state_slices()
+        size = where["mocap_quat"].stop
+        if state.shape != (size,):
+            raise ValueError(f"state must have shape ({size},) for this task, got {state.shape}")
+        d.time = state[where["time"]][0]
+        for name in ("qpos", "qvel", "act", "qacc_warmstart", "ctrl"):
+            getattr(d, name)[:] = state[where[name]]
+        d.mocap_pos[:] = state[where["mocap_pos"]].reshape(-1, 3)
+        d.mocap_quat[:] = state[where["mocap_quat"]].reshape(-1, 4)
         self._mujoco.mj_forward(m, d)
+
+    def _state_with(self, qpos: dict | None = None, effector=None) -> np.ndarray:
+        """``(S,)`` the current state with the velocities zeroed and the given positions set.
+
+        The helper of :meth:`goal_state`; the live state is left untouched.
+
+        Args:
+            qpos: ``{address: values}``: ``qpos[address : address + len(values)] = values`` (a
+                scalar sets one entry); addresses as in ``model.jnt_qposadr``.
+            effector: the effector's mocap position on its first ``len(effector)`` axes (the
+                others kept); None keeps it.
+        """
+        state = self.get_state()
+        where = self._state_slices()
+        state[where["qvel"]] = 0.0
+        for address, values in (qpos or {}).items():
+            values = np.atleast_1d(np.asarray(values, dtype=np.float64))
+            if values.ndim != 1 or not 0 <= address <= self.model.nq - len(values):
+                raise ValueError(f"qpos[{address}:{address + len(values)}] lies outside qpos ({self.model.nq},)")
+            start = where["qpos"].start + address
+            state[start: start + len(values)] = values
+        if effector is not None:
+            effector = np.asarray(effector, dtype=np.float64)
+            if effector.ndim != 1 or len(effector) > 3:
+                raise ValueError(f"effector must have at most 3 coordinates, got shape {effector.shape}")
+            start = where["mocap_pos"].start + 3 * self._mocap_id
+            state[start: start + len(effector)] = effector
+        return state
 
     def close(self) -> None:
         """Free the renderer."""

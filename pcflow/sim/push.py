@@ -160,6 +160,24 @@ class PushEnv(MujocoTaskEnv):
     def goal_distance(self) -> np.ndarray:
         return np.linalg.norm(self.block_positions() - self._goals, axis=1)
 
+    @property
+    def goal_body_names(self) -> tuple[str, ...]:
+        return tuple(f"block{i}" for i in range(self.config.num_blocks))
+
+    @property
+    def push_contact_distance(self) -> float:
+        """Centre distance of pusher and block when touching a face, plus 5 mm clearance, metres."""
+        return self.config.block_half_size + PUSHER_RADIUS + 0.005
+
+    def goal_state(self) -> np.ndarray:
+        """Blocks at their goals (planar centres; height and yaw kept); the pusher behind the last
+        block, on its push line, touching it (within the effector bounds)."""
+        goals, blocks = self.goal(), self.block_positions()
+        direction = goals[-1] - blocks[-1]
+        direction /= max(np.linalg.norm(direction), 1e-9)
+        effector = np.clip(goals[-1] - direction * self.push_contact_distance, self.effector_low, self.effector_high)
+        return self._state_with(dict(zip(self._block_qpos, goals, strict=True)), effector)
+
     def success(self) -> bool:
         return bool((self.goal_distance() <= self.config.success_tolerance).all())
 
