@@ -25,7 +25,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from pcflow.evaluate import EvalConfig, evaluate, markdown_table
+from pcflow.evaluate import EvalConfig, copy_frame_baseline, evaluate, markdown_table
 from pcflow.io import atomic_write_bytes
 from pcflow.metrics import FeatureMetricPaths, pearson_r
 from pcflow.train import TrainConfig, train
@@ -143,20 +143,6 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
     return record
 
 
-def _copy_baseline(config: AblationConfig) -> dict[str, float]:
-    """PSNR / SSIM of predicting "nothing moves" (the context frame repeated) on the evaluation windows:
-    the level a world model must beat to have learned anything."""
-    from pcflow.data.datasets import WindowDataset, open_source
-    from pcflow.metrics import PSNR_CAP_DB, psnr, ssim
-
-    dataset = WindowDataset(open_source(config.data), "test", length=config.window, stride=config.window)
-    windows = dataset.collate([dataset[i] for i in range(len(dataset))])
-    gt = windows.rgb[:, 1:].flatten(0, 1)
-    copy = windows.rgb[:, :1].expand_as(windows.rgb[:, 1:]).flatten(0, 1)
-    return {"psnr": float(psnr(copy, gt).clamp(max=PSNR_CAP_DB).mean()), "ssim": float(ssim(copy, gt).mean()),
-            "windows": len(dataset)}
-
-
 def _mean_std(values: list[float | None]) -> tuple[float | None, float | None]:
     clean = [v for v in values if v is not None and not math.isnan(v)]
     if not clean:
@@ -221,7 +207,7 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
                             "samples_per_second": _mean_std([r["samples_per_second"] for r in records[variant]])[0],
                             "train_seconds": _mean_std([r["train_seconds"] for r in records[variant]])[0]}
 
-    copy = _copy_baseline(config)
+    copy = copy_frame_baseline(config.data, config.window)
     table_rows.append(("Copy the context frame (reference)", {"psnr": copy["psnr"], "ssim": copy["ssim"]}))
     summary["copy_context_frame"] = copy
 

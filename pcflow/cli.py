@@ -81,6 +81,8 @@ def demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 32, episod
 
     report = run_world_model_demo(out=out, seed=seed, size=size, episodes=episodes, train_steps=train_steps)
     print((out / "eval" / "metrics.md").read_text())
+    print(f"copying the context frame instead scores {report['copy_frame_psnr']:.2f} dB PSNR / "
+          f"{report['copy_frame_ssim']:.3f} SSIM on the same windows")
     print(f"demo finished in {report['wall_seconds'] / 60:.1f} min; report: {out.resolve()} (README.md, "
           f"eval/rollout_00.gif)")
     print(f"inspect the predicted point clouds and flow: pcflow view {out / 'eval' / 'rollouts'}")

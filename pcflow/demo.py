@@ -143,7 +143,7 @@ def run_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 128, s
 
 def run_world_model_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 32, episodes: int = 8,
                          episode_steps: int = 20, train_steps: int = 400, batch_size: int = 4,
-                         lr: float = 1e-3, threads: int = 1) -> dict:
+                         lr: float = 1e-3, threads: int = 1, model_size: str = "small") -> dict:
     """Collect -> train FlowDreamer -> evaluate -> report, in a few minutes on 2 CPU cores.
 
     Args:
@@ -156,6 +156,7 @@ def run_world_model_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: 
         batch_size: samples per step.
         lr: AdamW learning rate (10x the paper's, for the short budget).
         threads: torch CPU threads (1 avoids oversubscribing a busy CPU; 0: torch's default).
+        model_size: world-model size preset (``small``: the default of ``pcflow train``).
 
     Returns:
         the report (also ``out/report.json``).
@@ -163,7 +164,7 @@ def run_world_model_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: 
     import time
 
     from pcflow.data.collect import collect, known_tasks
-    from pcflow.evaluate import EvalConfig, evaluate
+    from pcflow.evaluate import EvalConfig, copy_frame_baseline, evaluate
     from pcflow.train import TrainConfig, train
 
     out = Path(out)
@@ -176,21 +177,23 @@ def run_world_model_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: 
     print(f"[1/4] collecting {episodes} {task} episodes of {episode_steps} steps at {size}x{size} -> {data}")
     collect(data, task, episodes, num_steps=episode_steps, seed=seed, workers=2, image_size=size,
             split_fractions=(0.6, 0.1, 0.3))
-    print(f"[2/4] training FlowDreamer (tiny) for {train_steps} steps")
-    trained = train(TrainConfig(data=data, out=out / "run", preset="flowdreamer", size="tiny", steps=train_steps,
+    print(f"[2/4] training FlowDreamer ({model_size}) for {train_steps} steps")
+    trained = train(TrainConfig(data=data, out=out / "run", preset="flowdreamer", size=model_size, steps=train_steps,
                                 batch_size=batch_size, lr=lr, seed=seed, checkpoint_every=max(1, train_steps // 3),
                                 log_every=5, tensorboard=False))
     print("[3/4] evaluating: rollouts from one context frame on the test episodes")
     window = min(15, episode_steps)
     metrics = evaluate(EvalConfig(ckpt=out / "run", data=data, out=out / "eval", window=window, seed=seed,
                                   num_inference_steps=10, scheduler="ddim", gifs=2))
+    copy = copy_frame_baseline(data, window)
     print("[4/4] geometry check: point clouds, ground-truth scene flow, splatting")
     geometry = run_demo(out / "geometry", seed=seed, size=64, steps=3)
     wall = time.perf_counter() - start
     report = {
         "task": task, "size": size, "episodes": episodes, "train_steps": train_steps,
         "train_samples_per_second": trained.samples_per_second,
-        "psnr": metrics["psnr"], "ssim": metrics["ssim"], "flow_epe_cm": metrics["flow_epe_cm"],
+        "model_size": model_size, "psnr": metrics["psnr"], "ssim": metrics["ssim"],
+        "flow_epe_cm": metrics["flow_epe_cm"], "copy_frame_psnr": copy["psnr"], "copy_frame_ssim": copy["ssim"],
         "windows": metrics["windows"], "geometry_median_depth_error_m": geometry["median_depth_error_m"],
         "wall_seconds": wall,
         "files": {"eval/metrics.md": "the paper's table", "eval/metrics.json": "all metrics",
@@ -199,10 +202,12 @@ def run_world_model_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: 
                   "run/log.csv": "training losses", "geometry/": "the geometry demo", "data/": "the collected store"},
     }
     atomic_write_bytes(out / "report.json", json.dumps(report, indent=2).encode())
-    readme = ["# pcflow demo report\n", f"{episodes} {task} episodes at {size}x{size}; FlowDreamer (tiny) trained "
+    readme = ["# pcflow demo report\n", f"{episodes} {task} episodes at {size}x{size}; FlowDreamer ({model_size}) trained "
               f"{train_steps} steps x batch {batch_size}; {metrics['windows']} test window(s) of {window} steps rolled "
               f"out from one context frame. Wall time {wall / 60:.1f} min.\n",
-              (out / "eval" / "metrics.md").read_text(), "\nFiles:\n",
+              (out / "eval" / "metrics.md").read_text(),
+              f"\nCopying the context frame (\"nothing moves\") scores {copy['psnr']:.2f} dB PSNR / "
+              f"{copy['ssim']:.3f} SSIM on the same windows.\n", "\nFiles:\n",
               *[f"- `{k}`: {v}" for k, v in report["files"].items()],
               "\nA demo budget: the model is far from converged; see docs/results.md for the ablation.\n"]
     atomic_write_bytes(out / "README.md", "\n".join(readme).encode())

@@ -179,6 +179,19 @@ def _write_rollout_store(root: Path, windows, rollout, split: str) -> None:
 
 
 @torch.no_grad()
+def copy_frame_baseline(data: str | Path, window: int, split: str = "test") -> dict[str, float]:
+    """PSNR / SSIM of predicting "nothing moves" (the context frame repeated) on the windows :func:`evaluate`
+    rolls out: the level a world model must beat to have learned anything. Also ``windows``, their number."""
+    from pcflow.data.datasets import WindowDataset, open_source
+
+    dataset = WindowDataset(open_source(data), split, length=window, stride=window)
+    windows = dataset.collate([dataset[i] for i in range(len(dataset))])
+    gt = windows.rgb[:, 1:].flatten(0, 1)
+    copy = windows.rgb[:, :1].expand_as(windows.rgb[:, 1:]).flatten(0, 1)
+    return {"psnr": float(psnr(copy, gt).clamp(max=PSNR_CAP_DB).mean()), "ssim": float(ssim(copy, gt).mean()),
+            "windows": len(dataset)}
+
+
 def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     """Run the protocol of the module docstring; returns the metrics (also in ``out/metrics.json``).
 
