@@ -81,7 +81,7 @@ class AblationConfig:
     stage1_steps: int = 0
     batch_size: int = 4
     lr: float = 1e-3
-    size: Literal["tiny", "small"] = "tiny"
+    size: Literal["tiny", "small"] = "small"
     window: int = 15
     num_inference_steps: int = 10
     scheduler: Literal["pndm", "ddim"] = "ddim"
