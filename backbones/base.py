@@ -28,7 +28,7 @@ from typing import Any, ClassVar
 import torch
 from torch import nn
 
-from pcflow._checks import check_tensor
+from pcflow._checks import check_int, check_tensor
 from pcflow.data.batch import TransitionBatch
 from pcflow.frames import RGBDFrame
 from pcflow.points import PointCloud
@@ -88,8 +88,7 @@ class BackboneConfig:
     flow_scale: float = 100.0
 
     def __post_init__(self) -> None:
-        if isinstance(self.action_dim, bool) or not isinstance(self.action_dim, int) or self.action_dim <= 0:
-            raise ValueError(f"action_dim must be a positive int, got {self.action_dim!r}")
+        self.action_dim = check_int("action_dim", self.action_dim)
         if not self.flow_scale > 0:
             raise ValueError(f"flow_scale must be > 0, got {self.flow_scale!r}")
 

@@ -35,6 +35,7 @@ import torch
 from torch import nn
 
 from backbones.base import BackboneConfig, FlowBackbone, register_backbone
+from pcflow._checks import check_int
 from pcflow.frames import RGBDFrame
 from pcflow.points import PointCloud
 
@@ -90,9 +91,7 @@ class MinkUNet34BFlowConfig(BackboneConfig):
         for name in ("voxel_size", "width_multiplier", "norm_eps"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        if isinstance(self.action_embed_dim, bool) or not isinstance(self.action_embed_dim, int) \
-                or self.action_embed_dim <= 0:
-            raise ValueError(f"action_embed_dim must be a positive int, got {self.action_embed_dim!r}")
+        self.action_embed_dim = check_int("action_embed_dim", self.action_embed_dim)
 
     @property
     def planes(self) -> tuple[int, ...]:

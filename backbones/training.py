@@ -7,6 +7,7 @@ from collections.abc import Iterable
 import torch
 
 from backbones.base import FlowBackbone, point_errors
+from pcflow._checks import check_int
 from pcflow.data.batch import TransitionBatch, cycle_batches
 
 __all__ = ["evaluate_backbone", "train_backbone"]
@@ -36,8 +37,7 @@ def train_backbone(
     Returns:
         the loss of every step (scaled units, e.g. cm^2 for ``flow_scale=100``).
     """
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps <= 0:
-        raise ValueError(f"steps must be a positive int, got {steps!r}")
+    steps = check_int("steps", steps)
     if not lr > 0:
         raise ValueError(f"lr must be > 0, got {lr!r}")
     device = next(backbone.parameters()).device

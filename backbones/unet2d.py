@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from backbones.base import BackboneConfig, FlowBackbone, register_backbone
+from pcflow._checks import check_int
 from pcflow.camera import pixel_rays
 from pcflow.frames import RGBDFrame
 from pcflow.points import PointCloud
@@ -75,9 +76,7 @@ class UNet2DFlowConfig(BackboneConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         for name in ("base_channels", "norm_groups", "action_embed_dim", "attention_head_dim"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
+            setattr(self, name, check_int(name, getattr(self, name)))
         if self.base_channels % self.norm_groups:
             raise ValueError(f"norm_groups ({self.norm_groups}) must divide base_channels ({self.base_channels})")
         if self.attention_tokens == 1 or self.attention_tokens < 0:

@@ -5,7 +5,24 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
+
+
+def check_int(name: str, value, minimum: int | None = 1) -> int:
+    """Check ``value`` is an integer ``>= minimum`` and return it as a Python ``int``.
+
+    Python ints and numpy integers pass; ``bool`` (an ``int`` subclass), floats
+    (even integral ones such as ``2.0``) and everything else raise. With
+    ``minimum=None`` any integer passes. ``name`` opens the message, so it can
+    carry context: ``check_int("crop left", left, 0)`` raises
+    ``"crop left must be an integer >= 0, got -1"``.
+    """
+    if (isinstance(value, bool) or not isinstance(value, (int, np.integer))
+            or (minimum is not None and value < minimum)):
+        expected = "an integer" if minimum is None else f"an integer >= {minimum}"
+        raise ValueError(f"{name} must be {expected}, got {value!r}")
+    return int(value)
 
 
 def check_finite(name: str, value: float) -> None:

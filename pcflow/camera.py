@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from pcflow._checks import check_finite, check_positive
+from pcflow._checks import check_finite, check_int, check_positive
 
 __all__ = ["CameraIntrinsics", "pixel_rays", "unproject_depth", "project_points"]
 
@@ -49,10 +49,7 @@ class CameraIntrinsics:
         check_positive("CameraIntrinsics.fx", self.fx)
         check_positive("CameraIntrinsics.fy", self.fy)
         for name in ("width", "height"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
-                raise ValueError(f"CameraIntrinsics.{name} must be a positive integer, got {value!r}")
-            object.__setattr__(self, name, int(value))
+            object.__setattr__(self, name, check_int(f"CameraIntrinsics.{name}", getattr(self, name)))
 
     # ----------------------------------------------------------------- builders
     @classmethod
@@ -129,9 +126,7 @@ class CameraIntrinsics:
         This is what ``torch.nn.functional.interpolate(..., align_corners=False)``
         and OpenCV's ``resize`` do.
         """
-        for name, value in (("width", width), ("height", height)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
-                raise ValueError(f"resize {name} must be a positive integer, got {value!r}")
+        width, height = check_int("resize width", width), check_int("resize height", height)
         sx, sy = width / self.width, height / self.height
         return CameraIntrinsics(
             fx=self.fx * sx,
@@ -144,11 +139,8 @@ class CameraIntrinsics:
 
     def crop(self, left: int, top: int, width: int, height: int) -> CameraIntrinsics:
         """The camera of ``image[..., top:top+height, left:left+width]``."""
-        for name, value in (("left", left), ("top", top), ("width", width), ("height", height)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-                raise ValueError(f"crop {name} must be an integer, got {value!r}")
-        if left < 0 or top < 0 or width <= 0 or height <= 0:
-            raise ValueError(f"crop must have left, top >= 0 and width, height > 0, got {(left, top, width, height)}")
+        left, top = check_int("crop left", left, 0), check_int("crop top", top, 0)
+        width, height = check_int("crop width", width), check_int("crop height", height)
         if left + width > self.width or top + height > self.height:
             raise ValueError(
                 f"crop box (left={left}, top={top}, width={width}, height={height}) "

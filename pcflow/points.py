@@ -23,7 +23,7 @@ from dataclasses import InitVar, dataclass, field
 import numpy as np
 import torch
 
-from pcflow._checks import check_tensor, check_transforms
+from pcflow._checks import check_int, check_tensor, check_transforms
 from pcflow.camera import CameraIntrinsics
 from pcflow.splat import splat_pixels, splat_zbuffer
 
@@ -95,8 +95,7 @@ class PointCloud:
         check_tensor("positions", self.positions, ("P", 3), floating=True)
         P = self.positions.shape[0]
         check_tensor("batch_idx", self.batch_idx, (P,), dtypes=(torch.int64,))
-        if isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int) or self.batch_size <= 0:
-            raise ValueError(f"batch_size must be a positive int, got {self.batch_size!r}")
+        self.batch_size = check_int("batch_size", self.batch_size)
         if check_invariants:
             if not bool(torch.isfinite(self.positions).all()):
                 raise ValueError("positions must be finite (drop NaN/inf points first)")

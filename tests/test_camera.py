@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pcflow import CameraIntrinsics, project_points, unproject_depth
+from pcflow._checks import check_int
 
 
 def test_K_and_inverse():
@@ -39,8 +40,8 @@ def test_open3d_round_trip():
         (dict(fx=0.0), "fx must be > 0"),
         (dict(fy=-3.0), "fy must be > 0"),
         (dict(cx=float("nan")), "cx must be finite"),
-        (dict(width=0), "width must be a positive integer"),
-        (dict(height=12.5), "height must be a positive integer"),
+        (dict(width=0), "CameraIntrinsics.width must be an integer >= 1"),
+        (dict(height=12.5), "CameraIntrinsics.height must be an integer >= 1"),
         (dict(fx="100"), "fx must be a real number"),
     ],
 )
@@ -54,14 +55,36 @@ def test_bad_edits():
     cam = CameraIntrinsics.from_fov(60.0, 32, 24)
     with pytest.raises(ValueError, match="exceeds"):
         cam.crop(left=10, top=0, width=30, height=24)
-    with pytest.raises(ValueError, match="left, top >= 0"):
+    with pytest.raises(ValueError, match="crop left must be an integer >= 0"):
         cam.crop(left=-1, top=0, width=8, height=8)
-    with pytest.raises(ValueError, match="positive integer"):
+    with pytest.raises(ValueError, match="resize width must be an integer >= 1"):
         cam.resize(0, 10)
     with pytest.raises(ValueError, match="fovy_deg"):
         CameraIntrinsics.from_fov(180.0, 32, 24)
     with pytest.raises(ValueError, match=r"shape \(3, 3\)"):
         CameraIntrinsics.from_matrix(np.eye(4), 32, 24)
+
+
+def test_check_int():
+    assert check_int("n", 3) == 3
+    value = check_int("n", np.int64(5))
+    assert value == 5 and type(value) is int
+    assert check_int("seed", 0, 0) == 0
+    assert check_int("seed", -7, None) == -7
+    with pytest.raises(ValueError, match=r"n must be an integer >= 1, got True"):
+        check_int("n", True)
+    with pytest.raises(ValueError, match=r"n must be an integer >= 1, got 2\.0"):
+        check_int("n", 2.0)
+    with pytest.raises(ValueError, match=r"n must be an integer >= 1, got 0"):
+        check_int("n", 0)
+    with pytest.raises(ValueError, match=r"seed must be an integer >= 0, got .*-1"):
+        check_int("seed", np.int32(-1), 0)
+    with pytest.raises(ValueError, match=r"seed must be an integer, got 1\.5"):
+        check_int("seed", 1.5, None)
+    with pytest.raises(ValueError, match=r"seed must be an integer, got False"):
+        check_int("seed", False, None)
+    with pytest.raises(ValueError, match=r"n must be an integer >= 1, got '3'"):
+        check_int("n", "3")
 
 
 def test_crop_keeps_points():

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from pcflow._checks import check_int
 from pcflow.data.episode import Episode
 from pcflow.frames import RGBDFrame
 from pcflow.io import to_uint8_image
@@ -259,8 +260,7 @@ class TrainingView(FlowViewer):
 
     def __init__(self, every: int = 50, num_inference_steps: int | None = None, seed: int = 0,
                  **viewer_kwargs) -> None:
-        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-            raise ValueError(f"every must be a positive int, got {every!r}")
+        every = check_int("every", every)
         super().__init__(**viewer_kwargs)
         self.every, self.num_inference_steps, self.seed = every, num_inference_steps, seed
         self.status = self.server.gui.add_markdown("waiting for the first update ...")

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+from pcflow._checks import check_int
 from pcflow.data.episode import Episode
 from pcflow.data.raycast import RAYCAST_TASK, raycast_episode
 from pcflow.data.store import SPLITS, EpisodeStore, EpisodeStoreError, assign_splits, episode_seed, is_store
@@ -134,10 +135,11 @@ def collect(
 
     from tqdm import tqdm
 
-    for name, value, low in (("episodes", episodes, 1), ("num_steps", num_steps, 1), ("workers", workers, 1),
-                             ("image_size", image_size, 8), ("seed", seed, 0)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < low:
-            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    episodes = check_int("episodes", episodes)
+    num_steps = check_int("num_steps", num_steps)
+    workers = check_int("workers", workers)
+    image_size = check_int("image_size", image_size, 8)
+    seed = check_int("seed", seed, 0)
     _check_task(task)
     fractions = [float(f) for f in split_fractions]
     splits = assign_splits(episodes, fractions)  # also validates the fractions before anything is written

@@ -41,6 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pcflow._checks import check_int
 from pcflow.models.latents import PixelLatent, VAELatent
 
 __all__ = [
@@ -460,8 +461,7 @@ class FlowConditionedGenerator(nn.Module):
                num_inference_steps: int = 20, scheduler: str = "pndm",
                generator: torch.Generator | None = None) -> torch.Tensor:
         """Sample ``z_{t+1}`` ``(B, C, h, w)`` given ``z_t`` and the conditioning (DDIM with eta 0)."""
-        if isinstance(num_inference_steps, bool) or not isinstance(num_inference_steps, int) or num_inference_steps < 1:
-            raise ValueError(f"num_inference_steps must be a positive int, got {num_inference_steps!r}")
+        num_inference_steps = check_int("num_inference_steps", num_inference_steps)
         sampler = self.make_scheduler(scheduler)
         sampler.set_timesteps(num_inference_steps, device=z_t.device)
         # conditioning does not depend on the diffusion step: compute it once.

@@ -19,6 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pcflow._checks import check_int
+
 __all__ = ["PixelLatent", "VAELatent"]
 
 
@@ -27,9 +29,7 @@ class PixelLatent(nn.Module):
 
     def __init__(self, factor: int = 4) -> None:
         super().__init__()
-        if isinstance(factor, bool) or not isinstance(factor, int) or factor < 1:
-            raise ValueError(f"pixel latent factor must be a positive int, got {factor!r}")
-        self.factor = factor
+        self.factor = check_int("pixel latent factor", factor)
 
     @property
     def channels(self) -> int:

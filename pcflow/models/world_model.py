@@ -40,7 +40,7 @@ from typing import Any, Literal, NamedTuple
 import torch
 from torch import nn
 
-from pcflow._checks import check_tensor
+from pcflow._checks import check_int, check_tensor
 from pcflow.data.batch import TransitionBatch, cycle_batches
 from pcflow.frames import RGBDFrame
 from pcflow.io import atomic_write_bytes
@@ -107,8 +107,7 @@ class WorldModelConfig:
             self.generator = GeneratorConfig(**self.generator)
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown world-model variant {self.variant!r}; variants: {list(VARIANTS)}")
-        if isinstance(self.action_dim, bool) or not isinstance(self.action_dim, int) or self.action_dim <= 0:
-            raise ValueError(f"action_dim must be a positive int, got {self.action_dim!r}")
+        self.action_dim = check_int("action_dim", self.action_dim)
         if (self.backbone is None) == (self.variant in _WITH_BACKBONE):
             need = "needs a backbone" if self.variant in _WITH_BACKBONE else "has no flow backbone (set backbone=None)"
             raise ValueError(f"variant {self.variant!r} {need}")
@@ -467,8 +466,7 @@ def train_world_model(model: WorldModel, batches: Iterable[TransitionBatch], ste
     For SepTrain, call :meth:`WorldModel.train_stage1` first. ``seed`` fixes
     the diffusion noise and timesteps. Returns every step's losses as floats.
     """
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps <= 0:
-        raise ValueError(f"steps must be a positive int, got {steps!r}")
+    steps = check_int("steps", steps)
     device = model.device
     parameters = model.trainable_parameters()
     optimizer = torch.optim.AdamW(parameters, lr=lr, weight_decay=weight_decay)

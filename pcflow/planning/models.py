@@ -24,6 +24,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from pcflow._checks import check_int
 from pcflow.frames import RGBDFrame
 from pcflow.planning.goals import Observation, to_rgbd
 from pcflow.points import PointCloud
@@ -138,8 +139,7 @@ class WorldModelPixels(PlanningModel):
     def __init__(self, model, num_inference_steps: int = 4, scheduler: str = "ddim", batch_size: int = 64) -> None:
         if model.variant == "gtflow":
             raise ValueError("the gtflow world model needs ground-truth future flow, which planning does not have")
-        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        batch_size = check_int("batch_size", batch_size)
         self.model = model.eval()
         self.num_inference_steps = num_inference_steps
         self.scheduler = scheduler
@@ -190,8 +190,7 @@ class FlowAdvection(PlanningModel):
     def __init__(self, backbone, batch_size: int = 64, name: str = "flow") -> None:
         if backbone is None:
             raise ValueError("FlowAdvection needs a flow backbone (the vanilla world model has no stage 1)")
-        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        batch_size = check_int("batch_size", batch_size)
         self.backbone = backbone.eval()
         self.batch_size = batch_size
         self.name = name

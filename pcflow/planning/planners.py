@@ -22,6 +22,8 @@ from typing import ClassVar, Literal
 
 import numpy as np
 
+from pcflow._checks import check_int
+
 __all__ = ["CEM", "CEMConfig", "MPPI", "MPPIConfig", "Planner", "PlannerConfig", "make_planner", "planner_config"]
 
 #: ``actions (N, H, A) -> costs (N,)``, lower is better.
@@ -47,9 +49,7 @@ class PlannerConfig:
 
     def __post_init__(self) -> None:
         for name in ("num_samples", "horizon"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{type(self).__name__}.{name} must be a positive integer, got {value!r}")
+            object.__setattr__(self, name, check_int(f"{type(self).__name__}.{name}", getattr(self, name)))
         if not (np.isfinite(self.std) and self.std > 0):
             raise ValueError(f"{type(self).__name__}.std must be > 0, got {self.std!r}")
 
@@ -78,8 +78,7 @@ class MPPIConfig(PlannerConfig):
             raise ValueError(f"MPPIConfig.temperature must be > 0, got {self.temperature!r}")
         if not 0 < self.beta <= 1:
             raise ValueError(f"MPPIConfig.beta must lie in (0, 1], got {self.beta!r}")
-        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or self.iterations < 1:
-            raise ValueError(f"MPPIConfig.iterations must be a positive integer, got {self.iterations!r}")
+        object.__setattr__(self, "iterations", check_int("MPPIConfig.iterations", self.iterations))
 
 
 @dataclass(frozen=True)
@@ -98,8 +97,7 @@ class CEMConfig(PlannerConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or self.iterations < 1:
-            raise ValueError(f"CEMConfig.iterations must be a positive integer, got {self.iterations!r}")
+        object.__setattr__(self, "iterations", check_int("CEMConfig.iterations", self.iterations))
         if not 0 < self.elite_fraction <= 1:
             raise ValueError(f"CEMConfig.elite_fraction must lie in (0, 1], got {self.elite_fraction!r}")
         if not 0 <= self.min_std <= self.std:
@@ -153,9 +151,7 @@ class Planner:
 
     def reset(self, seed: int) -> None:
         """Forget the warm start and reseed (call at every episode start)."""
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-        self.rng = np.random.default_rng(int(seed))
+        self.rng = np.random.default_rng(check_int("seed", seed, 0))
         self.mean = np.tile(self.center, (self.config.horizon, 1))
         self._warm = False
 

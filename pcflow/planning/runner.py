@@ -22,6 +22,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from pcflow._checks import check_int
 from pcflow.planning.costs import Cost, make_cost
 from pcflow.planning.goals import Observation, goal_bodies, render_goal
 from pcflow.planning.models import FlowAdvection, PlanningModel, SimulatorModel, WorldModelPixels
@@ -86,15 +87,13 @@ class PlanConfig:
         if self.task not in TASKS:
             raise ValueError(f"unknown task {self.task!r}; tasks: {sorted(TASKS)}")
         for name in ("episodes", "steps", "image_size", "batch_size"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+            setattr(self, name, check_int(name, getattr(self, name)))
         for name in ("samples", "horizon", "num_inference_steps"):
-            value = getattr(self, name)
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        if not self.seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in self.seeds):
-            raise ValueError(f"seeds must be non-empty non-negative integers, got {self.seeds!r}")
+            if getattr(self, name) is not None:
+                setattr(self, name, check_int(name, getattr(self, name)))
+        if not self.seeds:
+            raise ValueError(f"seeds must be a non-empty sequence of non-negative integers, got {self.seeds!r}")
+        self.seeds = tuple(check_int(f"seeds[{i}]", s, 0) for i, s in enumerate(self.seeds))
         if self.gif_episodes < 0:
             raise ValueError(f"gif_episodes must be >= 0, got {self.gif_episodes}")
         if self.task != "push" and self.num_blocks != 1:

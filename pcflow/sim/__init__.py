@@ -19,6 +19,7 @@ from importlib.metadata import PackageNotFoundError, version
 
 import numpy as np
 
+from pcflow._checks import check_int
 from pcflow.data.episode import Episode
 from pcflow.sim.camera import MujocoRGBDCamera, SimFrame, body_poses, scene_flow
 from pcflow.sim.drawer import DrawerConfig, DrawerEnv
@@ -97,11 +98,8 @@ def collect_episode(task: str, seed: int, num_steps: int, image_size: int = 128,
         simulator state (:meth:`MujocoTaskEnv.get_state`), ``metadata`` holds
         task, seed, version, config, policy, goal, success and body names.
     """
-    if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) or num_steps < 1:
-        raise ValueError(f"num_steps must be a positive integer, got {num_steps!r}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-    actor = make_policy(policy, int(np.random.SeedSequence([int(seed), _POLICY_STREAM]).generate_state(1)[0]))
+    num_steps, seed = check_int("num_steps", num_steps), check_int("seed", seed, 0)
+    actor = make_policy(policy, int(np.random.SeedSequence([seed, _POLICY_STREAM]).generate_state(1)[0]))
     env = make_env(task, seed=seed, image_size=image_size, **task_kwargs)
     try:
         frames: list[SimFrame] = [env.render()]

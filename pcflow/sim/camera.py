@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from pcflow._checks import check_int
 from pcflow.camera import CameraIntrinsics, unproject_depth
 from pcflow.flow import rigid_body_flow
 from pcflow.sim._mujoco import IMPORTED_BEFORE_BACKEND, import_mujoco
@@ -91,9 +92,7 @@ class MujocoRGBDCamera:
     def __init__(self, model, camera: str, width: int = 128, height: int | None = None) -> None:
         mujoco = import_mujoco()
         height = width if height is None else height
-        for name, value in (("width", width), ("height", height)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        width, height = check_int("width", width), check_int("height", height)
         if not isinstance(camera, str):
             raise ValueError(f"camera must be a camera name (str), got {type(camera).__name__}")
         camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pcflow._checks import check_int
 from pcflow.sim._mujoco import import_mujoco
 from pcflow.sim.camera import MujocoRGBDCamera, SimFrame
 
@@ -129,9 +130,7 @@ class MujocoTaskEnv:
     # ------------------------------------------------------------------ API
     def reset(self, seed: int) -> None:
         """Reset to the seeded initial layout and goal (same seed, same episode)."""
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-            raise ValueError(f"seed must be an integer, got {seed!r}")
-        self.seed = int(seed)
+        self.seed = check_int("seed", seed, minimum=None)
         self._mujoco.mj_resetData(self.model, self.data)
         self._randomize(np.random.default_rng(self.seed))
         self._mujoco.mj_forward(self.model, self.data)
