@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 import torch
 
@@ -10,7 +10,42 @@ from backbones.base import FlowBackbone, point_errors
 from pcflow._checks import check_int
 from pcflow.data.batch import TransitionBatch, cycle_batches
 
-__all__ = ["evaluate_backbone", "train_backbone"]
+__all__ = ["evaluate_backbone", "optimise", "train_backbone"]
+
+
+def optimise(
+    parameters: list[torch.nn.Parameter],
+    step_losses: Callable[[TransitionBatch], dict[str, torch.Tensor]],
+    batches: Iterable[TransitionBatch],
+    steps: int,
+    device: torch.device,
+    lr: float = 1e-4,
+    weight_decay: float = 1e-2,
+    grad_clip_norm: float | None = 1.0,
+) -> list[dict[str, float]]:
+    """AdamW on ``step_losses(batch)["loss"]`` for ``steps`` steps; every step's losses as floats.
+
+    The one small in-process training loop of pcflow (``pcflow train`` is the
+    resumable, distributed job). ``batches``: a list or DataLoader is cycled
+    until ``steps``; a one-shot iterator is read once (training stops early
+    when it ends).
+    """
+    steps = check_int("steps", steps)
+    if not lr > 0:
+        raise ValueError(f"lr must be > 0, got {lr!r}")
+    optimizer = torch.optim.AdamW(parameters, lr=lr, weight_decay=weight_decay)
+    history: list[dict[str, float]] = []
+    for batch in cycle_batches(batches):
+        if len(history) == steps:
+            break
+        losses = step_losses(batch.to(device))
+        optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        if grad_clip_norm is not None:
+            torch.nn.utils.clip_grad_norm_(parameters, grad_clip_norm)
+        optimizer.step()
+        history.append({k: float(v.detach()) for k, v in losses.items()})
+    return history
 
 
 def train_backbone(
@@ -37,27 +72,14 @@ def train_backbone(
     Returns:
         the loss of every step (scaled units, e.g. cm^2 for ``flow_scale=100``).
     """
-    steps = check_int("steps", steps)
-    if not lr > 0:
-        raise ValueError(f"lr must be > 0, got {lr!r}")
     device = next(backbone.parameters()).device
-    optimizer = torch.optim.AdamW(backbone.parameters(), lr=lr, weight_decay=weight_decay)
-    history: list[float] = []
     backbone.train()
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(seed)
-        for batch in cycle_batches(batches):
-            if len(history) == steps:
-                break
-            batch = batch.to(device)
-            loss = backbone.loss(backbone(batch.frame, batch.actions), batch)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if grad_clip_norm is not None:
-                torch.nn.utils.clip_grad_norm_(backbone.parameters(), grad_clip_norm)
-            optimizer.step()
-            history.append(float(loss.detach()))
-    return history
+        history = optimise(list(backbone.parameters()),
+                           lambda batch: {"loss": backbone.loss(backbone(batch.frame, batch.actions), batch)},
+                           batches, steps, device, lr=lr, weight_decay=weight_decay, grad_clip_norm=grad_clip_norm)
+    return [row["loss"] for row in history]
 
 
 @torch.no_grad()

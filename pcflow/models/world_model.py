@@ -41,7 +41,7 @@ import torch
 from torch import nn
 
 from pcflow._checks import check_int, check_tensor
-from pcflow.data.batch import TransitionBatch, cycle_batches
+from pcflow.data.batch import TransitionBatch
 from pcflow.frames import RGBDFrame
 from pcflow.io import atomic_write_bytes
 from pcflow.models.depth import geometric_next_depth
@@ -466,21 +466,9 @@ def train_world_model(model: WorldModel, batches: Iterable[TransitionBatch], ste
     For SepTrain, call :meth:`WorldModel.train_stage1` first. ``seed`` fixes
     the diffusion noise and timesteps. Returns every step's losses as floats.
     """
-    steps = check_int("steps", steps)
-    device = model.device
-    parameters = model.trainable_parameters()
-    optimizer = torch.optim.AdamW(parameters, lr=lr, weight_decay=weight_decay)
-    rng = torch.Generator(device=device).manual_seed(seed)
-    history: list[dict[str, float]] = []
+    from backbones.training import optimise
+
+    rng = torch.Generator(device=model.device).manual_seed(seed)
     model.train()
-    for batch in cycle_batches(batches):
-        if len(history) == steps:
-            break
-        losses = model.training_step(batch.to(device), generator=rng)
-        optimizer.zero_grad(set_to_none=True)
-        losses["loss"].backward()
-        if grad_clip_norm is not None:
-            torch.nn.utils.clip_grad_norm_(parameters, grad_clip_norm)
-        optimizer.step()
-        history.append({k: float(v.detach()) for k, v in losses.items()})
-    return history
+    return optimise(model.trainable_parameters(), lambda batch: model.training_step(batch, generator=rng), batches,
+                    steps, model.device, lr=lr, weight_decay=weight_decay, grad_clip_norm=grad_clip_norm)
