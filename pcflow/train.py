@@ -58,6 +58,10 @@ MODEL_DIR = "model"
 LOG_CSV = "log.csv"
 
 
+#: Options that name files: a relative and an absolute spelling of one path are the same option.
+_PATH_OPTIONS = ("data", "pretrained_path")
+
+
 @dataclass
 class TrainConfig:
     """Options of :func:`train` (``pcflow train --help``).
@@ -130,7 +134,12 @@ class TrainConfig:
             raise ValueError("lr must be > 0 and weight_decay, grad_clip_norm, warmup_steps >= 0")
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
+        """JSON-able options; file options as absolute paths, so a run can be resumed from any directory."""
+        options = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
+        for key in _PATH_OPTIONS:
+            if options.get(key) is not None:
+                options[key] = str(Path(options[key]).resolve())
+        return options
 
 
 @dataclass
@@ -301,8 +310,14 @@ _RESUME_MAY_CHANGE = {"out", "steps", "max_steps_this_run", "progress", "tensorb
 def _check_resumable(saved: dict, config, checkpoint: Path) -> None:
     """Refuse to resume with options that would make the run differ from an uninterrupted one."""
     current = json.loads(json.dumps(config.to_dict(), default=str))
+
+    def value(options: dict, key: str):
+        if key in _PATH_OPTIONS and options.get(key) is not None:
+            return str(Path(options[key]).resolve())
+        return options.get(key)
+
     changed = sorted(k for k in set(saved) | set(current)
-                     if k not in _RESUME_MAY_CHANGE and saved.get(k) != current.get(k))
+                     if k not in _RESUME_MAY_CHANGE and value(saved, k) != value(current, k))
     if changed:
         details = ", ".join(f"{k}: {saved.get(k)!r} -> {current.get(k)!r}" for k in changed)
         raise ValueError(f"cannot resume {checkpoint} with different options ({details}); "

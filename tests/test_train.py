@@ -148,6 +148,17 @@ def test_resume_refuses_changed_options_and_fresh_runs_refuse_an_old_folder(data
     assert json.loads((latest_checkpoint(out) / "trainer_state.json").read_text())["step"] == 3
 
 
+def test_resume_accepts_another_spelling_of_the_data_path(data, tmp_path, monkeypatch):
+    """Started with a relative data path, resumed from elsewhere with the absolute one: the same run."""
+    monkeypatch.chdir(data.parent)
+    out = tmp_path / "run"
+    train(tiny(Path(data.name), out, steps=2))
+    assert json.loads((out / "config.json").read_text())["data"] == str(data.resolve())
+    monkeypatch.chdir(tmp_path)
+    train(tiny(data.resolve(), out, steps=3))
+    assert json.loads((latest_checkpoint(out) / "trainer_state.json").read_text())["step"] == 3
+
+
 def test_live_training_view_shows_the_model_and_leaves_training_unchanged(data, tmp_path):
     """`pcflow train --view`: the viewer shows the trained model's flow; the run's weights are the same without it."""
     import numpy as np
