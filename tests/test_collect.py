@@ -64,19 +64,19 @@ def test_killed_collection_resumes_to_the_uninterrupted_result(tmp_path):
 
 def _collection_workers(pid: int) -> list[int]:
     """Pids of the pool workers of process ``pid`` (its spawned children, not the resource tracker)."""
-    children = []
-    for task in os.listdir(f"/proc/{pid}/task"):
-        with open(f"/proc/{pid}/task/{task}/children") as f:
-            children += [int(c) for c in f.read().split()]
     workers = []
-    for child in children:
-        try:
-            with open(f"/proc/{child}/cmdline", "rb") as f:
-                cmdline = f.read()
-        except FileNotFoundError:
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
             continue
-        if b"spawn_main" in cmdline and b"resource_tracker" not in cmdline:
-            workers.append(child)
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                parent = int(f.read().rsplit(")", 1)[1].split()[1])  # the field after the state
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                cmdline = f.read()
+        except (FileNotFoundError, ProcessLookupError, IndexError, ValueError):
+            continue  # the process ended while we looked
+        if parent == pid and b"spawn_main" in cmdline and b"resource_tracker" not in cmdline:
+            workers.append(int(entry))
     return workers
 
 
