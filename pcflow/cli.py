@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Annotated, Literal
@@ -112,7 +113,7 @@ def train(
     from pcflow.train import train as run_train
 
     live = None
-    if view:
+    if view and int(os.environ.get("RANK", "0")) == 0:  # under torchrun, one viewer: rank 0's
         from viz.app import TrainingView
 
         live = TrainingView(every=view_every, host=view_host, port=view_port)

@@ -135,11 +135,12 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able options; file options as absolute paths, so a run can be resumed from any directory."""
-        options = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
-        for key in _PATH_OPTIONS:
-            if options.get(key) is not None:
-                options[key] = str(Path(options[key]).resolve())
-        return options
+        return _resolve_paths({k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()})
+
+
+def _resolve_paths(options: dict) -> dict:
+    """``options`` with the file options as absolute paths (relative ones resolved against the cwd)."""
+    return {k: str(Path(v).resolve()) if k in _PATH_OPTIONS and v is not None else v for k, v in options.items()}
 
 
 @dataclass
@@ -310,14 +311,9 @@ _RESUME_MAY_CHANGE = {"out", "steps", "max_steps_this_run", "progress", "tensorb
 def _check_resumable(saved: dict, config, checkpoint: Path) -> None:
     """Refuse to resume with options that would make the run differ from an uninterrupted one."""
     current = json.loads(json.dumps(config.to_dict(), default=str))
-
-    def value(options: dict, key: str):
-        if key in _PATH_OPTIONS and options.get(key) is not None:
-            return str(Path(options[key]).resolve())
-        return options.get(key)
-
-    changed = sorted(k for k in set(saved) | set(current)
-                     if k not in _RESUME_MAY_CHANGE and value(saved, k) != value(current, k))
+    recorded = _resolve_paths(saved)  # runs recorded before paths were stored absolute
+    changed = sorted(k for k in set(recorded) | set(current)
+                     if k not in _RESUME_MAY_CHANGE and recorded.get(k) != current.get(k))
     if changed:
         details = ", ".join(f"{k}: {saved.get(k)!r} -> {current.get(k)!r}" for k in changed)
         raise ValueError(f"cannot resume {checkpoint} with different options ({details}); "
