@@ -1,9 +1,10 @@
 """Fused CPU kernels (numba) for the hot paths of the geometry core.
 
 Each kernel has a pure-torch twin in the calling module, which runs on GPU,
-under autograd and where numba is missing; the tests check that both agree
-bit for bit. The torch versions make several passes over memory (mask,
-nonzero, gathers); these read the input once to count and once to write.
+under autograd, for float16/bfloat16 (numba has neither) and where numba is
+missing; the tests check that both agree bit for bit. The torch versions make
+several passes over memory (mask, nonzero, gathers); these read the input once
+to count and once to write.
 
 Two things decide their speed here, both measured in ``benchmarks/geometry.py``:
 
@@ -41,9 +42,28 @@ __all__ = ["BufferPool", "available", "buffer_pool", "splat_pixels", "unproject_
 _MIN_ITEMS_PER_THREAD = 1 << 16
 
 
+#: dtypes numba compiles for; float16 and bfloat16 (which numpy lacks) take the torch twins.
+KERNEL_DTYPES = (torch.float32, torch.float64, torch.int64, torch.int32, torch.int16, torch.int8, torch.uint8,
+                 torch.bool)
+
+
 def available(*tensors: torch.Tensor) -> bool:
-    """Whether the fused kernels can serve these tensors (CPU, no autograd, numba present)."""
-    return numba is not None and all(t.device.type == "cpu" and not t.requires_grad for t in tensors)
+    """Whether the fused kernels can serve these tensors (CPU, no autograd, a dtype in
+    :data:`KERNEL_DTYPES`, numba present); if not, callers use the torch twins."""
+    return numba is not None and all(
+        t.device.type == "cpu" and not t.requires_grad and t.dtype in KERNEL_DTYPES for t in tensors)
+
+
+def _check_kernel_tensor(name: str, tensor: torch.Tensor, dtypes=KERNEL_DTYPES) -> None:
+    """A clear error instead of numba's ``NotImplementedError: float16`` (or torch's on GPU/autograd tensors)."""
+    if tensor.dtype not in dtypes:
+        names = ", ".join(str(d) for d in dtypes)
+        raise ValueError(f"{name} must have dtype in ({names}) for the numba kernels, got {tensor.dtype}: "
+                         "call the public function (pcflow.splat_pixels, RGBDFrame.to_points), whose torch "
+                         "path takes any float dtype, or cast with .float()")
+    if tensor.device.type != "cpu" or tensor.requires_grad:
+        raise ValueError(f"{name} must be a CPU tensor without autograd for the numba kernels, got device "
+                         f"{tensor.device}, requires_grad={tensor.requires_grad}: call the public function instead")
 
 
 class BufferPool:
@@ -210,6 +230,9 @@ def splat_pixels(
     inputs). Raises ``ValueError`` if an index is out of range (checked in the
     same pass).
     """
+    _check_kernel_tensor("values", values)
+    _check_kernel_tensor("batch_idx", batch_idx, (torch.int64,))
+    _check_kernel_tensor("pixel_idx", pixel_idx, (torch.int64,))
     P, C = values.shape
     values_np = values.detach().numpy()  # strided is fine (e.g. positions[:, 2:]): the kernel reads it in place
     b_np, p_np = batch_idx.contiguous().numpy(), pixel_idx.contiguous().numpy()
@@ -238,7 +261,7 @@ def unproject_valid(
     """Points of every pixel with depth > 0, in row-major order per image.
 
     Args:
-        depth: ``(B, 1, H, W)`` float32, CPU.
+        depth: ``(B, 1, H, W)`` float32 or float64, CPU.
         rays: ``(H*W, 3)`` shared or ``(B*H*W, 3)`` per-image rays ``K^-1 [u v 1]``, depth's dtype.
         rgb: ``(B, 3, H, W)`` colours to gather, or ``None``.
         threads: defaults to ``torch.get_num_threads()`` (fewer for small frames).
@@ -246,6 +269,11 @@ def unproject_valid(
     Returns:
         positions ``(P, 3)``, colors ``(P, 3)`` or ``None``, batch_idx ``(P,)``, pixel_idx ``(P,)``.
     """
+    float_dtypes = (torch.float32, torch.float64)
+    _check_kernel_tensor("depth", depth, float_dtypes)
+    _check_kernel_tensor("rays", rays, (depth.dtype,))
+    if rgb is not None:
+        _check_kernel_tensor("rgb", rgb, float_dtypes)
     B, _, H, W = depth.shape
     flat_depth = depth.detach().contiguous().numpy().reshape(-1)
     ranges = _ranges(flat_depth.size, _num_threads(flat_depth.size, threads))

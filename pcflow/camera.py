@@ -17,9 +17,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from pcflow._checks import check_finite, check_int, check_positive
+from pcflow._checks import check_finite, check_int, check_positive, check_tensor
 
-__all__ = ["CameraIntrinsics", "pixel_rays", "unproject_depth", "project_points"]
+__all__ = ["CameraIntrinsics", "check_intrinsics", "pixel_rays", "unproject_depth", "project_points"]
+
+_FLIPPED_AXIS_HINT = (" (a negative focal length usually means another axis convention: pcflow cameras are OpenCV, "
+                      "x right, y down, z forward; flip the image or the pose instead)")
 
 
 @dataclass(frozen=True)
@@ -41,26 +44,38 @@ class CameraIntrinsics:
 
     def __post_init__(self) -> None:
         for name in ("fx", "fy", "cx", "cy"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-                raise ValueError(f"CameraIntrinsics.{name} must be a real number, got {type(value).__name__}")
-            object.__setattr__(self, name, float(value))
-            check_finite(f"CameraIntrinsics.{name}", getattr(self, name))
-        check_positive("CameraIntrinsics.fx", self.fx)
-        check_positive("CameraIntrinsics.fy", self.fy)
+            object.__setattr__(self, name, check_finite(f"CameraIntrinsics.{name}", getattr(self, name)))
+        check_positive("CameraIntrinsics.fx", self.fx, _FLIPPED_AXIS_HINT)
+        check_positive("CameraIntrinsics.fy", self.fy, _FLIPPED_AXIS_HINT)
         for name in ("width", "height"):
             object.__setattr__(self, name, check_int(f"CameraIntrinsics.{name}", getattr(self, name)))
 
     # ----------------------------------------------------------------- builders
     @classmethod
     def from_matrix(cls, K, width: int, height: int) -> CameraIntrinsics:
-        """From a 3x3 matrix ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` (no skew)."""
+        """From a 3x3 matrix ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` (no skew) of a ``width x height`` image.
+
+        The principal point must lie on the image (``-0.5 <= cx <= width - 0.5``,
+        likewise ``cy``): a K of a real camera always has it there, so one outside
+        means swapped ``width``/``height`` or a K for another resolution. (Crops
+        may move it off the image: build those with :meth:`crop`.)
+        """
         K = np.asarray(K.detach().cpu() if isinstance(K, torch.Tensor) else K, dtype=np.float64)
         if K.shape != (3, 3):
             raise ValueError(f"K must have shape (3, 3), got {K.shape}")
+        if not np.isfinite(K).all():
+            raise ValueError(f"K must be finite, got {K.tolist()}")
         if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0 or abs(K[0, 1]) > 1e-9 * abs(K[0, 0]):
             raise ValueError(f"K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
-        return cls(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=width, height=height)
+        width, height = check_int("width", width), check_int("height", height)
+        cx, cy = K[0, 2], K[1, 2]
+        if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):
+            raise ValueError(
+                f"K's principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the {width}x{height} image "
+                f"(width={width}, height={height}): check width and height are not swapped and that K is for "
+                "this image size (CameraIntrinsics.resize adapts a K to another size)"
+            )
+        return cls(fx=K[0, 0], fy=K[1, 1], cx=cx, cy=cy, width=width, height=height)
 
     @classmethod
     def from_fov(cls, fovy_deg: float, width: int, height: int) -> CameraIntrinsics:
@@ -71,9 +86,11 @@ class CameraIntrinsics:
         which in integer-pixel-centre coordinates is ``((W-1)/2, (H-1)/2)``
         (this is the K of a MuJoCo/OpenGL camera).
         """
-        check_finite("fovy_deg", fovy_deg)
+        fovy_deg = check_finite("fovy_deg", fovy_deg)
         if not 0.0 < fovy_deg < 180.0:
-            raise ValueError(f"fovy_deg must lie in (0, 180), got {fovy_deg}")
+            raise ValueError(f"fovy_deg must lie in (0, 180) degrees, got {fovy_deg} (radians? use math.degrees)")
+        # the size first: f is computed from height, and a bad height must not surface as a bad fx
+        width, height = check_int("width", width), check_int("height", height)
         f = 0.5 * height / math.tan(math.radians(fovy_deg) / 2.0)
         return cls(fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0, width=width, height=height)
 
@@ -151,6 +168,44 @@ class CameraIntrinsics:
         )
 
 
+def check_intrinsics(
+    name: str,
+    intrinsics,
+    batch_size: int | None = None,
+    size: tuple[int, int] | None = None,
+    size_of: str = "the frame",
+    single: bool = False,
+) -> CameraIntrinsics | tuple[CameraIntrinsics, ...]:
+    """Check ``intrinsics`` is one :class:`CameraIntrinsics` or a non-empty sequence of them.
+
+    A sequence becomes a tuple (returned), of ``batch_size`` cameras if given.
+    Every camera must be of image size ``size`` ``(H, W)`` if given (``size_of``
+    names what has that size in the message), else all of one size.
+    ``single=True`` refuses sequences.
+    """
+    if isinstance(intrinsics, CameraIntrinsics):
+        cameras: tuple[CameraIntrinsics, ...] = (intrinsics,)
+    elif (not single and isinstance(intrinsics, (list, tuple)) and intrinsics
+          and all(isinstance(c, CameraIntrinsics) for c in intrinsics)):
+        intrinsics = cameras = tuple(intrinsics)
+        if batch_size is not None and len(cameras) != batch_size:
+            raise ValueError(f"{name} must be one CameraIntrinsics or {batch_size}, got {len(cameras)}")
+    else:
+        expected = "a CameraIntrinsics" if single else "a CameraIntrinsics or a non-empty sequence of them"
+        got = f"a tensor of shape {tuple(intrinsics.shape)}" if isinstance(intrinsics, torch.Tensor) else (
+            f"{type(intrinsics).__name__} {intrinsics!r}" if isinstance(intrinsics, (list, tuple)) and len(intrinsics) < 4
+            else type(intrinsics).__name__)
+        fix = " (build one from a K matrix with CameraIntrinsics.from_matrix(K, width, height))"
+        raise ValueError(f"{name} must be {expected}, got {got}{fix}")
+    if size is None:
+        size, size_of = cameras[0].size, f"{name}[0]"
+    for c in cameras:
+        if c.size != size:
+            raise ValueError(f"{name} are for {c.width}x{c.height} images (width x height) but {size_of} is "
+                             f"{size[1]}x{size[0]}")
+    return intrinsics
+
+
 _RAY_CACHE: dict[tuple, torch.Tensor] = {}
 
 
@@ -160,6 +215,9 @@ def pixel_rays(intrinsics: CameraIntrinsics, device=None, dtype=torch.float32) -
     A point at depth ``d`` on pixel ``i`` is ``d * rays[i]``. Cached per camera,
     device and dtype, because every frame of a data set shares them.
     """
+    check_intrinsics("intrinsics", intrinsics, single=True)
+    if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+        raise ValueError(f"dtype must be a floating-point torch dtype, got {dtype}: integer rays would truncate to 0")
     key = (intrinsics, str(torch.device(device or "cpu")), dtype)
     rays = _RAY_CACHE.get(key)
     if rays is None:
@@ -182,8 +240,14 @@ def unproject_depth(depth: torch.Tensor, intrinsics: CameraIntrinsics) -> torch.
     Invalid pixels (depth 0) unproject to the camera centre; mask them yourself
     or use :meth:`pcflow.RGBDFrame.to_points`, which drops them.
     """
+    check_intrinsics("intrinsics", intrinsics, single=True)
+    if not isinstance(depth, torch.Tensor):
+        check_tensor("depth", depth, ("...", "H", "W"))
+    if not depth.is_floating_point():
+        raise ValueError(f"depth must be a floating-point tensor of metres, got dtype {depth.dtype}: "
+                         "convert integer millimetres with depth.float() / 1000")
     H, W = intrinsics.height, intrinsics.width
-    if depth.shape[-2:] != (H, W):
+    if depth.ndim < 2 or depth.shape[-2:] != (H, W):
         raise ValueError(f"depth must end in ({H}, {W}) to match the intrinsics, got {tuple(depth.shape)}")
     rays = pixel_rays(intrinsics, depth.device, depth.dtype).view(H, W, 3)
     return depth[..., None] * rays
@@ -200,8 +264,16 @@ def project_points(points: torch.Tensor, K: torch.Tensor, eps: float = 1e-9) -> 
         ``uv`` ``(..., 2)`` (column, row; pixel centres at integers) and ``z``
         ``(..., )``. Points with ``z <= eps`` get ``uv = nan``.
     """
-    if points.shape[-1] != 3:
+    if not isinstance(points, torch.Tensor):
+        check_tensor("points", points, ("...", 3))
+    if points.ndim == 0 or points.shape[-1] != 3:
         raise ValueError(f"points must have shape (..., 3), got {tuple(points.shape)}")
+    if not points.is_floating_point():
+        raise ValueError(f"points must be a floating-point tensor, got dtype {points.dtype}")
+    if not isinstance(K, torch.Tensor):
+        check_tensor("K", K, ("...", 3, 3))
+    if K.ndim < 2 or K.shape[-2:] != (3, 3):
+        raise ValueError(f"K must have shape (3, 3) or (..., 3, 3), got {tuple(K.shape)} (intrinsics.K gives it)")
     K = K.to(points)
     z = points[..., 2]
     safe_z = torch.where(z > eps, z, torch.full_like(z, float("nan")))

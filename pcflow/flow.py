@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from pcflow._checks import check_tensor, check_transforms
+from pcflow._checks import check_finite, check_tensor, check_transforms
 
 __all__ = ["rigid_body_flow", "flow_to_rgb", "rgb_to_flow"]
 
@@ -15,6 +15,7 @@ def rigid_body_flow(
     poses_t: torch.Tensor,
     poses_t1: torch.Tensor,
     T_world_camera: torch.Tensor | None = None,
+    check_rigid: bool = True,
 ) -> torch.Tensor:
     """Per-point scene flow of rigid bodies: ``f = T_{t+1} T_t^-1 x - x``.
 
@@ -26,24 +27,32 @@ def rigid_body_flow(
         T_world_camera: ``(4, 4)`` camera-to-world pose at time t. The flow is
             then returned in that camera frame (the pcflow convention); without
             it, points and flow are in the world frame.
+        check_rigid: every pose must be rigid (orthonormal rotation, det +1),
+            since a scaled or sheared pose silently scales the flow; ``False``
+            accepts any invertible affine poses.
 
     Returns:
         ``(P, 3)`` flow, in the frame of ``points``.
     """
     check_tensor("points", points, ("P", 3), floating=True)
     check_tensor("body_id", body_id, (points.shape[0],), dtypes=(torch.int64, torch.int32))
-    check_transforms("poses_t", poses_t)
-    check_transforms("poses_t1", poses_t1)
+    check_transforms("poses_t", poses_t, values=False)
+    check_transforms("poses_t1", poses_t1, values=False)
     if poses_t.ndim != 3 or poses_t.shape != poses_t1.shape:
         raise ValueError(f"poses_t and poses_t1 must both have shape (N, 4, 4), got "
                          f"{tuple(poses_t.shape)} and {tuple(poses_t1.shape)}")
+    check_transforms("poses_t", poses_t, rigid=check_rigid)
+    check_transforms("poses_t1", poses_t1, rigid=check_rigid)
+    if not bool(torch.isfinite(points).all()):
+        raise ValueError(f"points must be finite, got {int((~torch.isfinite(points)).sum())} NaN/inf coordinates "
+                         "(drop invalid pixels' points first)")
     n = poses_t.shape[0]
     if body_id.numel() and (int(body_id.min()) < 0 or int(body_id.max()) >= n):
         raise ValueError(f"body_id must lie in [0, {n}), got range [{int(body_id.min())}, {int(body_id.max())}]")
     dtype = torch.float64  # T_{t+1} T_t^-1 composes several transforms: keep it exact
     motion = poses_t1.to(dtype) @ torch.linalg.inv(poses_t.to(dtype))  # (N, 4, 4) world-frame motion
     if T_world_camera is not None:
-        check_transforms("T_world_camera", T_world_camera)
+        check_transforms("T_world_camera", T_world_camera, rigid=check_rigid)
         if T_world_camera.ndim == 3:
             if T_world_camera.shape[0] != 1:
                 raise ValueError("T_world_camera must be one (4, 4) pose for one frame of points")
@@ -71,20 +80,29 @@ def flow_to_rgb(flow: torch.Tensor, max_magnitude: float | None = None, channel_
         ``rgb`` of the same shape in ``[0, 1]``, and the magnitude used (the
         legend: :func:`rgb_to_flow` inverts it).
     """
-    if flow.ndim == 0 or flow.shape[channel_dim] != 3:
+    if not isinstance(flow, torch.Tensor):
+        check_tensor("flow", flow, ("...",))
+    if flow.ndim == 0 or not -flow.ndim <= channel_dim < flow.ndim or flow.shape[channel_dim] != 3:
         raise ValueError(f"flow must have 3 components on dim {channel_dim}, got shape {tuple(flow.shape)}")
     if not torch.isfinite(flow).all():
         raise ValueError("flow must be finite")
     if max_magnitude is None:
         max_magnitude = float(flow.norm(dim=channel_dim).max()) if flow.numel() else 0.0
-    if max_magnitude < 0:
-        raise ValueError(f"max_magnitude must be >= 0, got {max_magnitude}")
+    max_magnitude = _check_magnitude(max_magnitude)
     scale = max_magnitude if max_magnitude > 0 else 1.0
     return (0.5 + 0.5 * flow / scale).clamp(0.0, 1.0), max_magnitude
 
 
 def rgb_to_flow(rgb: torch.Tensor, max_magnitude: float) -> torch.Tensor:
     """Invert :func:`flow_to_rgb` (exact for unclamped colours)."""
+    if not isinstance(rgb, torch.Tensor):
+        check_tensor("rgb", rgb, ("...",))
+    max_magnitude = _check_magnitude(max_magnitude)
+    return (rgb - 0.5) * 2.0 * max_magnitude
+
+
+def _check_magnitude(max_magnitude) -> float:
+    max_magnitude = check_finite("max_magnitude", max_magnitude)
     if max_magnitude < 0:
         raise ValueError(f"max_magnitude must be >= 0, got {max_magnitude}")
-    return (rgb - 0.5) * 2.0 * max_magnitude
+    return max_magnitude

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from pcflow._checks import check_int, check_tensor, check_transforms
-from pcflow.camera import CameraIntrinsics
+from pcflow.camera import CameraIntrinsics, check_intrinsics
 from pcflow.splat import splat_pixels, splat_zbuffer
 
 __all__ = ["PointCloud", "Voxelization"]
@@ -75,10 +75,16 @@ class PointCloud:
     ``intrinsics`` and ``T_world_camera`` are carried along when the cloud came
     from an :class:`~pcflow.RGBDFrame`: positions are then in that camera's frame.
 
-    ``check_invariants=False`` skips the checks that read every point (finite
-    positions, ``batch_idx`` sorted and in range), as ``torch.sparse_coo_tensor``
-    does; pcflow passes it only for tensors it derived from checked ones (they
-    cost more than unprojection itself). Shapes and dtypes are always checked.
+    ``check_invariants=False`` skips the checks that read the data (finite
+    positions, ``batch_idx`` sorted and in range, ``pixel_idx`` in range,
+    ``T_world_camera`` finite and rigid), as ``torch.sparse_coo_tensor`` does;
+    pcflow passes it only for tensors it derived from checked ones (they cost
+    more than unprojection itself). Shapes, dtypes and the camera metadata's
+    types and sizes are always checked.
+
+    ``T_world_camera`` must be rigid (see :func:`pcflow._checks.check_rigid`)
+    unless the keyword-only ``check_rigid=False``, which the cloud keeps (in
+    :meth:`replace`, :meth:`cloud`, :meth:`to_world`).
     """
 
     positions: torch.Tensor
@@ -90,11 +96,14 @@ class PointCloud:
     intrinsics: CameraIntrinsics | tuple[CameraIntrinsics, ...] | None = None
     T_world_camera: torch.Tensor | None = None
     check_invariants: InitVar[bool] = True
+    check_rigid: bool = field(default=True, kw_only=True)
 
     def __post_init__(self, check_invariants: bool) -> None:
         check_tensor("positions", self.positions, ("P", 3), floating=True)
         P = self.positions.shape[0]
         check_tensor("batch_idx", self.batch_idx, (P,), dtypes=(torch.int64,))
+        if self.batch_idx.device != self.positions.device:
+            raise ValueError(f"batch_idx is on {self.batch_idx.device} but positions on {self.positions.device}")
         self.batch_size = check_int("batch_size", self.batch_size)
         if check_invariants:
             if not bool(torch.isfinite(self.positions).all()):
@@ -104,25 +113,41 @@ class PointCloud:
                                  f"[{int(self.batch_idx.min())}, {int(self.batch_idx.max())}]")
             if P > 1 and bool((self.batch_idx[1:] < self.batch_idx[:-1]).any()):
                 raise ValueError("batch_idx must be non-decreasing (points grouped by cloud)")
+        if self.image_size is not None:
+            if not (isinstance(self.image_size, (tuple, list, torch.Size)) and len(self.image_size) == 2):
+                raise ValueError(f"image_size must be a (height, width) pair, got {self.image_size!r}")
+            self.image_size = (check_int("image_size height", self.image_size[0]),
+                               check_int("image_size width", self.image_size[1]))
         if self.pixel_idx is not None:
             check_tensor("pixel_idx", self.pixel_idx, (P,), dtypes=(torch.int64,))
             if self.image_size is None:
                 raise ValueError("image_size (H, W) is required with pixel_idx")
-        if self.image_size is not None:
-            self.image_size = (int(self.image_size[0]), int(self.image_size[1]))
+            if check_invariants and P:
+                H, W = self.image_size
+                lo, hi = (int(x) for x in torch.aminmax(self.pixel_idx))
+                if lo < 0 or hi >= H * W:
+                    raise ValueError(f"pixel_idx must lie in [0, {H * W}) (row-major v * W + u of a {H}x{W} image), "
+                                     f"got range [{lo}, {hi}]: is image_size (height, width) right?")
         for name, value in self.attributes.items():
             if not isinstance(value, torch.Tensor) or value.ndim == 0 or value.shape[0] != P:
                 shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
                 raise ValueError(f"attribute {name!r} must be a tensor with {P} rows (one per point), got {shape}")
+        if self.intrinsics is not None:
+            self.intrinsics = check_intrinsics("intrinsics", self.intrinsics, self.batch_size, self.image_size,
+                                               "image_size")
         if self.T_world_camera is not None:
-            check_transforms("T_world_camera", self.T_world_camera, self.batch_size)
+            check_transforms("T_world_camera", self.T_world_camera, self.batch_size, rigid=self.check_rigid,
+                             values=check_invariants)
 
     # ------------------------------------------------------------- builders
     @classmethod
     def from_list(cls, positions: Sequence[torch.Tensor], **attributes: Sequence[torch.Tensor]) -> PointCloud:
         """From per-cloud ``(N_i, 3)`` tensors (and per-cloud attribute tensors)."""
-        if len(positions) == 0:
-            raise ValueError("positions must hold at least one cloud")
+        if isinstance(positions, torch.Tensor) or len(positions) == 0:
+            raise ValueError("positions must hold at least one cloud (a sequence of (N_i, 3) tensors; "
+                             "PointCloud.from_padded takes one (B, N, 3) tensor)")
+        for i, p in enumerate(positions):
+            check_tensor(f"positions[{i}]", p, ("N", 3), floating=True)
         lengths = torch.tensor([len(p) for p in positions])
         device = positions[0].device
         batch_idx = torch.repeat_interleave(torch.arange(len(positions), device=device), lengths.to(device))
@@ -215,7 +240,7 @@ class PointCloud:
         fields = dict(
             positions=self.positions, batch_idx=self.batch_idx, batch_size=self.batch_size,
             pixel_idx=self.pixel_idx, image_size=self.image_size, attributes=dict(self.attributes),
-            intrinsics=self.intrinsics, T_world_camera=self.T_world_camera,
+            intrinsics=self.intrinsics, T_world_camera=self.T_world_camera, check_rigid=self.check_rigid,
         )
         fields.update(changes)
         geometry_changed = bool({"positions", "batch_idx", "batch_size"} & changes.keys())
@@ -254,7 +279,7 @@ class PointCloud:
             positions=self.positions[sl], batch_idx=torch.zeros_like(self.batch_idx[sl]), batch_size=1,
             pixel_idx=None if self.pixel_idx is None else self.pixel_idx[sl], image_size=self.image_size,
             attributes={k: v[sl] for k, v in self.attributes.items()}, intrinsics=intrinsics, T_world_camera=T,
-            check_invariants=False,
+            check_invariants=False, check_rigid=self.check_rigid,
         )
 
     def split(self, values: torch.Tensor | str = "positions") -> list[torch.Tensor]:
@@ -275,21 +300,26 @@ class PointCloud:
         return out, mask
 
     # ------------------------------------------------------------- geometry
-    def _per_point_transform(self, T: torch.Tensor) -> torch.Tensor:
-        T = check_transforms("T", T, self.batch_size).to(self.positions)
+    def _per_point_transform(self, T: torch.Tensor, name: str, check_rigid: bool) -> torch.Tensor:
+        T = check_transforms(name, T, self.batch_size, rigid=check_rigid).to(self.positions)
         if T.ndim == 3 and T.shape[0] == self.batch_size and self.batch_size > 1:
             return T[self.batch_idx]
         return T.reshape(4, 4) if T.ndim == 3 else T
 
-    def transform(self, T: torch.Tensor, vector_attributes: Iterable[str] = VECTOR_ATTRIBUTES) -> PointCloud:
+    def transform(
+        self, T: torch.Tensor, vector_attributes: Iterable[str] = VECTOR_ATTRIBUTES, check_rigid: bool = True,
+        name: str = "T",
+    ) -> PointCloud:
         """Apply ``(4, 4)`` (all clouds) or ``(B, 4, 4)`` (per cloud) rigid transforms.
 
         Positions are rotated and translated; attributes named in
         ``vector_attributes`` (flow, normals) are rotated only. Camera metadata
         (``pixel_idx``, ``intrinsics``) is dropped, since positions no longer
-        live in that camera's frame.
+        live in that camera's frame. ``T`` must be rigid unless
+        ``check_rigid=False`` (then vector attributes get the same linear map);
+        ``name`` names it in error messages.
         """
-        T = self._per_point_transform(T)
+        T = self._per_point_transform(T, name, check_rigid)
         R, t = T[..., :3, :3], T[..., :3, 3]
 
         def rotate(x):
@@ -306,7 +336,7 @@ class PointCloud:
         """Positions (and vector attributes) in the world frame via ``T_world_camera``."""
         if self.T_world_camera is None:
             raise ValueError("this cloud has no T_world_camera")
-        return self.transform(self.T_world_camera)
+        return self.transform(self.T_world_camera, check_rigid=self.check_rigid, name="T_world_camera")
 
     def offset(self, flow: torch.Tensor | str = "flow") -> PointCloud:
         """The cloud with every point moved by ``flow`` ``(P, 3)`` (or an attribute name).

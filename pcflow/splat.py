@@ -12,19 +12,19 @@ Two cases:
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from pcflow import _kernels
-from pcflow._checks import check_tensor
-from pcflow.camera import CameraIntrinsics
+from pcflow._checks import check_finite, check_int, check_tensor
+from pcflow.camera import CameraIntrinsics, check_intrinsics
 
 __all__ = ["splat_pixels", "splat_zbuffer", "sample_depth", "intrinsics_matrices"]
 
 
 def _check_batch_idx(batch_idx: torch.Tensor, num_points: int, batch_size: int, check_range: bool = True) -> None:
     check_tensor("batch_idx", batch_idx, (num_points,), dtypes=(torch.int64,))
-    if batch_size <= 0:
-        raise ValueError(f"batch_size must be > 0, got {batch_size}")
+    check_int("batch_size", batch_size)
     if check_range and num_points:
         lo, hi = torch.aminmax(batch_idx)
         if int(lo) < 0 or int(hi) >= batch_size:
@@ -32,8 +32,7 @@ def _check_batch_idx(batch_idx: torch.Tensor, num_points: int, batch_size: int, 
 
 
 def _check_indices(values: torch.Tensor, batch_idx: torch.Tensor, batch_size: int, check_range: bool = True) -> None:
-    if values.ndim != 2:
-        raise ValueError(f"values must have shape (P, C), got {tuple(values.shape)}")
+    check_tensor("values", values, ("P", "C"))
     _check_batch_idx(batch_idx, values.shape[0], batch_size, check_range)
     if batch_idx.device != values.device:
         raise ValueError(f"batch_idx is on {batch_idx.device} but values on {values.device}")
@@ -67,8 +66,8 @@ def splat_pixels(
     check_tensor("pixel_idx", pixel_idx, (values.shape[0],), dtypes=(torch.int64,))
     if pixel_idx.device != values.device:
         raise ValueError(f"pixel_idx is on {pixel_idx.device} but values on {values.device}")
-    if height <= 0 or width <= 0:
-        raise ValueError(f"height and width must be > 0, got {height}x{width}")
+    if any(isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n <= 0 for n in (height, width)):
+        raise ValueError(f"height and width must be > 0 integers, got {height!r}x{width!r}")
     if _kernels.available(values):
         return _kernels.splat_pixels(values, batch_idx, pixel_idx, batch_size, height, width, fill)
     if values.shape[0]:
@@ -97,10 +96,9 @@ def intrinsics_matrices(
     intrinsics: CameraIntrinsics | tuple[CameraIntrinsics, ...], batch_size: int, device, dtype
 ) -> torch.Tensor:
     """``(B, 3, 3)`` K matrices from one shared camera or one camera per sample."""
+    intrinsics = check_intrinsics("intrinsics", intrinsics, check_int("batch_size", batch_size))
     if isinstance(intrinsics, CameraIntrinsics):
         return intrinsics.K.to(device=device, dtype=dtype).expand(batch_size, 3, 3)
-    if len(intrinsics) != batch_size:
-        raise ValueError(f"intrinsics must be one camera or {batch_size} cameras, got {len(intrinsics)}")
     return torch.stack([c.K for c in intrinsics]).to(device=device, dtype=dtype)
 
 
@@ -134,11 +132,10 @@ def splat_zbuffer(
     _check_indices(values, batch_idx, batch_size)
     if values.shape[0] != points.shape[0]:
         raise ValueError(f"values must have {points.shape[0]} rows (one per point), got {values.shape[0]}")
-    if not isinstance(intrinsics, CameraIntrinsics) and len(intrinsics) == 0:
-        raise ValueError("intrinsics must be a CameraIntrinsics or a non-empty sequence of them")
+    if points.device != values.device:
+        raise ValueError(f"points are on {points.device} but values on {values.device}")
+    intrinsics = check_intrinsics("intrinsics", intrinsics, batch_size)  # one image size for the batch
     camera = intrinsics if isinstance(intrinsics, CameraIntrinsics) else intrinsics[0]
-    if not isinstance(intrinsics, CameraIntrinsics) and any(c.size != camera.size for c in intrinsics):
-        raise ValueError("all intrinsics of a batch must share one image size")
     H, W, HW, C = camera.height, camera.width, camera.height * camera.width, values.shape[1]
     K = intrinsics_matrices(intrinsics, batch_size, points.device, points.dtype)[batch_idx]  # (P, 3, 3)
     z = points[:, 2]
@@ -184,6 +181,8 @@ def sample_depth(
     check_tensor("depth", depth, ("B", 1, "H", "W"), floating=True)
     check_tensor("uv", uv, ("P", 2), floating=True)
     _check_batch_idx(batch_idx, uv.shape[0], depth.shape[0])
+    if check_finite("max_gap", max_gap) < 0:
+        raise ValueError(f"max_gap must be >= 0 metres, got {max_gap}")
     B, _, H, W = depth.shape
     u0 = torch.floor(uv[:, 0])
     v0 = torch.floor(uv[:, 1])

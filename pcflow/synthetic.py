@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from pcflow.camera import CameraIntrinsics, pixel_rays
+from pcflow._checks import check_transforms
+from pcflow.camera import CameraIntrinsics, check_intrinsics, pixel_rays
 from pcflow.frames import RGBDFrame
 
 __all__ = ["MeshScene", "look_at", "tabletop_scene"]
@@ -85,13 +86,18 @@ class MeshScene:
         poses = torch.as_tensor(poses, dtype=torch.float64)
         if poses.shape != (self.num_bodies, 4, 4):
             raise ValueError(f"poses must have shape ({self.num_bodies}, 4, 4), got {tuple(poses.shape)}")
+        check_transforms("poses", poses)  # rigid bodies: a scaled pose would render a scaled mesh
+        check_intrinsics("intrinsics", intrinsics, single=True)
+        T = torch.as_tensor(T_world_camera, dtype=torch.float64)
+        if T.shape != (4, 4):
+            raise ValueError(f"T_world_camera must have shape (4, 4) (one camera), got {tuple(T.shape)}")
+        check_transforms("T_world_camera", T)
         scene = o3d.t.geometry.RaycastingScene()
         for mesh, pose in zip(self.meshes, poses.numpy()):
             vertices = np.asarray(mesh.vertices) @ pose[:3, :3].T + pose[:3, 3]
             scene.add_triangles(
                 o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32))
             )
-        T = torch.as_tensor(T_world_camera, dtype=torch.float64)
         H, W = intrinsics.height, intrinsics.width
         # Unnormalised directions R K^-1 [u v 1]: the hit distance is then the z depth.
         directions = pixel_rays(intrinsics, dtype=torch.float64) @ T[:3, :3].T

@@ -158,6 +158,122 @@ def test_bad_camera_name_and_size():
         MujocoRGBDCamera(model, "fixed", width=4096)
 
 
+# Helper geoms as third-party scenes carry them (gymnasium-robotics Fetch's mocap target: 2 m long
+# crosshair bars of alpha 0.1 in group 0; robosuite's collision geoms in another group than the
+# visual ones), in front of a sliding box. <statistic> pins the near/far planes, which otherwise
+# follow the model's extent, so that a scene without the helpers renders the same depth buffer.
+HELPER_XML = """
+<mujoco>
+  <option timestep="0.002" gravity="0 0 0"/>
+  <statistic extent="2" center="0 0 0.2"/>
+  <worldbody>
+    <light pos="0 -0.5 3" dir="0 0 -1"/>
+    <geom type="plane" size="3 3 0.1" rgba=".8 .8 .8 1"/>
+    <body name="box" pos="0 0 0.12">
+      <joint name="slide" type="slide" axis="0.6 0.8 0"/>
+      <geom type="box" size="0.1 0.08 0.1" rgba="0 0.4 1 1"/>
+    </body>
+    <body name="target" mocap="true" pos="0 -0.35 0.14">{crosshair}</body>
+    <body name="collision" mocap="true" pos="0.05 -0.3 0.14">{collision}</body>
+    <camera name="front" pos="0 -1.2 0.45" xyaxes="1 0 0 0 0.35 1" fovy="50"/>
+  </worldbody>
+</mujoco>"""
+CROSSHAIR = """<geom type="box" size="1 0.02 0.02" rgba="0 0.5 0 0.1" contype="0" conaffinity="0"/>
+      <site type="sphere" size="0.03" rgba="1 0 0 1"/>"""
+COLLISION_BAR = '<geom type="box" size="0.02 0.02 1" rgba="1 0 0 1" group="2" contype="0" conaffinity="0"/>'
+HELPER_FILTER = dict(geom_groups=(0, 1), site_groups=(), hide_alpha_below=0.5)
+
+
+def helper_scene(helpers: bool = True):
+    xml = HELPER_XML.format(crosshair=CROSSHAIR if helpers else "", collision=COLLISION_BAR if helpers else "")
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    data.qvel[0] = 0.5  # the box slides away from the camera, to the right
+    mujoco.mj_forward(model, data)
+    return model, data
+
+
+def test_default_render_is_mujocos_default_render():
+    model, data = helper_scene()
+    camera = MujocoRGBDCamera(model, "front", width=64)
+    renderer = mujoco.Renderer(model, height=64, width=64)
+    renderer.update_scene(data, camera=camera.camera_id)
+    np.testing.assert_array_equal(camera.render(data).rgb, renderer.render())
+    renderer.close()
+    camera.close()
+
+
+def test_geom_filter_leaves_helpers_out_of_rgb_depth_and_segmentation():
+    model, data = helper_scene()
+    clean_model, clean_data = helper_scene(helpers=False)
+    target, collision, box = (mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) for n in ("target", "collision", "box"))
+    reference = MujocoRGBDCamera(clean_model, "front", width=96).render(clean_data)
+    plain = MujocoRGBDCamera(model, "front", width=96).render(data)
+    # without a filter the helpers are drawn solid: they occlude the box in depth and segmentation
+    for body in (target, collision):
+        shown = plain.segmentation == body
+        in_front = (plain.depth[shown] < reference.depth[shown] - 0.01) | (reference.depth[shown] == 0)  # or sky
+        assert shown.sum() > 50 and in_front.all()
+    assert (plain.segmentation == box).sum() < 0.8 * (reference.segmentation == box).sum()
+    # each filter takes out its own helper
+    by_alpha = MujocoRGBDCamera(model, "front", width=96, hide_alpha_below=0.5).render(data)
+    by_group = MujocoRGBDCamera(model, "front", width=96, geom_groups=(0, 1)).render(data)
+    assert not (by_alpha.segmentation == target).any() and (by_alpha.segmentation == collision).sum() > 50
+    assert not (by_group.segmentation == collision).any() and (by_group.segmentation == target).sum() > 50
+    # together (and with the sites off) the render is that of the scene without any helper, in all three images
+    camera = MujocoRGBDCamera(model, "front", width=96, **HELPER_FILTER)
+    filtered = camera.render(data)
+    np.testing.assert_array_equal(filtered.rgb, reference.rgb)
+    np.testing.assert_array_equal(filtered.depth, reference.depth)
+    np.testing.assert_array_equal(filtered.segmentation, reference.segmentation)
+    # colours changed after construction count (the filter reads the scene on each render)
+    model.geom_rgba[model.body_geomadr[collision], 3] = 0.2
+    only_alpha = MujocoRGBDCamera(model, "front", width=96, hide_alpha_below=0.5).render(data)
+    assert not np.isin(only_alpha.segmentation, (target, collision)).any()
+    camera.close()
+
+
+def test_flow_with_the_geom_filter_is_physically_consistent():
+    model, data = helper_scene()
+    camera = MujocoRGBDCamera(model, "front", width=96, **HELPER_FILTER)
+    plain_camera = MujocoRGBDCamera(model, "front", width=96)
+    box = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "box")
+    frames, plain = [camera.render(data)], [plain_camera.render(data)]
+    for _ in range(3):
+        for _ in range(25):
+            mujoco.mj_step(model, data)
+        mujoco.mj_forward(model, data)
+        frames.append(camera.render(data))
+        plain.append(plain_camera.render(data))
+    for a, b in zip(frames[:-1], frames[1:]):
+        flow, valid = scene_flow(a, b)
+        on_box = valid & (a.segmentation == box)
+        assert on_box.sum() > 200 and np.linalg.norm(flow[on_box], axis=-1).min() > 0.02
+        exact = depth_errors(a.depth, flow, on_box, b.depth, a.intrinsics, a.T_world_camera, b.T_world_camera)
+        zero = depth_errors(a.depth, flow, on_box, b.depth, a.intrinsics, a.T_world_camera, b.T_world_camera, 0.0)
+        assert np.median(exact) < 1e-3 and np.median(zero) > 5 * max(np.median(exact), 1e-3)
+    # unfiltered, the static helpers hide part of the moving box: zero flow where the box moves
+    flow, valid = scene_flow(plain[0], plain[1])
+    hidden_box = (frames[0].segmentation == box) & (plain[0].segmentation != box)
+    assert hidden_box.sum() > 50 and np.abs(flow[hidden_box]).max() < 1e-6
+    camera.close()
+    plain_camera.close()
+
+
+def test_bad_geom_filters():
+    model, _ = helper_scene()
+    with pytest.raises(ValueError, match=r"geom_groups must hold group numbers in \[0, 6\), got \[0, 7\]"):
+        MujocoRGBDCamera(model, "front", geom_groups=(0, 7))
+    with pytest.raises(ValueError, match="geom_groups must name at least one group"):
+        MujocoRGBDCamera(model, "front", geom_groups=())
+    with pytest.raises(ValueError, match="site_groups must be a collection of group numbers"):
+        MujocoRGBDCamera(model, "front", site_groups=3)
+    with pytest.raises(ValueError, match=r"hide_alpha_below must lie in \(0, 1\]"):
+        MujocoRGBDCamera(model, "front", hide_alpha_below=1.5)
+    with pytest.raises(ValueError, match="hide_alpha_below must be finite"):
+        MujocoRGBDCamera(model, "front", hide_alpha_below=float("nan"))
+
+
 # ------------------------------------------------------------------- tasks
 @pytest.mark.parametrize("task, options", [("push", {"num_blocks": 1}), ("drawer", {})])
 def test_task_flow_is_physically_consistent(task, options):

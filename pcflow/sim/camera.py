@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from pcflow._checks import check_int
+from pcflow._checks import check_finite, check_int
 from pcflow.camera import CameraIntrinsics, unproject_depth
 from pcflow.flow import rigid_body_flow
 from pcflow.sim._mujoco import IMPORTED_BEFORE_BACKEND, import_mujoco
@@ -82,14 +82,49 @@ class MujocoRGBDCamera:
         mujoco.mj_step(model, data); mujoco.mj_forward(model, data)
         flow, valid = scene_flow(frame_t, camera.render(data))
 
+    Leaving helper geoms out: third-party scenes carry geoms meant as faint
+    visual aids, which MuJoCo nevertheless draws solid into depth and
+    segmentation, so they pollute the point cloud and the ground-truth flow.
+    gymnasium-robotics' Fetch tasks, for one, have a mocap target drawn as
+    three 2 m long crosshair bars of alpha 0.1 (and a 1 cm cube of alpha 0.7)
+    in geom group 0; robosuite puts collision geoms in group 0 and visual
+    meshes in group 1. Both filters apply to the one scene that RGB, depth and
+    segmentation are rendered from, so the three always agree::
+
+        fetch = gymnasium.make("FetchPush-v4").unwrapped
+        camera = MujocoRGBDCamera(fetch.model, "head_camera_rgb", hide_alpha_below=1.0)  # all transparent geoms
+        camera = MujocoRGBDCamera(robosuite_model, "agentview", geom_groups=(1,))  # visual geoms only
+
     Args:
         model: a ``mujoco.MjModel``.
         camera: the camera's name in the model.
         width, height: image size in pixels (``height`` defaults to ``width``);
             at most the model's offscreen buffer (``<visual><global offwidth/offheight>``).
+        geom_groups: the geom groups (0-5) to draw, through
+            ``mujoco.MjvOption().geomgroup``; ``None`` keeps MuJoCo's default
+            (groups 0, 1 and 2).
+        site_groups: likewise for sites (``MjvOption().sitegroup``); sites show
+            in depth but are background (-1) in the segmentation.
+        hide_alpha_below: leave out every element of the scene (geom or site)
+            whose colour alpha (``rgba``, or its material's) is below this
+            value in (0, 1]; ``1.0`` hides all transparent ones. ``None`` (the
+            default) hides none. Checked on each render, so colours changed
+            after construction count.
+
+    With the defaults (no filter) the images are exactly MuJoCo's default render.
     """
 
-    def __init__(self, model, camera: str, width: int = 128, height: int | None = None) -> None:
+    def __init__(
+        self,
+        model,
+        camera: str,
+        width: int = 128,
+        height: int | None = None,
+        *,
+        geom_groups=None,
+        site_groups=None,
+        hide_alpha_below: float | None = None,
+    ) -> None:
         mujoco = import_mujoco()
         height = width if height is None else height
         width, height = check_int("width", width), check_int("height", height)
@@ -113,6 +148,18 @@ class MujocoRGBDCamera:
                 f"image {width}x{height} exceeds the model's offscreen buffer {buffer_w}x{buffer_h}; "
                 "raise <visual><global offwidth=... offheight=...> in the XML"
             )
+        self._scene_option = None
+        if geom_groups is not None or site_groups is not None:
+            self._scene_option = mujoco.MjvOption()
+            if geom_groups is not None:
+                self._scene_option.geomgroup[:] = _group_mask("geom_groups", geom_groups, allow_empty=False)
+            if site_groups is not None:
+                self._scene_option.sitegroup[:] = _group_mask("site_groups", site_groups, allow_empty=True)
+        if hide_alpha_below is not None:
+            hide_alpha_below = check_finite("hide_alpha_below", hide_alpha_below)
+            if not 0.0 < hide_alpha_below <= 1.0:
+                raise ValueError(f"hide_alpha_below must lie in (0, 1] (an rgba alpha), got {hide_alpha_below}")
+        self.hide_alpha_below = hide_alpha_below
         self._mujoco = mujoco
         self.model = model
         self.camera = camera
@@ -144,7 +191,9 @@ class MujocoRGBDCamera:
     def render(self, data) -> SimFrame:
         """Render ``data`` as it stands (call ``mj_forward`` after changing ``qpos``)."""
         mujoco, renderer = self._mujoco, self._renderer
-        renderer.update_scene(data, camera=self.camera_id)
+        renderer.update_scene(data, camera=self.camera_id, scene_option=self._scene_option)
+        if self.hide_alpha_below is not None:
+            _drop_scene_geoms(renderer.scene, lambda geom: geom.rgba[3] < self.hide_alpha_below)
         rgb = renderer.render().copy()
         renderer.enable_depth_rendering()
         depth = renderer.render().astype(np.float32)
@@ -169,6 +218,61 @@ class MujocoRGBDCamera:
     def close(self) -> None:
         """Free the OpenGL context (also done when the camera is garbage collected)."""
         self._renderer.close()
+
+
+def _group_mask(name: str, groups, allow_empty: bool) -> list[int]:
+    """``[0/1] * mjNGROUP`` visibility flags from a collection of group numbers."""
+    mujoco = import_mujoco()
+    count = int(mujoco.mjNGROUP)
+    if isinstance(groups, (str, bytes)) or not hasattr(groups, "__iter__"):
+        raise ValueError(f"{name} must be a collection of group numbers in [0, {count}), got {groups!r}")
+    groups = [check_int(f"{name} entry", g, 0) for g in groups]
+    if any(g >= count for g in groups):
+        raise ValueError(f"{name} must hold group numbers in [0, {count}), got {groups}")
+    if not groups and not allow_empty:
+        raise ValueError(f"{name} must name at least one group (an empty set draws nothing), got {groups}")
+    return [int(g in groups) for g in range(count)]
+
+
+def _drop_scene_geoms(scene, hide) -> None:
+    """Remove the first ``scene.ngeom`` geoms of a ``mujoco.MjvScene`` for which ``hide(geom)`` is true.
+
+    The last kept geoms move into the freed slots (drawing order does not
+    matter to a z-buffer; MuJoCo sorts transparent geoms itself), each with
+    its ``segid`` set to its new slot, as ``mjv_updateScene`` numbers them,
+    so that ``mujoco.Renderer``'s segmentation maps ids back correctly.
+    """
+    n, geoms = scene.ngeom, scene.geoms
+    hidden = [i for i in range(n) if hide(geoms[i])]
+    if not hidden:
+        return
+    kept = n - len(hidden)
+    hidden_set = set(hidden)
+    holes = [i for i in hidden if i < kept]
+    movers = [i for i in range(kept, n) if i not in hidden_set]
+    fields = _geom_fields(type(geoms[0]))
+    for hole, mover in zip(holes, movers, strict=True):
+        source, target = geoms[mover], geoms[hole]
+        for name in fields:
+            value = getattr(source, name)
+            if isinstance(value, np.ndarray):
+                getattr(target, name)[...] = value
+            else:
+                setattr(target, name, value)
+        if target.segid >= 0:
+            target.segid = hole
+    scene.ngeom = kept
+
+
+_GEOM_FIELDS: dict[type, list[str]] = {}
+
+
+def _geom_fields(geom_type: type) -> list[str]:
+    """Every settable field of ``mujoco.MjvGeom`` (read from the binding, so new MuJoCo fields come along)."""
+    if geom_type not in _GEOM_FIELDS:
+        _GEOM_FIELDS[geom_type] = [name for name, value in vars(geom_type).items()
+                                   if isinstance(value, property) and value.fset is not None]
+    return _GEOM_FIELDS[geom_type]
 
 
 def scene_flow(frame_t: SimFrame, frame_t1: SimFrame) -> tuple[np.ndarray, np.ndarray]:
