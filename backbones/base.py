@@ -9,6 +9,11 @@ scene flow::
     prediction.image, prediction.mask              # (B, 3, H, W) splat + (B, 1, H, W) bool
     loss = backbone.loss(prediction, batch)        # MSE in the config's flow units
 
+Actions are in the robot's units: a config with ``action_low`` / ``action_high``
+maps them to ``[-1, 1]`` inside :meth:`FlowBackbone.forward`
+(:mod:`pcflow.data.actions`; a world model normalises once at its own boundary
+and builds its backbone without bounds).
+
 Flow scale lives in the config (``flow_scale``; the paper regresses flow x 100,
 i.e. centimetres): networks produce scaled flow internally, the interface
 always speaks metres, and :meth:`FlowBackbone.loss` compares in scaled units,
@@ -29,6 +34,7 @@ import torch
 from torch import nn
 
 from pcflow._checks import check_int, check_tensor
+from pcflow.data.actions import check_action_bounds, normalize_actions
 from pcflow.data.batch import TransitionBatch
 from pcflow.frames import RGBDFrame
 from pcflow.points import PointCloud
@@ -36,6 +42,7 @@ from pcflow.points import PointCloud
 __all__ = [
     "BackboneConfig",
     "FlowBackbone",
+    "FLOW_LOSSES",
     "FlowPrediction",
     "available_backbones",
     "backbone_config",
@@ -44,6 +51,10 @@ __all__ = [
     "point_errors",
     "register_backbone",
 ]
+
+
+#: stage-1 losses: the paper's MSE over all points, or moving and static points averaged separately
+FLOW_LOSSES = ("mse", "balanced")
 
 
 @dataclass
@@ -75,6 +86,14 @@ class BackboneConfig:
         action_dim: ``A``, the width of the action vectors.
         flow_scale: the network regresses ``flow * flow_scale`` (100: centimetres,
             as in the paper); predictions are returned in metres.
+        action_low, action_high: ``A`` floats each: actions in ``[low, high]`` are
+            mapped to ``[-1, 1]`` before the network (None: fed raw).
+        loss: ``"mse"`` (the paper: mean over all points) or ``"balanced"``: the
+            mean over moving points (``|f| > moving_threshold_m``) plus the mean
+            over static ones. On a tabletop well under 1 % of the points move, so
+            the plain mean is dominated by the static scene and leaves a long
+            plateau where predicting zero is optimal.
+        moving_threshold_m: what ``"balanced"`` counts as moving, metres per step.
     """
 
     #: the registered name (set by :func:`register_backbone`).
@@ -86,11 +105,20 @@ class BackboneConfig:
 
     action_dim: int = 2
     flow_scale: float = 100.0
+    action_low: tuple[float, ...] | None = None
+    action_high: tuple[float, ...] | None = None
+    loss: str = "mse"
+    moving_threshold_m: float = 1e-3
 
     def __post_init__(self) -> None:
         self.action_dim = check_int("action_dim", self.action_dim)
         if not self.flow_scale > 0:
             raise ValueError(f"flow_scale must be > 0, got {self.flow_scale!r}")
+        self.action_low, self.action_high = check_action_bounds(self.action_low, self.action_high, self.action_dim)
+        if self.loss not in FLOW_LOSSES:
+            raise ValueError(f"loss must be one of {FLOW_LOSSES}, got {self.loss!r}")
+        if not self.moving_threshold_m >= 0:
+            raise ValueError(f"moving_threshold_m must be >= 0, got {self.moving_threshold_m!r}")
 
     def build(self) -> FlowBackbone:
         """A freshly initialised module (seed torch's RNG first for a reproducible init)."""
@@ -121,7 +149,7 @@ class FlowBackbone(nn.Module):
 
         Args:
             frame: frame t, ``B`` samples of ``H x W``.
-            actions: ``(B, A)`` float, ``A = config.action_dim``.
+            actions: ``(B, A)`` float, ``A = config.action_dim``, in the robot's units.
             points: frame t's cloud, camera frame, with ``pixel_idx`` (needed to
                 splat). Default ``frame.to_points()``. Any subset of the frame's
                 pixels (in any order within each cloud) is fine.
@@ -130,6 +158,7 @@ class FlowBackbone(nn.Module):
             a :class:`FlowPrediction`, flow in metres.
         """
         points = self.check_inputs(frame, actions, points)
+        actions = normalize_actions(actions, self.config.action_low, self.config.action_high)
         flow = self.predict_scaled(frame, actions, points) / self.config.flow_scale
         points = points.with_attributes(flow=flow)
         image, mask = points.splat("flow")
@@ -155,12 +184,20 @@ class FlowBackbone(nn.Module):
         return points
 
     def loss(self, prediction: FlowPrediction, batch: TransitionBatch) -> torch.Tensor:
-        """MSE between predicted and ground-truth flow, in scaled units, over the
-        predicted points whose pixel has ``batch.flow_valid``. A scalar tensor."""
+        """The config's flow loss in scaled units over the predicted points whose
+        pixel has ``batch.flow_valid``: the MSE, or for ``"balanced"`` the MSE of
+        the moving points plus that of the static ones (the static term alone
+        when no point moves). A scalar tensor."""
         error, valid = point_errors(prediction, batch)
         if not bool(valid.any()):
             raise ValueError("no predicted point has valid ground-truth flow")
-        return (error[valid] * self.config.flow_scale).square().mean()
+        squared = (error[valid] * self.config.flow_scale).square().sum(dim=1) / 3
+        if self.config.loss == "mse":
+            return squared.mean()
+        target = (prediction.flow.detach() - error.detach())[valid]
+        moving = target.norm(dim=1) > self.config.moving_threshold_m
+        static = squared[~moving].mean() if bool((~moving).any()) else squared.new_zeros(())
+        return static + (squared[moving].mean() if bool(moving.any()) else 0.0)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

@@ -9,6 +9,7 @@ import torch
 from backbones.base import FlowBackbone, point_errors
 from pcflow._checks import check_int
 from pcflow.data.batch import TransitionBatch, cycle_batches
+from pcflow.metrics import FlowErrors
 
 __all__ = ["evaluate_backbone", "optimise", "train_backbone"]
 
@@ -22,18 +23,26 @@ def optimise(
     lr: float = 1e-4,
     weight_decay: float = 1e-2,
     grad_clip_norm: float | None = 1.0,
+    warmup_steps: int = 0,
+    on_step: Callable[[int, dict[str, float]], None] | None = None,
 ) -> list[dict[str, float]]:
     """AdamW on ``step_losses(batch)["loss"]`` for ``steps`` steps; every step's losses as floats.
 
     The one small in-process training loop of pcflow (``pcflow train`` is the
     resumable, distributed job). ``batches``: a list or DataLoader is cycled
     until ``steps``; a one-shot iterator is read once (training stops early
-    when it ends).
+    when it ends). ``warmup_steps``: the learning rate rises linearly from
+    ``lr / warmup_steps`` to ``lr`` over these steps, then stays constant.
+    ``on_step(step, losses)`` runs after every update (step counts from 1),
+    e.g. to evaluate a learning curve.
     """
     steps = check_int("steps", steps)
+    warmup_steps = check_int("warmup_steps", warmup_steps, 0)
     if not lr > 0:
         raise ValueError(f"lr must be > 0, got {lr!r}")
     optimizer = torch.optim.AdamW(parameters, lr=lr, weight_decay=weight_decay)
+    schedule = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: min(1.0, (s + 1) / warmup_steps) if warmup_steps else 1.0)
     history: list[dict[str, float]] = []
     for batch in cycle_batches(batches):
         if len(history) == steps:
@@ -44,7 +53,10 @@ def optimise(
         if grad_clip_norm is not None:
             torch.nn.utils.clip_grad_norm_(parameters, grad_clip_norm)
         optimizer.step()
+        schedule.step()
         history.append({k: float(v.detach()) for k, v in losses.items()})
+        if on_step is not None:
+            on_step(len(history), history[-1])
     return history
 
 
@@ -56,6 +68,8 @@ def train_backbone(
     weight_decay: float = 1e-2,
     grad_clip_norm: float | None = 1.0,
     seed: int = 0,
+    warmup_steps: int = 0,
+    on_step: Callable[[int, dict[str, float]], None] | None = None,
 ) -> list[float]:
     """Train ``backbone`` in place on ``backbone.loss`` (flow MSE in its config's units) with AdamW.
 
@@ -68,6 +82,7 @@ def train_backbone(
         grad_clip_norm: clip the global gradient norm (None: no clipping).
         seed: seeds torch's RNG for the run (restored afterwards), so a run is
             reproducible given the backbone's initial weights.
+        warmup_steps, on_step: see :func:`optimise`.
 
     Returns:
         the loss of every step (scaled units, e.g. cm^2 for ``flow_scale=100``).
@@ -78,36 +93,39 @@ def train_backbone(
         torch.manual_seed(seed)
         history = optimise(list(backbone.parameters()),
                            lambda batch: {"loss": backbone.loss(backbone(batch.frame, batch.actions), batch)},
-                           batches, steps, device, lr=lr, weight_decay=weight_decay, grad_clip_norm=grad_clip_norm)
+                           batches, steps, device, lr=lr, weight_decay=weight_decay, grad_clip_norm=grad_clip_norm,
+                           warmup_steps=warmup_steps, on_step=on_step)
     return [row["loss"] for row in history]
 
 
 @torch.no_grad()
-def evaluate_backbone(backbone: FlowBackbone, batches: Iterable[TransitionBatch]) -> dict[str, float]:
-    """Flow errors over ``batches`` (one pass), averaged over all points with valid ground truth.
+def evaluate_backbone(backbone: FlowBackbone, batches: Iterable[TransitionBatch],
+                      moving_threshold_m: float | None = None) -> dict[str, float]:
+    """Flow errors over ``batches`` (one pass), pooled over the points with valid ground truth.
 
-    Returns ``{"epe_m", "zero_flow_epe_m", "mse_scaled", "zero_flow_mse_scaled"}``:
-    the mean end-point error ``|f_hat - f|`` in metres and the loss's MSE (scaled
-    units), each also for predicting no motion.
+    Returns :meth:`pcflow.metrics.FlowErrors.summary` (``epe_m``,
+    ``epe_moving_m``, ``epe_static_m``, the zero-flow EPE of each,
+    ``moving_ratio``, point counts; metres) plus ``mse_scaled`` and
+    ``zero_flow_mse_scaled``: the plain MSE in the loss's scaled units, for the
+    model and for predicting no motion. ``moving_threshold_m`` defaults to the
+    backbone config's.
     """
     device = next(backbone.parameters()).device
     was_training = backbone.training
     backbone.eval()
     scale = backbone.config.flow_scale
-    epe = zero = squared = zero_squared = 0.0
-    count = 0
+    errors = FlowErrors(backbone.config.moving_threshold_m if moving_threshold_m is None else moving_threshold_m)
+    squared = zero_squared = 0.0
     for batch in batches:
         batch = batch.to(device)
         prediction = backbone(batch.frame, batch.actions)
         error, valid = point_errors(prediction, batch)
-        error, target = error[valid], (prediction.flow - error)[valid]
-        epe += float(error.norm(dim=1).sum())
-        zero += float(target.norm(dim=1).sum())
-        squared += float((error * scale).square().mean(dim=1).sum())
-        zero_squared += float((target * scale).square().mean(dim=1).sum())
-        count += int(valid.sum())
+        target = prediction.flow - error
+        errors.update(prediction.flow, target, valid)
+        squared += float((error[valid] * scale).square().mean(dim=1).sum())
+        zero_squared += float((target[valid] * scale).square().mean(dim=1).sum())
     backbone.train(was_training)
-    if count == 0:
+    summary = errors.summary()
+    if summary["points"] == 0:
         raise ValueError("no batch with valid ground-truth flow")
-    return {"epe_m": epe / count, "zero_flow_epe_m": zero / count,
-            "mse_scaled": squared / count, "zero_flow_mse_scaled": zero_squared / count}
+    return {**summary, "mse_scaled": squared / summary["points"], "zero_flow_mse_scaled": zero_squared / summary["points"]}

@@ -5,10 +5,15 @@ Writes to ``out``:
 * ``runs/<variant>_s<seed>/``: each training run and its ``eval/`` report
   (``eval_reversed/`` for the reversed-flow experiment on FlowDreamer);
 * ``results.md`` / ``results.json``: the paper's table (mean ± standard
-  deviation over seeds), the correlation of the flow end-point error with
-  PSNR / SSIM (LPIPS when given) over all evaluated windows of the variants
-  with a flow stage, and the reversed-flow experiment;
-* ``flow_vs_image.png``: the scatter plot of that correlation.
+  deviation over seeds, with the moving-region PSNR and the moving-point EPE
+  beside its zero-flow ratio), the correlation of the flow end-point error
+  with PSNR / SSIM over all evaluated windows of the variants with a flow
+  stage (and of the moving-point EPE with the moving-region PSNR), and the
+  reversed-flow experiment;
+* ``flow_vs_image.png``: the scatter plot of that correlation;
+* ``learning_curves.png``: teacher-forced next-frame PSNR on the moving region
+  (and the moving-point flow error) on held-out ``val`` transitions against the
+  training step, per variant (mean and range over seeds), beside copying the frame.
 
 Finished runs are skipped, so an interrupted ablation resumes by re-running
 the same command (an interrupted training run resumes from its checkpoint).
@@ -25,9 +30,16 @@ from typing import Any, Literal
 
 import numpy as np
 
-from pcflow.evaluate import EvalConfig, copy_frame_baseline, evaluate, markdown_table
+from pcflow.evaluate import (
+    COPY_FRAME_NAME,
+    EvalConfig,
+    copy_frame_baseline,
+    evaluate,
+    markdown_table,
+    score_next_frame,
+)
 from pcflow.io import atomic_write_bytes
-from pcflow.metrics import FeatureMetricPaths, pearson_r
+from pcflow.metrics import MOVING_THRESHOLD_M, FeatureMetricPaths, pearson_r
 from pcflow.train import TrainConfig, train
 
 __all__ = ["AblationConfig", "ablate"]
@@ -56,7 +68,12 @@ class AblationConfig:
         steps: diffusion-stage optimiser steps per run (SepTrain first trains its flow stage ``stage1_steps``).
         stage1_steps: SepTrain's flow-only steps (0: ``steps``).
         batch_size: samples per step.
-        lr: AdamW learning rate (above the paper's 1e-4 because a CPU budget is a few hundred steps).
+        lr: AdamW learning rate (above the paper's 1e-4 because a CPU budget is a few thousand steps).
+        warmup_steps: linear learning-rate warm-up.
+        time_budget_s: also cap each run's training at this many seconds (0: steps only), to
+            compare variants at equal wall-clock as well as at equal steps.
+        context_noise_max, context_noise_sample: stage 2's context-frame noise augmentation
+            (see ``pcflow train``).
         size: model size preset.
         window: rollout window of the evaluation.
         num_inference_steps: sampler steps in the evaluation.
@@ -64,6 +81,8 @@ class AblationConfig:
         eval_batch_size: windows rolled out together.
         reversed_flow: also evaluate FlowDreamer with the negated flow fed to stage 2.
         threads: torch CPU threads (1 avoids oversubscribing a shared CPU; 0: torch's default).
+        curve_points: learning-curve points per run (teacher-forced scores on ``val``).
+        curve_transitions: ``val`` transitions each learning-curve point scores.
         aggregate_only: do not train or evaluate; tabulate the runs that are finished.
         metrics: local weights of the learned metrics (LPIPS etc.), if any.
     """
@@ -81,6 +100,10 @@ class AblationConfig:
     stage1_steps: int = 0
     batch_size: int = 4
     lr: float = 1e-3
+    warmup_steps: int = 100
+    time_budget_s: float = 0.0
+    context_noise_max: float = 0.0
+    context_noise_sample: float = 0.0
     size: Literal["tiny", "small"] = "small"
     window: int = 15
     num_inference_steps: int = 10
@@ -88,6 +111,8 @@ class AblationConfig:
     eval_batch_size: int = 8
     reversed_flow: bool = True
     threads: int = 1
+    curve_points: int = 10
+    curve_transitions: int = 32
     aggregate_only: bool = False
     metrics: FeatureMetricPaths = field(default_factory=FeatureMetricPaths)
 
@@ -121,11 +146,15 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
         return json.loads(done.read_text())
     if config.aggregate_only:
         return None
+    curve, on_step = _learning_curve(config, seed)
     start = time.perf_counter()
     result = train(TrainConfig(data=config.data, out=run, preset=variant, size=config.size, steps=config.steps,
                                batch_size=config.batch_size, lr=config.lr, stage1_steps=config.stage1_steps, seed=seed,
+                               warmup_steps=config.warmup_steps, time_budget_s=config.time_budget_s,
+                               context_noise_max=config.context_noise_max,
+                               context_noise_sample=config.context_noise_sample,
                                checkpoint_every=max(1, config.steps // 4), log_every=max(1, config.steps // 20),
-                               tensorboard=False))
+                               tensorboard=False), step_callback=on_step)
     train_s = time.perf_counter() - start
 
     def eval_config(name: str, reverse: bool) -> EvalConfig:
@@ -135,12 +164,74 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
                           metrics=config.metrics)
 
     metrics = evaluate(eval_config("eval", False))
-    record = {"variant": variant, "seed": seed, "train_seconds": train_s,
-              "samples_per_second": result.samples_per_second, "metrics": metrics}
+    record = {"variant": variant, "seed": seed, "train_seconds": train_s, "steps": result.step,
+              "samples_per_second": result.samples_per_second, "metrics": metrics, "curve": curve}
     if config.reversed_flow and variant == "flowdreamer":
         record["reversed"] = evaluate(eval_config("eval_reversed", True))
     atomic_write_bytes(done, json.dumps(record, default=str).encode())
     return record
+
+
+def _learning_curve(config: AblationConfig, seed: int):
+    """``(rows, step_callback)``: the callback appends :func:`score_next_frame` rows on fixed ``val``
+    transitions ``curve_points`` times in a run (a resumed run has the rows of its last invocation)."""
+    from pcflow.data.datasets import TransitionDataset
+
+    rows: list[dict[str, Any]] = []
+    if not config.curve_points:
+        return rows, None
+    held_out = TransitionDataset(config.data, "val")
+    if len(held_out) == 0:
+        raise ValueError(f"{config.data} has no val transitions for the learning curves (set curve_points=0)")
+    batch = held_out.collate([held_out[i] for i in range(min(config.curve_transitions, len(held_out)))])
+    every = max(1, config.steps // config.curve_points)
+
+    def on_step(step: int, model, _batch, losses: dict[str, float]) -> None:
+        if step % every == 0 or step == config.steps:
+            rows.append({"step": step, "loss": losses["loss"],
+                         **score_next_frame(model, batch, seed=seed, num_inference_steps=config.num_inference_steps,
+                                            scheduler=config.scheduler)})
+
+    return rows, on_step
+
+
+def _plot_curves(path: Path, records: dict[str, list[dict]]) -> None:
+    """Moving-region PSNR and moving-point EPE ratio vs step: mean over seeds, shaded min..max."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=120)
+    copy_level = []
+    for variant in (v for v in ORDER if v in records):
+        curves = [r.get("curve") or [] for r in records[variant]]
+        steps = sorted(set.intersection(*[{row["step"] for row in c} for c in curves])) if all(curves) else []
+        if not steps:
+            continue
+        for axis, key in zip(axes, ("psnr_moving", "flow_moving_ratio")):
+            table = np.array([[next(row.get(key) for row in c if row["step"] == s) or np.nan for s in steps]
+                              for c in curves], dtype=float)
+            if np.isnan(table).all():
+                continue
+            axis.plot(steps, np.nanmean(table, 0), label=f"{NAMES[variant]} (n={len(curves)})")
+            axis.fill_between(steps, np.nanmin(table, 0), np.nanmax(table, 0), alpha=0.2)
+        copy_level += [row["copy_frame_psnr_moving"] for c in curves for row in c if row.get("copy_frame_psnr_moving")]
+    if copy_level:
+        axes[0].axhline(float(np.mean(copy_level)), color="k", linestyle="--", label="copy frame t")
+    axes[1].axhline(1.0, color="k", linestyle="--", label="zero flow")
+    for axis, label in zip(axes, ("t+1 PSNR on the moving region (dB), val", "moving-point EPE / zero flow, val")):
+        axis.set_xlabel("training step")
+        axis.set_ylabel(label)
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=7)
+    figure.tight_layout()
+    import io
+
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png")
+    plt.close(figure)
+    atomic_write_bytes(path, buffer.getvalue())
 
 
 def _mean_std(values: list[float | None]) -> tuple[float | None, float | None]:
@@ -197,7 +288,8 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
     table_rows, spreads, summary = [], {}, {}
     for variant in (v for v in ORDER if v in records):
         runs = [r["metrics"] for r in records[variant]]
-        keys = ("psnr", "ssim", "flow_epe_cm", "lpips", "fid", "fvd", "dinov2", "clip")
+        keys = ("psnr", "psnr_moving", "ssim", "ssim_moving", "flow_epe_cm", "flow_epe_moving_cm",
+                "zero_flow_epe_moving_cm", "flow_moving_ratio", "lpips", "fid", "fvd", "dinov2", "clip")
         stats = {k: _mean_std([m.get(k) for m in runs]) for k in keys}
         name = f"{NAMES[variant]} (n={len(runs)})"
         table_rows.append((name, {k: v[0] for k, v in stats.items()}))
@@ -208,11 +300,13 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
                             "train_seconds": _mean_std([r["train_seconds"] for r in records[variant]])[0]}
 
     copy = copy_frame_baseline(config.data, config.window)
-    table_rows.append(("Copy the context frame (reference)", {"psnr": copy["psnr"], "ssim": copy["ssim"]}))
+    table_rows.append((COPY_FRAME_NAME, {k: copy[k] for k in ("psnr", "psnr_moving", "ssim")}))
     summary["copy_context_frame"] = copy
 
-    # correlation over every evaluated window of the variants that predict flow
+    # correlation over every evaluated window of the variants that predict flow; on moving points the
+    # per-window moving-point EPE against the moving-region PSNR (windows where either is undefined left out)
     points: dict[str, tuple[list[float], list[float], list[float]]] = {}
+    moving_epe, moving_psnr = [], []
     for variant in (v for v in ("flowdreamer", "septrain", "minknet") if v in records):
         epe, p, s = [], [], []
         for record in records[variant]:
@@ -222,30 +316,45 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
                     epe.append(100 * e)
                     p.append(pv)
                     s.append(sv)
+            # runs evaluated before the moving-point metrics existed have no such entries
+            for e, pv in zip(window.get("flow_epe_moving", []), window.get("psnr_moving", [])):
+                if e is not None and pv is not None:
+                    moving_epe.append(100 * e)
+                    moving_psnr.append(pv)
         points[variant] = (epe, p, s)
     all_epe = [e for v in points.values() for e in v[0]]
     correlation = {"psnr": pearson_r(np.array(all_epe), np.array([x for v in points.values() for x in v[1]])),
                    "ssim": pearson_r(np.array(all_epe), np.array([x for v in points.values() for x in v[2]])),
-                   "windows": len(all_epe)}
+                   "windows": len(all_epe),
+                   "psnr_moving": pearson_r(np.array(moving_epe), np.array(moving_psnr)),
+                   "windows_moving": len(moving_epe)}
     if points:
         _scatter(config.out / "flow_vs_image.png", points, correlation)
+    _plot_curves(config.out / "learning_curves.png", records)
 
     reversed_rows = []
     if "flowdreamer" in records and all("reversed" in r for r in records["flowdreamer"]):
         forward = [r["metrics"] for r in records["flowdreamer"]]
         backward = [r["reversed"] for r in records["flowdreamer"]]
         for label, runs in (("FlowDreamer, predicted flow", forward), ("FlowDreamer, reversed flow", backward)):
-            reversed_rows.append((label, {k: _mean_std([m[k] for m in runs])[0] for k in ("psnr", "ssim")}))
+            reversed_rows.append((label, {k: _mean_std([m.get(k) for m in runs])[0]
+                                          for k in ("psnr", "psnr_moving", "ssim")}))
     wall = time.perf_counter() - start
 
     lines = [f"# Ablation: {config.task}, {config.image_size}x{config.image_size}, {config.steps} steps x batch "
              f"{config.batch_size}, lr {config.lr:g}, model size {config.size}, seeds {list(config.seeds)}\n",
              f"Test split, {next(iter(records.values()))[0]['metrics']['windows']} rollout windows of {config.window} "
              f"steps from one context frame, {config.scheduler.upper()} {config.num_inference_steps} steps. "
-             "Mean ± sample standard deviation over seeds.\n", markdown_table(table_rows, spreads),
+             "Mean ± sample standard deviation over seeds. PSNR moving: on the pixels that change or move in each "
+             "ground-truth step; EPE moving: on the points whose ground-truth flow exceeds "
+             f"{MOVING_THRESHOLD_M * 1e3:g} mm; EPE / zero flow: that EPE over predicting no motion on the same "
+             "points (1 = no better).\n",
+             markdown_table(table_rows, spreads),
              f"\nFlow error vs image quality over {correlation['windows']} windows (FlowDreamer, SepTrain, MinkNet): "
              f"r(EPE, PSNR) = {correlation['psnr']:.2f}, r(EPE, SSIM) = {correlation['ssim']:.2f} "
-             "(paper: -0.67, -0.82). Scatter: flow_vs_image.png\n"]
+             f"(paper: -0.67, -0.82); on what moves, over {correlation['windows_moving']} windows: "
+             f"r(moving-point EPE, moving-region PSNR) = {correlation['psnr_moving']:.2f}. Scatter: flow_vs_image.png; "
+             "learning curves: learning_curves.png\n"]
     if reversed_rows:
         lines += ["\nReversed-flow experiment (stage 2 fed -flow):\n", markdown_table(reversed_rows)]
     lines.append(f"\nWall time of this invocation: {wall / 60:.1f} min.\n")

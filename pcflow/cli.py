@@ -50,11 +50,12 @@ def info() -> None:
         print(f"{key:<{width}}  {value}")
 
 
-def demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 32, episodes: int = 8,
-         train_steps: int = 400, geometry_only: bool = False) -> None:
-    """The end-to-end demo: collect a push data set, train FlowDreamer briefly, evaluate, write a report folder.
+def demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 64, episodes: int = 40,
+         train_steps: int = 600, compare_vanilla: bool = True, geometry_only: bool = False) -> None:
+    """The end-to-end demo: collect a push data set, train FlowDreamer (and Vanilla beside it), evaluate,
+    write a report folder.
 
-    A few minutes on 2 CPU cores. With --geometry-only: the geometry demo alone
+    About 8 minutes on 2 CPU cores. With --geometry-only: the geometry demo alone
     (ray-cast RGB-D -> point clouds -> ground-truth scene flow -> splatting,
     checked physically against the next frame's depth).
 
@@ -63,7 +64,8 @@ def demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 32, episod
         seed: data, model and sampling seed.
         size: image side in pixels (with --geometry-only, e.g. 128).
         episodes: push episodes to collect.
-        train_steps: FlowDreamer optimiser steps.
+        train_steps: optimiser steps of each model.
+        compare_vanilla: also train Vanilla (no flow stage), in parallel, for comparison.
         geometry_only: run only the geometry demo.
     """
     out = Path(out)
@@ -80,10 +82,9 @@ def demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 32, episod
         return
     from pcflow.demo import run_world_model_demo
 
-    report = run_world_model_demo(out=out, seed=seed, size=size, episodes=episodes, train_steps=train_steps)
-    print((out / "eval" / "metrics.md").read_text())
-    print(f"copying the context frame instead scores {report['copy_frame_psnr']:.2f} dB PSNR / "
-          f"{report['copy_frame_ssim']:.3f} SSIM on the same windows")
+    report = run_world_model_demo(out=out, seed=seed, size=size, episodes=episodes, train_steps=train_steps,
+                                  compare_vanilla=compare_vanilla)
+    print((out / "README.md").read_text())
     print(f"demo finished in {report['wall_seconds'] / 60:.1f} min; report: {out.resolve()} (README.md, "
           f"eval/rollout_00.gif)")
     print(f"inspect the predicted point clouds and flow: pcflow view {out / 'eval' / 'rollouts'}")

@@ -141,74 +141,127 @@ def run_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 128, s
     return report
 
 
-def run_world_model_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 32, episodes: int = 8,
-                         episode_steps: int = 20, train_steps: int = 400, batch_size: int = 4,
-                         lr: float = 1e-3, threads: int = 1, model_size: str = "small") -> dict:
-    """Collect -> train FlowDreamer -> evaluate -> report, in a few minutes on 2 CPU cores.
+def run_world_model_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 64, episodes: int = 40,
+                         episode_steps: int = 20, train_steps: int = 600, batch_size: int = 8,
+                         lr: float = 1e-3, warmup_steps: int = 50, threads: int = 1, model_size: str = "small",
+                         compare_vanilla: bool = True, num_inference_steps: int = 10) -> dict:
+    """Collect -> train FlowDreamer (and Vanilla beside it) -> evaluate -> report, in ~8 minutes on 2 CPU cores.
 
     Args:
-        out: report folder (``data/``, ``run/``, ``eval/``, ``geometry/``, ``report.json``, ``README.md``).
+        out: report folder (``data/``, ``run/``, ``eval/``, ``vanilla/``, ``geometry/``, ``report.json``, ``README.md``).
         seed: data, initialisation, training and sampling.
         size: image side in pixels.
         episodes: push episodes to collect (split 60/10/30 so the test split holds whole rollout windows).
         episode_steps: transitions per episode (the evaluation window is ``min(15, episode_steps)``).
-        train_steps: optimiser steps (a demo budget: the model is far from converged).
+        train_steps: optimiser steps: past stage 1's zero-flow plateau with the default (balanced) flow loss
+            and normalised actions, far from converged.
         batch_size: samples per step.
-        lr: AdamW learning rate (10x the paper's, for the short budget).
-        threads: torch CPU threads (1 avoids oversubscribing a busy CPU; 0: torch's default).
+        lr, warmup_steps: AdamW learning rate (10x the paper's, for the short budget) and its linear warm-up.
+        threads: torch CPU threads per training process (0: torch's default).
         model_size: world-model size preset (``small``: the default of ``pcflow train``).
+        compare_vanilla: also train Vanilla (no flow stage) on the same data and budget, in a second
+            process at the same time, for the "does the flow help" row.
+        num_inference_steps: DDIM steps per predicted frame in the evaluation.
 
     Returns:
         the report (also ``out/report.json``).
     """
     import time
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
 
     from pcflow.data.collect import collect, known_tasks
-    from pcflow.evaluate import EvalConfig, copy_frame_baseline, evaluate
+    from pcflow.evaluate import EvalConfig, evaluate
     from pcflow.train import TrainConfig, train
 
     out = Path(out)
     start = time.perf_counter()
-    if threads:
-        torch.set_num_threads(threads)
     # MuJoCo's push task when it is installed; the ray-cast tabletop (no simulator) otherwise
     task = "push" if "push" in known_tasks() else "raycast-tabletop"
     data = out / "data"
-    print(f"[1/4] collecting {episodes} {task} episodes of {episode_steps} steps at {size}x{size} -> {data}")
+    print(f"[1/4] collecting {episodes} {task} episodes of {episode_steps} steps at {size}x{size} -> {data}", flush=True)
     collect(data, task, episodes, num_steps=episode_steps, seed=seed, workers=2, image_size=size,
-            split_fractions=(0.6, 0.1, 0.3))
-    print(f"[2/4] training FlowDreamer ({model_size}) for {train_steps} steps")
-    trained = train(TrainConfig(data=data, out=out / "run", preset="flowdreamer", size=model_size, steps=train_steps,
-                                batch_size=batch_size, lr=lr, seed=seed, checkpoint_every=max(1, train_steps // 3),
-                                log_every=5, tensorboard=False))
-    print("[3/4] evaluating: rollouts from one context frame on the test episodes")
+            split_fractions=(0.6, 0.1, 0.3), progress=False)
+    variants = {"flowdreamer": out / "run", **({"vanilla": out / "vanilla"} if compare_vanilla else {})}
+    configs = {variant: TrainConfig(data=data, out=run, preset=variant, size=model_size, steps=train_steps,
+                                    batch_size=batch_size, lr=lr, warmup_steps=warmup_steps, seed=seed,
+                                    threads=threads, checkpoint_every=max(1, train_steps // 3), log_every=10,
+                                    progress=False, tensorboard=False)
+               for variant, run in variants.items()}
+    print(f"[2/4] training {' and '.join(configs)} ({model_size}) for {train_steps} steps x batch {batch_size}, "
+          f"{'in parallel processes' if len(configs) > 1 else 'one process'}", flush=True)
+    # one process per variant: each trains single-threaded, so two share two cores without contention
+    with ProcessPoolExecutor(max_workers=len(configs), mp_context=get_context("spawn")) as pool:
+        trained = dict(zip(configs, pool.map(train, configs.values())))
+    print("[3/4] evaluating: rollouts from one context frame on the test episodes", flush=True)
     window = min(15, episode_steps)
-    metrics = evaluate(EvalConfig(ckpt=out / "run", data=data, out=out / "eval", window=window, seed=seed,
-                                  num_inference_steps=10, scheduler="ddim", gifs=2))
-    copy = copy_frame_baseline(data, window)
-    print("[4/4] geometry check: point clouds, ground-truth scene flow, splatting")
+    results = {variant: evaluate(EvalConfig(ckpt=run, data=data, out=run.parent / ("eval" if variant == "flowdreamer"
+                                                                                    else f"eval_{variant}"),
+                                            window=window, seed=seed, num_inference_steps=num_inference_steps,
+                                            scheduler="ddim", gifs=2 if variant == "flowdreamer" else 0))
+               for variant, run in variants.items()}
+    print("[4/4] geometry check: point clouds, ground-truth scene flow, splatting", flush=True)
     geometry = run_demo(out / "geometry", seed=seed, size=64, steps=3)
     wall = time.perf_counter() - start
+    metrics, copy = results["flowdreamer"], results["flowdreamer"]["copy_frame"]
     report = {
-        "task": task, "size": size, "episodes": episodes, "train_steps": train_steps,
-        "train_samples_per_second": trained.samples_per_second,
-        "model_size": model_size, "psnr": metrics["psnr"], "ssim": metrics["ssim"],
-        "flow_epe_cm": metrics["flow_epe_cm"], "copy_frame_psnr": copy["psnr"], "copy_frame_ssim": copy["ssim"],
-        "windows": metrics["windows"], "geometry_median_depth_error_m": geometry["median_depth_error_m"],
+        "task": task, "size": size, "episodes": episodes, "train_steps": train_steps, "batch_size": batch_size,
+        "model_size": model_size, "windows": metrics["windows"],
+        "train_samples_per_second": {v: r.samples_per_second for v, r in trained.items()},
+        "stage1_first_step": {k: metrics[k] for k in ("flow_epe_moving_first_step_cm", "zero_flow_epe_moving_first_step_cm",
+                                                     "flow_moving_ratio_first_step", "flow_epe_static_first_step_cm")},
+        "t+1": {"psnr_moving": {v: r["psnr_moving_per_step"][0] for v, r in results.items()} | {
+                    "copy_frame": copy["psnr_moving_per_step"][0]},
+                "psnr": {v: r["psnr_per_step"][0] for v, r in results.items()} | {"copy_frame": copy["psnr_per_step"][0]}},
+        "window_mean": {v: {k: r[k] for k in ("psnr", "psnr_moving", "ssim")} for v, r in results.items()}
+        | {"copy_frame": {k: copy[k] for k in ("psnr", "psnr_moving", "ssim")}},
+        "geometry_median_depth_error_m": geometry["median_depth_error_m"],
         "wall_seconds": wall,
-        "files": {"eval/metrics.md": "the paper's table", "eval/metrics.json": "all metrics",
+        "files": {"eval/metrics.md": "FlowDreamer's table", "eval/metrics.json": "all metrics",
                   "eval/rollout_00.gif": "GT | prediction | GT flow | predicted flow",
                   "eval/rollouts/": "predicted RGB-D + flow as an episode store (pcflow view)",
-                  "run/log.csv": "training losses", "geometry/": "the geometry demo", "data/": "the collected store"},
+                  "run/log.csv": "training losses and moving-point flow errors", "geometry/": "the geometry demo",
+                  "data/": "the collected store",
+                  **({"eval_vanilla/metrics.md": "Vanilla's table"} if compare_vanilla else {})},
     }
     atomic_write_bytes(out / "report.json", json.dumps(report, indent=2).encode())
-    readme = ["# pcflow demo report\n", f"{episodes} {task} episodes at {size}x{size}; FlowDreamer ({model_size}) trained "
-              f"{train_steps} steps x batch {batch_size}; {metrics['windows']} test window(s) of {window} steps rolled "
-              f"out from one context frame. Wall time {wall / 60:.1f} min.\n",
-              (out / "eval" / "metrics.md").read_text(),
-              f"\nCopying the context frame (\"nothing moves\") scores {copy['psnr']:.2f} dB PSNR / "
-              f"{copy['ssim']:.3f} SSIM on the same windows.\n", "\nFiles:\n",
-              *[f"- `{k}`: {v}" for k, v in report["files"].items()],
-              "\nA demo budget: the model is far from converged; see docs/results.md for the ablation.\n"]
-    atomic_write_bytes(out / "README.md", "\n".join(readme).encode())
+    readme = _demo_readme(report, (out / "eval" / "metrics.md").read_text(), results, window, wall)
+    atomic_write_bytes(out / "README.md", readme.encode())
     return report
+
+
+def _demo_readme(report: dict, metrics_md: str, results: dict, window: int, wall: float) -> str:
+    """The demo's README.md: what stage 1 learnt on moving points, t+1 on the moving region, the tables."""
+    stage1, t1 = report["stage1_first_step"], report["t+1"]
+
+    def dB(value) -> str:
+        return "–" if value is None else f"{value:.2f} dB"
+
+    rows = [f"| {name} | {dB(t1['psnr_moving'].get(key))} | {dB(t1['psnr'].get(key))} | "
+            f"{dB(report['window_mean'][key]['psnr_moving'])} | {dB(report['window_mean'][key]['psnr'])} |"
+            for key, name in (("flowdreamer", "FlowDreamer"), ("vanilla", "Vanilla"), ("copy_frame", "Copy frame t"))
+            if key in t1["psnr"]]
+    ratio = stage1["flow_moving_ratio_first_step"]
+    lines = [
+        "# pcflow demo report\n",
+        f"{report['episodes']} {report['task']} episodes at {report['size']}x{report['size']}; "
+        f"{' and '.join(results)} ({report['model_size']}) trained {report['train_steps']} steps x batch "
+        f"{report['batch_size']}; {report['windows']} test window(s) of {window} steps rolled out from one context "
+        f"frame. Wall time {wall / 60:.1f} min.\n",
+        "## Stage 1: does the predicted flow move what the action moves?\n",
+        "On the test windows' first steps (true context frame), on the points whose ground-truth flow exceeds "
+        f"1 mm: end-point error **{10 * stage1['flow_epe_moving_first_step_cm']:.1f} mm** against "
+        f"{10 * stage1['zero_flow_epe_moving_first_step_cm']:.1f} mm for predicting no motion "
+        f"(ratio **{ratio:.2f}**; 1.0 = nothing learnt). Static points: "
+        f"{10 * stage1['flow_epe_static_first_step_cm']:.2f} mm.\n" if ratio is not None else
+        "No moving point in the test windows.\n",
+        "## Next frames\n",
+        "PSNR on the moving region (the pixels that change or move in each ground-truth step) and on the full "
+        "frame, at t+1 and over the whole window:\n",
+        "| | t+1 moving region | t+1 full frame | window, moving region | window, full frame |",
+        "|---|---|---|---|---|", *rows, "",
+        "FlowDreamer's full table (`eval/metrics.md`):\n", metrics_md,
+        "\nFiles:\n", *[f"- `{k}`: {v}" for k, v in report["files"].items()],
+        "\nA demo budget: the models are far from converged; docs/results.md has the ablation.\n",
+    ]
+    return "\n".join(lines)

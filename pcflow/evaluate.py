@@ -9,8 +9,17 @@ and LPIPS / FID / FVD / DINOv2 / CLIP where local weights are given
 (:class:`~pcflow.metrics.FeatureMetricPaths`). ``gtflow`` is fed the
 ground-truth flow of every step (it is the upper bound, not a world model).
 
+Little of a tabletop frame moves, so full-frame PSNR and all-points EPE mostly
+measure the static scene. Beside them: PSNR / SSIM on the moving region of
+each step (:func:`~pcflow.metrics.moving_region`), the EPE on moving points
+beside the zero-flow EPE on the same points
+(:class:`~pcflow.metrics.FlowErrors`), and the copy-the-context-frame
+reference on the same windows.
+
 Writes to ``out``: ``metrics.json`` (means, per-step PSNR/SSIM, per-window
-values, the episodes used), ``metrics.md`` (the paper's table layout),
+values, the copy-the-frame reference, the episodes used), ``metrics.md`` (the
+paper's table layout with the reference row, and per-step PSNR of the model vs
+copying the frame),
 ``rollout_XX.gif`` and ``.png`` (GT | prediction | GT flow | predicted flow),
 ``flow_legend.png``, and ``rollouts/`` (an episode store of the predicted
 frames, depths and flows: ``pcflow view OUT/rollouts``).
@@ -31,13 +40,24 @@ import numpy as np
 import torch
 
 from pcflow.io import atomic_write_bytes, save_png
-from pcflow.metrics import PSNR_CAP_DB, FeatureMetricPaths, FeatureMetrics, flow_epe, psnr, ssim
+from pcflow.metrics import (
+    PSNR_CAP_DB,
+    FeatureMetricPaths,
+    FeatureMetrics,
+    FlowErrors,
+    masked_psnr,
+    masked_ssim,
+    moving_region,
+    psnr,
+    ssim,
+)
 
-__all__ = ["EvalConfig", "evaluate", "rollout_windows", "markdown_table", "METRIC_COLUMNS"]
+__all__ = ["EvalConfig", "evaluate", "rollout_windows", "markdown_table", "METRIC_COLUMNS", "score_next_frame"]
 
 #: the paper's columns: (key in metrics.json, header, format)
 METRIC_COLUMNS = (
     ("psnr", "PSNR ↑", "{:.2f}"),
+    ("psnr_moving", "PSNR moving ↑", "{:.2f}"),
     ("ssim", "SSIM ↑", "{:.3f}"),
     ("lpips", "LPIPS ↓", "{:.3f}"),
     ("fid", "FID ↓", "{:.1f}"),
@@ -45,7 +65,14 @@ METRIC_COLUMNS = (
     ("dinov2", "DINOv2 L2 ↓", "{:.3f}"),
     ("clip", "CLIP ↑", "{:.3f}"),
     ("flow_epe_cm", "flow EPE (cm) ↓", "{:.2f}"),
+    ("flow_epe_moving_cm", "EPE moving (cm) ↓", "{:.2f}"),
+    ("flow_moving_ratio", "EPE / zero flow (moving) ↓", "{:.2f}"),
 )
+
+#: per predicted frame: full-frame and moving-region PSNR / SSIM
+IMAGE_METRICS = ("psnr", "ssim", "psnr_moving", "ssim_moving")
+
+COPY_FRAME_NAME = "Copy the context frame (reference)"
 
 
 @dataclass
@@ -178,18 +205,121 @@ def _write_rollout_store(root: Path, windows, rollout, split: str) -> None:
         store.write_episode(split, f"{windows.episode_ids[b]}_{windows.starts[b]:04d}", episode, overwrite=True)
 
 
+def _finite_or_none(value) -> float | None:
+    """A float for metrics.json; None where it is undefined (NaN: e.g. no moving pixel or point)."""
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def _flow_valid(windows) -> torch.Tensor:
+    """``(B, L, 1, H, W)`` bool: where each step's ground-truth flow is defined and frame t has depth."""
+    return windows.flow_valid & (windows.depth[:, :-1] > 0)
+
+
+def _moving_regions(windows) -> torch.Tensor:
+    """``(B, L, 1, H, W)`` bool: for predicted frame ``k`` (1 .. L), the moving region of the ground-truth
+    step ``k-1 -> k``."""
+    rgb = windows.rgb
+    regions = moving_region(rgb[:, :-1].flatten(0, 1), rgb[:, 1:].flatten(0, 1), windows.flow.flatten(0, 1),
+                            _flow_valid(windows).flatten(0, 1))
+    return regions.view(windows.flow_valid.shape)
+
+
+def _image_metrics(pred: torch.Tensor, gt: torch.Tensor, regions: torch.Tensor) -> dict[str, torch.Tensor]:
+    """``{key of IMAGE_METRICS: (B, L)}`` for ``(B, L, 3, H, W)`` predicted and ground-truth frames and
+    ``(B, L, 1, H, W)`` moving regions; PSNRs capped at :data:`PSNR_CAP_DB`, NaN where a region is empty."""
+    B, L = gt.shape[:2]
+    pred, gt, regions = pred.flatten(0, 1).clamp(0, 1), gt.flatten(0, 1), regions.flatten(0, 1)
+    values = {"psnr": psnr(pred, gt).clamp(max=PSNR_CAP_DB), "ssim": ssim(pred, gt),
+              "psnr_moving": masked_psnr(pred, gt, regions).clamp(max=PSNR_CAP_DB),
+              "ssim_moving": masked_ssim(pred, gt, regions)}
+    return {key: value.view(B, L) for key, value in values.items()}
+
+
+def _copy_frame_metrics(windows, regions: torch.Tensor) -> dict[str, torch.Tensor]:
+    """:func:`_image_metrics` of predicting "nothing moves": each window's context frame repeated."""
+    gt = windows.rgb[:, 1:]
+    return _image_metrics(windows.rgb[:, :1].expand_as(gt), gt, regions)
+
+
+def _summarise_images(values: dict[str, torch.Tensor]) -> dict[str, Any]:
+    """Means over every window and step, and per-step means (``<key>_per_step``), of ``{key: (N, L)}``;
+    NaNs (empty moving regions) are left out of the means."""
+    means = {key: _finite_or_none(v.nanmean()) for key, v in values.items()}
+    per_step = {f"{key}_per_step": [_finite_or_none(x) for x in v.nanmean(0)] for key, v in values.items()}
+    return {**means, **per_step}
+
+
+def _flow_report(errors: FlowErrors, suffix: str = "") -> dict[str, float | None]:
+    """metrics.json's flow keys (cm) from pooled errors, ``flow_epe{suffix}_cm`` etc.; None where undefined."""
+    summary = errors.summary()
+
+    def cm(metres: float) -> float | None:
+        return _finite_or_none(100 * metres)
+
+    return {f"flow_epe{suffix}_cm": cm(summary["epe_m"]),
+            f"flow_epe_moving{suffix}_cm": cm(summary["epe_moving_m"]),
+            f"flow_epe_static{suffix}_cm": cm(summary["epe_static_m"]),
+            f"zero_flow_epe_moving{suffix}_cm": cm(summary["zero_flow_epe_moving_m"]),
+            f"flow_moving_ratio{suffix}": _finite_or_none(summary["moving_ratio"]),
+            f"flow_moving_fraction{suffix}": summary["points_moving"] / summary["points"] if summary["points"] else None}
+
+
+def _concatenate(batches: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """``{key: (N, L)}`` from window batches of ``{key: (B, L)}``."""
+    return {key: torch.cat([batch[key] for batch in batches]) for key in batches[0]}
+
+
+def _per_step_table(name: str, metrics: dict[str, Any], copy_frame: dict[str, Any]) -> str:
+    """Full-frame and moving-region PSNR of a model vs copying the context frame at steps t+1, t+5, t+L."""
+    length = len(metrics["psnr_per_step"])
+    steps = sorted({1, 5, length} & set(range(1, length + 1)))
+    lines = [f"| Step | {name} PSNR ↑ | Copy PSNR ↑ | {name} PSNR moving ↑ | Copy PSNR moving ↑ |",
+             "|---|---|---|---|---|"]
+    for k in steps:
+        cells = [source[key][k - 1] for key in ("psnr_per_step", "psnr_moving_per_step")
+                 for source in (metrics, copy_frame)]
+        lines.append(f"| t+{k} | " + " | ".join(_format(c, "{:.2f}") for c in cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 @torch.no_grad()
-def copy_frame_baseline(data: str | Path, window: int, split: str = "test") -> dict[str, float]:
-    """PSNR / SSIM of predicting "nothing moves" (the context frame repeated) on the windows :func:`evaluate`
-    rolls out: the level a world model must beat to have learned anything. Also ``windows``, their number."""
+def score_next_frame(model, batch, seed: int = 0, num_inference_steps: int | None = None,
+                     scheduler: str | None = None) -> dict[str, float | None]:
+    """Teacher-forced one-step scores of ``model`` on a :class:`~pcflow.data.batch.TransitionBatch`.
+
+    Cheap enough to call during training (a learning curve) or per sampler
+    setting: full-frame and moving-region PSNR / SSIM of the predicted frame
+    t+1, the same for copying frame t, and (with a stage 1) the moving-point
+    flow EPE and its ratio to zero flow. ``gtflow`` is fed the batch's flow.
+    """
+    device = model.device
+    batch = batch.to(device)
+    flow = batch.flow * batch.flow_valid if model.variant == "gtflow" else None
+    prediction = model.predict(batch.frame, batch.actions, seed=seed, flow=flow,
+                               num_inference_steps=num_inference_steps, scheduler=scheduler)
+    valid = batch.flow_valid & (batch.frame.depth > 0)
+    regions = moving_region(batch.frame.rgb, batch.next_frame.rgb, batch.flow, valid)[:, None]
+    gt = batch.next_frame.rgb[:, None]
+    scores = {key: _finite_or_none(v.nanmean()) for key, v in
+              _image_metrics(prediction.next_rgb[:, None], gt, regions).items()}
+    copy = _image_metrics(batch.frame.rgb[:, None], gt, regions)
+    scores.update({f"copy_frame_{key}": _finite_or_none(v.nanmean()) for key, v in copy.items()})
+    if model.backbone is not None:
+        scores.update(_flow_report(FlowErrors().update(prediction.flow, batch.flow, valid)))
+    return scores
+
+
+@torch.no_grad()
+def copy_frame_baseline(data: str | Path, window: int, split: str = "test") -> dict[str, Any]:
+    """Full-frame and moving-region PSNR / SSIM (means and ``<key>_per_step``) of predicting "nothing moves"
+    (the context frame repeated) on the windows :func:`evaluate` rolls out: the level a world model must beat
+    to have learned anything (as ``copy_frame`` of metrics.json). Also ``windows``, their number."""
     from pcflow.data.datasets import WindowDataset, open_source
 
     dataset = WindowDataset(open_source(data), split, length=window, stride=window)
     windows = dataset.collate([dataset[i] for i in range(len(dataset))])
-    gt = windows.rgb[:, 1:].flatten(0, 1)
-    copy = windows.rgb[:, :1].expand_as(windows.rgb[:, 1:]).flatten(0, 1)
-    return {"psnr": float(psnr(copy, gt).clamp(max=PSNR_CAP_DB).mean()), "ssim": float(ssim(copy, gt).mean()),
-            "windows": len(dataset)}
+    return {**_summarise_images(_copy_frame_metrics(windows, _moving_regions(windows))), "windows": len(dataset)}
 
 
 def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
@@ -218,31 +348,38 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     shutil.rmtree(out / "rollouts", ignore_errors=True)
     features = FeatureMetrics(config.metrics, device) if config.metrics.any else None
     has_stage1 = model.backbone is not None
-    per_window: dict[str, list] = {"episode": [], "start": [], "psnr": [], "ssim": [], "flow_epe": []}
-    per_step_psnr, per_step_ssim, gif_windows = [], [], []
-    first_step_epe = []
+    per_window: dict[str, list] = {key: [] for key in ("episode", "start", *IMAGE_METRICS, "flow_epe",
+                                                       "flow_epe_moving", "zero_flow_epe_moving")}
+    model_batches, copy_batches, region_fractions, gif_windows = [], [], [], []
+    # every evaluated step, and the first step of each window alone (its input frame is the true context
+    # frame: the clean measure of stage 1)
+    flow_errors, first_step_errors = FlowErrors(), FlowErrors()
     for i, begin in enumerate(tqdm(range(0, count, config.batch_size), desc=f"eval {model.variant}", unit="batch")):
         windows = dataset.collate([dataset[j] for j in range(begin, min(begin + config.batch_size, count))])
         rollout = rollout_windows(model, windows, config.seed + i, config.num_inference_steps, config.scheduler,
                                   config.reverse_flow)
         rollout = type(rollout)(*(x.cpu() for x in rollout))
         gt = windows.rgb[:, 1:]
-        B, L = gt.shape[:2]
-        p = psnr(rollout.rgb.flatten(0, 1).clamp(0, 1), gt.flatten(0, 1)).clamp(max=PSNR_CAP_DB).view(B, L)
-        s = ssim(rollout.rgb.flatten(0, 1).clamp(0, 1), gt.flatten(0, 1)).view(B, L)
-        per_step_psnr.append(p)
-        per_step_ssim.append(s)
+        B = gt.shape[0]
+        regions = _moving_regions(windows)
+        values = _image_metrics(rollout.rgb, gt, regions)
+        model_batches.append(values)
+        copy_batches.append(_copy_frame_metrics(windows, regions))
+        region_fractions.append(regions.float().mean((2, 3, 4)))
         if has_stage1:
-            valid = windows.flow_valid & (windows.depth[:, :-1] > 0)
-            e = flow_epe(rollout.flows.flatten(0, 1), windows.flow.flatten(0, 1), valid.flatten(0, 1)).view(B, L)
-            first_step_epe.append(e[:, 0])
+            valid = _flow_valid(windows)
+            flow_errors.update(rollout.flows.flatten(0, 1), windows.flow.flatten(0, 1), valid.flatten(0, 1))
+            first_step_errors.update(rollout.flows[:, 0], windows.flow[:, 0], valid[:, 0])
+            window_flow = [FlowErrors().update(rollout.flows[b], windows.flow[b], valid[b]).summary() for b in range(B)]
         else:
-            e = torch.full((B, L), math.nan)
+            window_flow = [FlowErrors().summary()] * B  # no predicted flow: every flow entry is None
         per_window["episode"] += windows.episode_ids
         per_window["start"] += windows.starts
-        per_window["psnr"] += p.mean(1).tolist()
-        per_window["ssim"] += s.mean(1).tolist()
-        per_window["flow_epe"] += e.nanmean(1).tolist() if has_stage1 else [None] * B
+        for key in IMAGE_METRICS:
+            per_window[key] += [_finite_or_none(v) for v in values[key].nanmean(1)]
+        for key, summary_key in (("flow_epe", "epe_m"), ("flow_epe_moving", "epe_moving_m"),
+                                 ("zero_flow_epe_moving", "zero_flow_epe_moving_m")):
+            per_window[key] += [_finite_or_none(w[summary_key]) for w in window_flow]
         if features is not None:
             features.update(rollout.rgb.clamp(0, 1), gt)
         for b in range(B):
@@ -251,8 +388,8 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
                                     rollout.flows[b], windows.episode_ids[b], windows.starts[b]))
         _write_rollout_store(out / "rollouts", windows, rollout, config.split)
 
-    psnr_steps, ssim_steps = torch.cat(per_step_psnr), torch.cat(per_step_ssim)
-    epe = [v for v in per_window["flow_epe"] if v is not None and not math.isnan(v)]
+    images = _summarise_images(_concatenate(model_batches))
+    copy_frame = {**_summarise_images(_concatenate(copy_batches)), "windows": count}
     flow_max = max([float(g[2].norm(dim=1).max()) for g in gif_windows] + [1e-6])
     files = {}
     for k, (gt, pred, gt_flow, pred_flow, episode, start) in enumerate(gif_windows):
@@ -265,13 +402,13 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     metrics: dict[str, Any] = {
         "name": config.name or model.variant,
         "variant": model.variant,
-        "psnr": float(psnr_steps.mean()),
-        "ssim": float(ssim_steps.mean()),
-        "flow_epe_cm": 100 * float(np.mean(epe)) if epe else None,
-        "flow_epe_first_step_cm": 100 * float(torch.cat(first_step_epe).mean()) if first_step_epe else None,
+        **{key: images[key] for key in IMAGE_METRICS},
+        "moving_region_fraction": float(torch.cat(region_fractions).mean()),
+        **_flow_report(flow_errors),
+        **_flow_report(first_step_errors, "_first_step"),
         **(features.compute() if features is not None else {}),
-        "psnr_per_step": psnr_steps.mean(0).tolist(),
-        "ssim_per_step": ssim_steps.mean(0).tolist(),
+        **{key: value for key, value in images.items() if key.endswith("_per_step")},
+        "copy_frame": copy_frame,
         "windows": count,
         "split": config.split,
         "episodes": sorted(set(per_window["episode"])),
@@ -279,9 +416,14 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
         "per_window": per_window,
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()
                    if k != "metrics"},
-        "files": {**files, "metrics.md": "the paper's table", "flow_legend.png": f"flow colours (max {flow_max:.4f} m)",
+        "files": {**files, "metrics.md": "the paper's table with the copy-the-frame reference; PSNR per step",
+                  "flow_legend.png": f"flow colours (max {flow_max:.4f} m)",
                   "rollouts/": "episode store of the predictions: pcflow view " + str(out / "rollouts")},
     }
     atomic_write_bytes(out / "metrics.json", json.dumps(metrics, indent=2, default=str).encode())
-    atomic_write_bytes(out / "metrics.md", markdown_table([(metrics["name"], metrics)]).encode())
+    report = [markdown_table([(metrics["name"], metrics), (COPY_FRAME_NAME, copy_frame)]),
+              "PSNR per predicted step, full frame and on the moving region (the pixels that change or move in the "
+              "ground-truth step; docs/training.md, 'Metrics on what moves'):\n",
+              _per_step_table(metrics["name"], metrics, copy_frame)]
+    atomic_write_bytes(out / "metrics.md", "\n".join(report).encode())
     return metrics

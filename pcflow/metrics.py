@@ -1,5 +1,9 @@
 """Video-prediction metrics in pure torch: PSNR, SSIM, flow end-point error, Fréchet distance, Pearson r.
 
+Most of a tabletop scene is static, so the image and flow metrics also come restricted to what moves:
+:func:`moving_region` with :func:`masked_psnr` / :func:`masked_ssim`, and :class:`FlowErrors` (moving-point
+EPE beside the zero-flow EPE).
+
 Learned metrics (LPIPS, FID, FVD, DINOv2, CLIP) need weights the user has on
 disk; pcflow never downloads them. :class:`FeatureMetrics` loads them from
 local paths:
@@ -28,7 +32,9 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-__all__ = ["psnr", "ssim", "flow_epe", "frechet_distance", "pearson_r", "FeatureMetrics", "FeatureMetricPaths"]
+__all__ = ["psnr", "ssim", "masked_psnr", "masked_ssim", "flow_epe", "FlowErrors", "MOVING_THRESHOLD_M",
+           "MOVING_COLOR_THRESHOLD", "moving_region", "frechet_distance", "pearson_r", "FeatureMetrics",
+           "FeatureMetricPaths"]
 
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -60,16 +66,10 @@ def _gaussian_window(size: int, sigma: float, device, dtype) -> torch.Tensor:
     return w / w.sum()
 
 
-def ssim(pred: torch.Tensor, target: torch.Tensor, data_range: float = 1.0, sigma: float = 1.5,
-         k1: float = 0.01, k2: float = 0.03) -> torch.Tensor:
-    """Structural similarity per image, ``(B,)``, averaged over channels.
-
-    Gaussian weights (``sigma`` 1.5, window ``2 * round(3.5 sigma) + 1`` = 11),
-    population covariances, statistics only where the whole window fits (a
-    'valid' convolution). This is Wang et al.'s SSIM as in piqa (the paper's
-    implementation) and scikit-image's ``structural_similarity(...,
-    gaussian_weights=True, sigma=1.5, use_sample_covariance=False)``.
-    """
+def _ssim_map(pred: torch.Tensor, target: torch.Tensor, data_range: float, sigma: float, k1: float,
+              k2: float) -> torch.Tensor:
+    """The SSIM map of :func:`ssim`, float64 ``(B, C, H - size + 1, W - size + 1)`` ('valid': only where the
+    whole ``size x size`` window fits, ``size = 2 * round(3.5 sigma) + 1``)."""
     _check_images(pred, target)
     size = 2 * int(3.5 * sigma + 0.5) + 1
     B, C, H, W = pred.shape
@@ -89,8 +89,20 @@ def ssim(pred: torch.Tensor, target: torch.Tensor, data_range: float = 1.0, sigm
     syy = blur(y * y) - mu_y.square()
     sxy = blur(x * y) - mu_x * mu_y
     c1, c2 = (k1 * data_range) ** 2, (k2 * data_range) ** 2
-    s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x.square() + mu_y.square() + c1) * (sxx + syy + c2))
-    return s.flatten(1).mean(1).float()
+    return ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x.square() + mu_y.square() + c1) * (sxx + syy + c2))
+
+
+def ssim(pred: torch.Tensor, target: torch.Tensor, data_range: float = 1.0, sigma: float = 1.5,
+         k1: float = 0.01, k2: float = 0.03) -> torch.Tensor:
+    """Structural similarity per image, ``(B,)``, averaged over channels.
+
+    Gaussian weights (``sigma`` 1.5, window ``2 * round(3.5 sigma) + 1`` = 11),
+    population covariances, statistics only where the whole window fits (a
+    'valid' convolution). This is Wang et al.'s SSIM as in piqa (the paper's
+    implementation) and scikit-image's ``structural_similarity(...,
+    gaussian_weights=True, sigma=1.5, use_sample_covariance=False)``.
+    """
+    return _ssim_map(pred, target, data_range, sigma, k1, k2).flatten(1).mean(1).float()
 
 
 def flow_epe(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -106,6 +118,176 @@ def flow_epe(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> t
     error = (pred - target).norm(dim=1, keepdim=True) * valid
     count = valid.flatten(1).sum(1)
     return torch.where(count > 0, error.flatten(1).sum(1) / count.clamp(min=1), torch.nan)
+
+
+#: A point "moves" when its ground-truth flow exceeds this (metres per step).
+MOVING_THRESHOLD_M = 1e-3
+
+
+class FlowErrors:
+    """Flow end-point errors pooled over many points, split by what moves.
+
+    On a tabletop only a fraction of a percent of the points move, so the
+    all-points EPE mostly measures the static scene (where predicting zero is
+    right); the *moving-point* EPE (``|f| > moving_threshold_m``) is the number
+    that says whether a model learnt the dynamics, and it is only readable
+    beside the zero-flow baseline on the same points (``moving_ratio``, 1 = no
+    better than predicting no motion). Sums are pooled over points, so batches
+    of any size add up to the same result as one large batch.
+
+    Usage::
+
+        errors = FlowErrors()
+        errors.update(pred_flow, gt_flow, valid)      # (N, 3) points, or (B, 3, H, W) images + (B, 1, H, W)
+        errors.summary()   # {"epe_m", "epe_moving_m", "epe_static_m", "zero_flow_epe_moving_m", "moving_ratio", ...}
+    """
+
+    KEYS = ("all", "moving", "static")
+
+    def __init__(self, moving_threshold_m: float = MOVING_THRESHOLD_M) -> None:
+        if not moving_threshold_m >= 0:
+            raise ValueError(f"moving_threshold_m must be >= 0, got {moving_threshold_m!r}")
+        self.moving_threshold_m = float(moving_threshold_m)
+        self.error = dict.fromkeys(self.KEYS, 0.0)
+        self.zero = dict.fromkeys(self.KEYS, 0.0)
+        self.count = dict.fromkeys(self.KEYS, 0)
+
+    @torch.no_grad()
+    def update(self, pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None) -> FlowErrors:
+        """Add points: ``pred``/``target`` ``(N, 3)`` with ``valid`` ``(N,)``, or flow images
+        ``(B, 3, H, W)`` with ``valid`` ``(B, 1, H, W)`` (None: every point/pixel). Returns ``self``."""
+        if pred.shape != target.shape or pred.ndim not in (2, 4) or pred.shape[1] != 3:
+            raise ValueError(f"pred and target must be (N, 3) points or (B, 3, H, W) images of one shape, "
+                             f"got {tuple(pred.shape)} and {tuple(target.shape)}")
+        if pred.ndim == 4:
+            pred, target = pred.permute(0, 2, 3, 1).reshape(-1, 3), target.permute(0, 2, 3, 1).reshape(-1, 3)
+            valid = None if valid is None else valid.reshape(-1)
+        if valid is not None and valid.shape != pred.shape[:1]:
+            raise ValueError(f"valid must have one entry per point ({pred.shape[0]}), got {tuple(valid.shape)}")
+        target = target.to(pred)
+        error, magnitude = (pred - target).norm(dim=1).double(), target.norm(dim=1).double()
+        keep = torch.isfinite(error) & torch.isfinite(magnitude)
+        if valid is not None:
+            keep &= valid.to(torch.bool)
+        moving = magnitude > self.moving_threshold_m
+        for key, mask in (("all", keep), ("moving", keep & moving), ("static", keep & ~moving)):
+            self.error[key] += float(error[mask].sum())
+            self.zero[key] += float(magnitude[mask].sum())
+            self.count[key] += int(mask.sum())
+        return self
+
+    def summary(self) -> dict[str, float]:
+        """Mean EPEs (metres) on all, moving and static points, the zero-flow EPE on each, their ratios
+        and the point counts; NaN where no point of a kind was seen."""
+        out: dict[str, float] = {}
+        for key in self.KEYS:
+            n = self.count[key]
+            suffix = "" if key == "all" else f"_{key}"
+            out[f"epe{suffix}_m"] = self.error[key] / n if n else math.nan
+            out[f"zero_flow_epe{suffix}_m"] = self.zero[key] / n if n else math.nan
+            out[f"points{suffix}"] = n
+        zero_moving = out["zero_flow_epe_moving_m"]
+        out["moving_ratio"] = out["epe_moving_m"] / zero_moving if zero_moving > 0 else math.nan
+        return out
+
+
+#: Frames t and t+1 "differ" at a pixel when one of its channels changes by more than this (images in
+#: ``[0, 1]``): about 10 of 255 levels, above 8-bit quantisation and the few levels of render / sensor
+#: noise, below the contrast of an object against the table.
+MOVING_COLOR_THRESHOLD = 0.04
+
+
+def moving_region(rgb_prev: torch.Tensor, rgb_next: torch.Tensor, flow: torch.Tensor | None = None,
+                  flow_valid: torch.Tensor | None = None, color_threshold: float = MOVING_COLOR_THRESHOLD,
+                  moving_threshold_m: float = MOVING_THRESHOLD_M, dilation: int = 2) -> torch.Tensor:
+    """The pixels of frame t+1 where something moved during the step t -> t+1, ``(B, 1, H, W)`` bool.
+
+    A pixel belongs to the region where
+
+    * the ground-truth frames differ, ``max_c |rgb_next - rgb_prev| > color_threshold``: the object's new
+      location and the background it uncovers, wherever they contrast with what was there before;
+    * or frame t's ground-truth flow exceeds ``moving_threshold_m`` (where ``flow_valid``): the object's
+      old location, also where it has the colour of what replaces it;
+
+    grown by ``dilation`` pixels (a ``2 * dilation + 1`` square max-pool), so that the region holds the
+    edges a slightly misplaced prediction gets wrong. No segmentation is needed (real robot data has none).
+    Pixels of t and t+1 are compared in place, as from a fixed camera; a moving camera changes most of
+    the frame, which then counts as moving.
+
+    Args:
+        rgb_prev, rgb_next: ``(B, C, H, W)`` ground-truth frames t and t+1 in ``[0, 1]``.
+        flow: ``(B, 3, H, W)`` ground-truth scene flow of frame t (metres), or None (colours only).
+        flow_valid: ``(B, 1, H, W)`` bool, where ``flow`` is defined (None: everywhere).
+        color_threshold: per-channel change that counts as a difference.
+        moving_threshold_m: flow magnitude that counts as motion (:data:`MOVING_THRESHOLD_M`, as
+            :class:`FlowErrors`).
+        dilation: pixels the region is grown by (0: not grown).
+    """
+    _check_images(rgb_prev, rgb_next)
+    B, _, H, W = rgb_prev.shape
+    if flow is not None and flow.shape != (B, 3, H, W):
+        raise ValueError(f"flow must be (B, 3, H, W) = {(B, 3, H, W)}, got {tuple(flow.shape)}")
+    if flow_valid is not None and flow is None:
+        raise ValueError("flow_valid was given without flow")
+    if flow_valid is not None and flow_valid.shape != (B, 1, H, W):
+        raise ValueError(f"flow_valid must be (B, 1, H, W) = {(B, 1, H, W)}, got {tuple(flow_valid.shape)}")
+    if not color_threshold >= 0 or not moving_threshold_m >= 0:
+        raise ValueError(f"color_threshold and moving_threshold_m must be >= 0, got {color_threshold!r} and "
+                         f"{moving_threshold_m!r}")
+    if isinstance(dilation, bool) or not isinstance(dilation, int) or dilation < 0:
+        raise ValueError(f"dilation must be an integer >= 0, got {dilation!r}")
+    region = (rgb_next - rgb_prev).abs().amax(1, keepdim=True) > color_threshold
+    if flow is not None:
+        moved = flow.norm(dim=1, keepdim=True) > moving_threshold_m
+        if flow_valid is not None:
+            moved &= flow_valid.to(torch.bool)
+        region |= moved
+    if dilation:
+        region = F.max_pool2d(region.float(), 2 * dilation + 1, stride=1, padding=dilation) > 0
+    return region
+
+
+def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of ``(B, C, h, w)`` values over the pixels of a ``(B, 1, h, w)`` bool mask and the channels,
+    float64 ``(B,)``; NaN where the mask is empty."""
+    weights = mask.to(values.dtype)
+    count = weights.flatten(1).sum(1) * values.shape[1]
+    total = (values * weights).flatten(1).sum(1)
+    return torch.where(count > 0, total / count.clamp(min=1), torch.nan)
+
+
+def _check_mask(mask: torch.Tensor, images: torch.Tensor) -> None:
+    B, _, H, W = images.shape
+    if mask.shape != (B, 1, H, W) or mask.dtype != torch.bool:
+        raise ValueError(f"mask must be a (B, 1, H, W) = {(B, 1, H, W)} bool tensor, got {tuple(mask.shape)} "
+                         f"{mask.dtype}")
+
+
+def masked_psnr(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, data_range: float = 1.0
+                ) -> torch.Tensor:
+    """PSNR (dB) over the pixels of ``mask`` only, ``(B,)``: the MSE is averaged over the masked pixels
+    and the channels. ``pred``, ``target`` ``(B, C, H, W)``, ``mask`` ``(B, 1, H, W)`` bool; an image
+    with an empty mask gives NaN, an exact one ``inf`` (as :func:`psnr`)."""
+    _check_images(pred, target)
+    _check_mask(mask, pred)
+    mse = _masked_mean((pred.double() - target.double()).square(), mask)
+    return (10.0 * torch.log10(data_range**2 / mse)).float()
+
+
+def masked_ssim(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, data_range: float = 1.0,
+                sigma: float = 1.5, k1: float = 0.01, k2: float = 0.03) -> torch.Tensor:
+    """Mean of :func:`ssim`'s map over the pixels of ``mask``, ``(B,)``, averaged over channels.
+
+    The map is 'valid' (``size - 1`` pixels smaller than the image), so the ``(B, 1, H, W)`` bool mask is
+    centre-cropped by ``(size - 1) / 2`` on each side to match it: each map value is the SSIM of the
+    window centred on that pixel. NaN where the cropped mask is empty.
+    """
+    _check_images(pred, target)
+    _check_mask(mask, pred)
+    similarity = _ssim_map(pred, target, data_range, sigma, k1, k2)
+    border = (pred.shape[-1] - similarity.shape[-1]) // 2
+    cropped = mask[..., border : pred.shape[-2] - border, border : pred.shape[-1] - border]
+    return _masked_mean(similarity, cropped).float()
 
 
 def frechet_distance(features_a: torch.Tensor, features_b: torch.Tensor) -> float:

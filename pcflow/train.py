@@ -80,6 +80,16 @@ class TrainConfig:
         warmup_steps: linear warm-up steps before the constant rate (0: constant from the start, as the paper).
         grad_clip_norm: global gradient-norm clip (0: none).
         alpha: weight of the flow loss in ``L_diff + alpha L_flow``.
+        flow_loss: stage 1's loss: ``balanced`` (moving and static points averaged
+            separately; leaves the zero-flow plateau much sooner) or ``mse`` (the paper).
+        action_normalization: how actions are mapped to ``[-1, 1]`` inside the model:
+            ``bounds`` (the task's bounds recorded in the data, else the training
+            actions' min/max), ``data`` (training min/max) or ``none`` (raw, the
+            official code). The bounds are saved with the model.
+        context_noise_max: context-frame noise augmentation of stage 2 (the
+            largest noise level on the context latent; 0: off, the paper). Keeps
+            autoregressive rollouts from drifting (docs/world_model.md).
+        context_noise_sample: the fixed context-noise level when sampling.
         stage1_steps: SepTrain's flow-only steps before the diffusion stage (0: same as ``steps``).
         seed: model initialisation, data order and diffusion noise.
         precision: ``auto`` = bf16 autocast on CUDA, fp32 elsewhere.
@@ -93,6 +103,9 @@ class TrainConfig:
         resume: continue from ``out/checkpoints/latest`` when it exists.
         max_steps_this_run: stop (with a checkpoint) after this many steps of this invocation,
             e.g. to fit a job's time limit; 0: no limit.
+        time_budget_s: stop (with a checkpoint) once this invocation has trained this many
+            seconds, e.g. to compare variants at equal wall-clock; 0: no limit. The run is then
+            unfinished: ``pcflow eval`` reads its latest checkpoint, re-running resumes it.
         progress: show a progress bar (rank 0).
         tensorboard: also log to TensorBoard when it is installed.
     """
@@ -110,6 +123,10 @@ class TrainConfig:
     warmup_steps: int = 0
     grad_clip_norm: float = 1.0
     alpha: float = 1.0
+    flow_loss: Literal["balanced", "mse"] = "balanced"
+    action_normalization: Literal["bounds", "data", "none"] = "bounds"
+    context_noise_max: float = 0.0
+    context_noise_sample: float = 0.0
     stage1_steps: int = 0
     seed: int = 0
     precision: Literal["auto", "fp32", "bf16"] = "auto"
@@ -121,6 +138,7 @@ class TrainConfig:
     keep_checkpoints: int = 2
     resume: bool = True
     max_steps_this_run: int = 0
+    time_budget_s: float = 0.0
     progress: bool = True
     tensorboard: bool = True
 
@@ -132,6 +150,8 @@ class TrainConfig:
             raise ValueError(f"batch_size ({self.batch_size}) must be divisible by grad_accum ({self.grad_accum})")
         if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip_norm < 0 or self.warmup_steps < 0:
             raise ValueError("lr must be > 0 and weight_decay, grad_clip_norm, warmup_steps >= 0")
+        if not self.time_budget_s >= 0:
+            raise ValueError(f"time_budget_s must be >= 0 (0: no limit), got {self.time_budget_s!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able options; file options as absolute paths, so a run can be resumed from any directory."""
@@ -304,7 +324,7 @@ def _save_checkpoint(out: Path, step: int, model, optimizer, scheduler, config: 
 
 
 #: Options that may change between an interrupted run and its resumption.
-_RESUME_MAY_CHANGE = {"out", "steps", "max_steps_this_run", "progress", "tensorboard", "threads", "num_workers",
+_RESUME_MAY_CHANGE = {"out", "steps", "max_steps_this_run", "time_budget_s", "progress", "tensorboard", "threads", "num_workers",
                       "log_every", "checkpoint_every", "keep_checkpoints", "resume", "device"}
 
 
@@ -363,7 +383,8 @@ def load_checkpoint_model(path: str | Path, map_location: str | torch.device = "
 class _Logger:
     """CSV rows (and TensorBoard scalars when installed), rank 0 only; a resumed run drops rows past its step."""
 
-    FIELDS = ("step", "loss", "diffusion", "flow", "lr", "samples_per_s", "elapsed_s")
+    FIELDS = ("step", "loss", "diffusion", "flow", "flow_epe_moving_mm", "zero_flow_epe_moving_mm", "lr",
+              "samples_per_s", "elapsed_s")
 
     def __init__(self, out: Path, start_step: int, tensorboard: bool) -> None:
         self.path = out / LOG_CSV
@@ -398,13 +419,19 @@ class _Logger:
 
 
 # ------------------------------------------------------------------ the job
-def _build_model(config: TrainConfig, action_dim: int):
+def _build_model(config: TrainConfig, source, action_dim: int):
+    from pcflow.data.actions import action_bounds
     from pcflow.models import WorldModel, world_model_config
 
-    torch.manual_seed(config.seed)  # identical initial weights on every rank and every fresh run
+    low, high = action_bounds(source, "train", config.action_normalization)
     wm_config = world_model_config(config.preset, size=config.size, action_dim=action_dim,
                                    pretrained_path=None if config.pretrained_path is None else str(config.pretrained_path),
-                                   alpha=config.alpha)
+                                   alpha=config.alpha, action_low=low, action_high=high,
+                                   generator={"context_noise_max": config.context_noise_max,
+                                              "context_noise_sample": config.context_noise_sample})
+    if wm_config.backbone is not None:
+        wm_config.backbone_options["loss"] = config.flow_loss
+    torch.manual_seed(config.seed)  # identical initial weights on every rank and every fresh run
     return WorldModel(wm_config)
 
 
@@ -448,11 +475,12 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(out / "config.json", json.dumps(config.to_dict(), indent=2).encode())
-    dataset = TransitionDataset(open_source(config.data), "train")
+    source = open_source(config.data)
+    dataset = TransitionDataset(source, "train")
     if len(dataset) == 0:
         raise ValueError(f"{config.data} has no training transitions")
     action_dim = int(dataset[0].actions.shape[-1])
-    model = _build_model(config, action_dim).to(device)
+    model = _build_model(config, source, action_dim).to(device)
     parameters = model.trainable_parameters()
     optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
     warmup = config.warmup_steps
@@ -519,11 +547,14 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
                             "elapsed_s": time.perf_counter() - t0})
             if step_callback is not None and rank == 0:
                 step_callback(step, model, batch, sums)
-            if step % config.checkpoint_every == 0 or step == end:
+            out_of_time = _out_of_time(config.time_budget_s, t0, world_size, device)
+            if step % config.checkpoint_every == 0 or step == end or out_of_time:
                 if rank == 0:
                     _save_checkpoint(out, step, model, optimizer, scheduler, config, config.keep_checkpoints)
                 if world_size > 1:
                     dist.barrier()
+            if out_of_time:
+                break
     finally:
         bar.close()
         if logger is not None:
@@ -536,6 +567,16 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
     return TrainResult(out=out, model_dir=model_dir, step=step, history=history,
                        samples_per_second=_rate(timed_from, step - start - 1, config.batch_size * world_size),
                        finished=step == config.steps)
+
+
+def _out_of_time(budget_s: float, t0: float, world_size: int, device: torch.device) -> bool:
+    """Whether the time budget is spent, decided by rank 0 so that every rank stops at the same step."""
+    if not budget_s:
+        return False
+    spent = torch.tensor(float(time.perf_counter() - t0 > budget_s), device=device)
+    if world_size > 1:
+        dist.broadcast(spent, src=0)
+    return bool(spent)
 
 
 def _rate(timed_from: float | None, steps: int, global_batch: int) -> float:

@@ -216,3 +216,17 @@ def test_train_backbone_is_seeded_and_checks_arguments(pushes):
     assert len(train_backbone(backbone, iter(pushes[:2]), steps=10)) == 2  # a one-shot iterator ends early
     with pytest.raises(ValueError, match="steps"):
         train_backbone(backbone, pushes, steps=0)
+
+
+def test_warmup_scales_the_first_updates(pushes):
+    from backbones.training import optimise
+
+    def first_update(warmup_steps: int) -> float:
+        backbone = build("unet2d")
+        before = [p.detach().clone() for p in backbone.parameters()]
+        optimise(list(backbone.parameters()), lambda b: {"loss": backbone.loss(backbone(b.frame, b.actions), b)},
+                 pushes[:1], 1, torch.device("cpu"), lr=1e-3, warmup_steps=warmup_steps)
+        return max(float((p.detach() - q).abs().max()) for p, q in zip(backbone.parameters(), before))
+
+    # Adam's first step moves each weight by ~lr whatever the gradient: warm-up over 10 steps starts at lr / 10
+    assert first_update(10) == pytest.approx(first_update(0) / 10, rel=0.05)

@@ -1,13 +1,14 @@
 """pcflow eval: held-out episodes only, one context frame, and a tiny train -> eval run that writes every report file."""
 
 import json
+import math
 
 import pytest
 import torch
 
 from pcflow.data.collect import collect
 from pcflow.data.datasets import WindowDataset, open_source
-from pcflow.evaluate import EvalConfig, evaluate, markdown_table, rollout_windows
+from pcflow.evaluate import EvalConfig, copy_frame_baseline, evaluate, markdown_table, rollout_windows
 from pcflow.train import TrainConfig, load_checkpoint_model, train
 
 
@@ -39,11 +40,18 @@ def test_rollout_sees_only_the_context_frame(trained):
     assert not torch.equal(rollout_windows(model, windows, seed=5, num_inference_steps=2).rgb, reference.rgb)
 
 
-def test_train_then_eval_writes_every_report_file(trained, tmp_path):
+@pytest.fixture(scope="module")
+def evaluated(trained, tmp_path_factory):
+    """The trained model evaluated on 3-step windows: (data, report folder, metrics)."""
     data, run = trained
-    out = tmp_path / "report"
+    out = tmp_path_factory.mktemp("report")
     metrics = evaluate(EvalConfig(ckpt=run, data=data, out=out, window=3, batch_size=4, num_inference_steps=2,
                                   scheduler="ddim", gifs=2))
+    return data, out, metrics
+
+
+def test_train_then_eval_writes_every_report_file(evaluated):
+    data, out, metrics = evaluated
     source = open_source(data)
     # only held-out episodes, each cut into non-overlapping windows
     assert metrics["episodes"] == source.episode_ids("test")
@@ -62,6 +70,40 @@ def test_train_then_eval_writes_every_report_file(trained, tmp_path):
 
     gif = iio.imread(out / "rollout_00.gif", index=None)
     assert gif.shape[0] == 3 and gif.shape[2] == 4 * gif.shape[1]  # 3 steps; GT | pred | GT flow | pred flow
+
+
+def test_metrics_on_what_moves_are_reported(evaluated):
+    data, out, metrics = evaluated
+    flow_keys = ("flow_epe_moving_cm", "flow_epe_static_cm", "zero_flow_epe_moving_cm", "flow_moving_ratio",
+                 "flow_moving_fraction")
+    keys = ("psnr_moving", "ssim_moving", "moving_region_fraction", *flow_keys,
+            *(key.replace("_cm", "_first_step_cm") if key.endswith("_cm") else key + "_first_step" for key in flow_keys))
+    for key in keys:
+        assert math.isfinite(metrics[key]), key
+    assert 0 < metrics["moving_region_fraction"] < 1 and 0 < metrics["flow_moving_fraction"] < 1
+    assert metrics["flow_moving_ratio"] == pytest.approx(metrics["flow_epe_moving_cm"] / metrics["zero_flow_epe_moving_cm"])
+    # the all-points EPE is the point-weighted mix of the moving and static ones (one pool of points)
+    moving = metrics["flow_moving_fraction"]
+    assert metrics["flow_epe_cm"] == pytest.approx(
+        moving * metrics["flow_epe_moving_cm"] + (1 - moving) * metrics["flow_epe_static_cm"], rel=1e-6)
+    for key in ("psnr_moving_per_step", "ssim_moving_per_step"):
+        assert len(metrics[key]) == 3 and all(math.isfinite(v) for v in metrics[key]), key
+    windows = metrics["windows"]
+    for key in ("psnr_moving", "ssim_moving", "flow_epe_moving", "zero_flow_epe_moving"):
+        values = metrics["per_window"][key]
+        assert len(values) == windows and all(math.isfinite(v) for v in values), key
+    # the reference is computed on the same windows, by the same code, as copy_frame_baseline
+    copy = metrics["copy_frame"]
+    assert copy == copy_frame_baseline(data, 3)
+    assert json.loads((out / "metrics.json").read_text())["copy_frame"] == copy
+    # copying is exact where nothing moves: its error is concentrated on the moving region
+    for full, moving_region in zip(copy["psnr_per_step"], copy["psnr_moving_per_step"]):
+        assert moving_region < full - 3.0
+    text = (out / "metrics.md").read_text()
+    assert "PSNR moving ↑" in text and "EPE moving (cm) ↓" in text and "EPE / zero flow (moving) ↓" in text
+    assert "| Copy the context frame (reference) |" in text
+    assert f"| t+1 | {metrics['psnr_per_step'][0]:.2f} | {copy['psnr_per_step'][0]:.2f} |" in text
+    assert "| t+3 |" in text and "| t+5 |" not in text  # t+1, t+5, t+L of a 3-step window
 
 
 def test_training_split_is_refused():

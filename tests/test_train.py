@@ -13,7 +13,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from pcflow.data.collect import collect
-from pcflow.data.datasets import TransitionDataset
+from pcflow.data.datasets import TransitionDataset, open_source
 from pcflow.train import StepBatchSampler, TrainConfig, _build_model, latest_checkpoint, train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -122,8 +122,9 @@ def test_two_process_ddp_step_equals_one_process_with_the_combined_batch(data, t
     result = subprocess.run([str(torchrun), "--nproc-per-node", "2", "--master-port", "29517", "-m", "pcflow.cli",
                              "train", *cli_args(ddp)], env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
-    action_dim = int(TransitionDataset(data, "train")[0].actions.shape[-1])
-    start = {k: v.detach() for k, v in _build_model(ddp, action_dim).state_dict().items()}
+    source = open_source(data)
+    action_dim = int(TransitionDataset(source, "train")[0].actions.shape[-1])
+    start = {k: v.detach() for k, v in _build_model(ddp, source, action_dim).state_dict().items()}
     expected, got = weights(single.out), weights(ddp.out)
     # Adam divides by sqrt(v): a gradient within round-off of 0 (the two runs sum in different orders) can
     # flip an element's update, at most lr per step; a different batch or noise moves nearly every element
@@ -192,3 +193,18 @@ def test_live_training_view_shows_the_model_and_leaves_training_unchanged(data, 
                               (next_rgb[0].permute(1, 2, 0) * 255).round().byte().numpy())
     finally:
         view.close()
+
+
+def test_the_model_keeps_the_data_action_bounds_and_logs_moving_point_errors(data, tmp_path):
+    from pcflow.data.raycast import ACTION_HIGH, ACTION_LOW
+    from pcflow.models import WorldModel
+
+    result = train(tiny(data, tmp_path / "run", steps=2))
+    model = WorldModel.from_pretrained(result.model_dir)
+    assert (model.config.action_low, model.config.action_high) == (ACTION_LOW, ACTION_HIGH)
+    assert model.backbone.config.loss == "balanced"
+    header = (tmp_path / "run" / "log.csv").read_text().splitlines()[0].split(",")
+    assert "flow_epe_moving_mm" in header and "zero_flow_epe_moving_mm" in header
+    raw = train(tiny(data, tmp_path / "raw", steps=1, action_normalization="none", flow_loss="mse"))
+    model = WorldModel.from_pretrained(raw.model_dir)
+    assert model.config.action_low is None and model.backbone.config.loss == "mse"

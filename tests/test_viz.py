@@ -52,6 +52,31 @@ def test_scene_holds_the_episode(browser, episode):
     assert browser.server.get_host() == "127.0.0.1"
 
 
+def expected_flow_error_text(episode, t, predicted_fraction):
+    """The numbers the browser must show for a prediction ``predicted_fraction * GT flow``, by hand."""
+    flow, _ = expected_world_flow(episode, t)
+    magnitude = np.linalg.norm(flow, axis=1)
+    moving = magnitude > 1e-3
+    error = (1 - predicted_fraction) * magnitude
+    return (f"{100 * error.mean():.2f} cm ({len(flow)} points)",
+            f"({moving.sum()} points, > 1 mm) {100 * error[moving].mean():.2f} cm vs zero flow "
+            f"{100 * magnitude[moving].mean():.2f} cm (ratio {1 - predicted_fraction:.2f})")
+
+
+def test_flow_error_numbers_on_moving_points(browser, episode):
+    for t in (0, 2):
+        browser.frame_slider.value = t
+        text = browser.flow_error.content
+        assert np.linalg.norm(episode.flow[t], axis=-1).max() > 1e-3  # something moves in this step
+        for part in expected_flow_error_text(episode, t, 0.5):
+            assert part in text, (part, text)
+    plain = EpisodeBrowser(["ep0"], lambda name: episode, port=18090, verbose=False)
+    try:
+        assert plain.flow_error is None  # no model, no error to show
+    finally:
+        plain.close()
+
+
 def test_slider_moves_points_and_arrows(browser, episode):
     before = browser.scene.cloud.points.copy()
     node_count = len(browser.server.scene._handle_from_node_name)

@@ -349,3 +349,67 @@ def test_minknet_variant_trains_jointly(batches):
     assert model.config.backbone == "minkunet34b"
     model.training_step(batches[0])["loss"].backward()
     assert sum(float(p.grad.abs().sum()) for p in model.backbone.parameters() if p.grad is not None) > 0
+
+
+# ------------------------------------------------------------------ action normalisation, context noise
+def test_action_bounds_reach_both_stages_and_round_trip(batches, tmp_path):
+    low, high = (-0.05, -0.05), (0.05, 0.05)
+    model = tiny("flowdreamer", action_low=low, action_high=high)
+    assert model.backbone.config.action_low == low  # the backbone normalises by the same bounds itself
+    train_world_model(model, batches[:1], steps=1, lr=1e-3)
+    frame, actions = batches[0].frame, batches[0].actions * 0.05
+    expected = model.predict(frame, actions, seed=3, num_inference_steps=2)
+    model.save_pretrained(tmp_path / "ckpt")
+    loaded = WorldModel.from_pretrained(tmp_path / "ckpt")
+    assert (loaded.config.action_low, loaded.config.action_high) == (low, high)
+    assert all(torch.equal(x, y) for x, y in zip(expected, loaded.predict(frame, actions, seed=3, num_inference_steps=2)))
+    # the same weights without bounds, fed the normalised actions, predict the same
+    raw = tiny("flowdreamer")
+    raw.load_weights(model.state_dict())
+    got = raw.predict(frame, model.normalize_actions(actions), seed=3, num_inference_steps=2)
+    torch.testing.assert_close(got.next_rgb, expected.next_rgb)
+    with pytest.raises(ValueError, match="not in backbone_options"):
+        tiny("flowdreamer", backbone_options={"action_low": low, "action_high": high})
+
+
+def test_checkpoints_without_action_bounds_load_with_raw_actions(batches, tmp_path):
+    model = tiny("vanilla")
+    model.save_pretrained(tmp_path / "old")
+    document = json.loads((tmp_path / "old" / "config.json").read_text())
+    del document["config"]["action_low"], document["config"]["action_high"]  # written before the option existed
+    (tmp_path / "old" / "config.json").write_text(json.dumps(document))
+    loaded = WorldModel.from_pretrained(tmp_path / "old")
+    assert loaded.config.action_low is None
+    actions = batches[0].actions
+    assert loaded.normalize_actions(actions) is actions
+
+
+def test_context_noise_augmentation_feeds_the_level_and_is_seeded(batches):
+    model = tiny("gtflow", generator={"context_noise_max": 0.3, "context_noise_sample": 0.05})
+    generator = model.generator
+    assert generator.condition_in_channels == 5  # depth, flow and the noise level
+    losses = train_world_model(model, batches[:2], steps=2, lr=1e-3)
+    assert all(torch.isfinite(torch.tensor(row["loss"])) for row in losses)
+    frame, batch = batches[0].frame, batches[0]
+    B, C, h = frame.batch_size, generator.latent.channels, SIZE // generator.latent.factor
+    noisy, z_t = torch.randn(B, C, h, h), torch.randn(B, C, h, h)
+    args = (noisy, torch.full((B,), 500), z_t, frame.depth, batch.flow, batch.actions)
+    with torch.no_grad():
+        for p in generator.condition.parameters():  # make sure c_t reaches the output at this init
+            p.add_(0.1 * torch.randn_like(p))
+        clean = generator.denoise(*args, context_level=torch.zeros(B))
+        noised = generator.denoise(*args, context_level=torch.full((B,), 0.3))
+    assert not torch.allclose(clean, noised)  # the denoiser sees the level
+    with pytest.raises(ValueError, match="context_level"):
+        generator.denoise(*args)
+    first = model.predict(frame, batch.actions, seed=5, flow=batch.flow, num_inference_steps=2)
+    again = model.predict(frame, batch.actions, seed=5, flow=batch.flow, num_inference_steps=2)
+    assert torch.equal(first.next_rgb, again.next_rgb)
+    with pytest.raises(ValueError, match="context_noise_sample"):
+        GeneratorConfig(context_noise_max=0.1, context_noise_sample=0.2)
+
+
+def test_training_step_logs_moving_point_errors(batches):
+    losses = tiny("flowdreamer").training_step(batches[0])
+    assert losses["zero_flow_epe_moving_mm"] > 1.0  # the box moves centimetres
+    assert torch.isfinite(losses["flow_epe_moving_mm"])

@@ -11,6 +11,10 @@ Two entry points:
 * :class:`TrainingView` — a training run seen live: every few steps the
   model's flow and next frame for a training sample (``pcflow train --view``).
 
+Where a model's flow is shown, so is its end-point error (:func:`flow_error_text`):
+on all points, and on the moving ones beside the error of predicting no motion
+there (most of a tabletop is static, where zero flow is right).
+
 Servers bind to ``127.0.0.1`` unless told otherwise; a busy port moves on to
 the next free one (``viewer.port`` says which).
 """
@@ -29,10 +33,11 @@ from pcflow._checks import check_int
 from pcflow.data.episode import Episode
 from pcflow.frames import RGBDFrame
 from pcflow.io import to_uint8_image
+from pcflow.metrics import MOVING_THRESHOLD_M, FlowErrors
 from viz.scene import FlowFrame, FlowScene, flow_frame_from_rgbd
 
-__all__ = ["EpisodeBrowser", "FlowViewer", "Prediction", "TrainingView", "browse_data", "show_flow",
-           "world_model_predictor"]
+__all__ = ["EpisodeBrowser", "FlowViewer", "Prediction", "TrainingView", "browse_data", "flow_error_text",
+           "show_flow", "world_model_predictor"]
 
 
 def _viser():
@@ -126,6 +131,23 @@ def show_flow(points, flow=None, colors=None, pred_flow=None, host: str = "127.0
     return viewer
 
 
+def flow_error_text(frame: FlowFrame) -> str:
+    """Markdown line: the end-point error of ``frame``'s predicted flow on its ``(N, 3)`` points, on all of
+    them and on the moving ones (ground truth above :data:`~pcflow.metrics.MOVING_THRESHOLD_M`) beside the
+    zero-flow EPE on those same points."""
+    if frame.gt_flow is None or frame.pred_flow is None:
+        raise ValueError("flow_error_text needs a frame with both gt_flow and pred_flow")
+    errors = FlowErrors().update(torch.from_numpy(frame.pred_flow), torch.from_numpy(frame.gt_flow)).summary()
+    if not errors["points"]:
+        return "**Flow EPE**: no point shown"
+    text = f"**Flow EPE** {100 * errors['epe_m']:.2f} cm ({errors['points']} points)"
+    if not errors["points_moving"]:
+        return text + f"; no point moves more than {MOVING_THRESHOLD_M * 1e3:g} mm"
+    return text + (f"; **moving** ({errors['points_moving']} points, > {MOVING_THRESHOLD_M * 1e3:g} mm) "
+                   f"{100 * errors['epe_moving_m']:.2f} cm vs zero flow {100 * errors['zero_flow_epe_moving_m']:.2f} cm "
+                   f"(ratio {errors['moving_ratio']:.2f})")
+
+
 @dataclass
 class Prediction:
     """A model's view of transition t: ``(H, W, 3)`` flow (metres, camera frame of t)
@@ -166,7 +188,8 @@ class EpisodeBrowser(FlowViewer):
         names: episode names for the dropdown.
         load: ``load(name) -> Episode``.
         predictor: optional model predictions per step (shown as predicted
-            flow, flow error and the predicted next frame).
+            flow, flow error with its numbers, :func:`flow_error_text`, and the
+            predicted next frame).
         fps: playback rate.
         Other arguments as :class:`FlowViewer`.
     """
@@ -188,6 +211,10 @@ class EpisodeBrowser(FlowViewer):
             self.playing = gui.add_checkbox("Play", False)
             self.fps = gui.add_slider("FPS", 0.5, 30.0, 0.5, fps)
         self.images = _ImagePanel(self.server, self.episode.rgb[0].shape, predicted=predictor is not None)
+        self.flow_error = None
+        if predictor is not None:
+            with gui.add_folder("Flow error"):
+                self.flow_error = gui.add_markdown("")
         self.episode_dropdown.on_update(lambda _: self._select_episode())
         self.frame_slider.on_update(lambda _: self.show_step(int(self.frame_slider.value)))
         self._player = threading.Thread(target=self._play, daemon=True, name="pcflow-viewer-play")
@@ -221,6 +248,8 @@ class EpisodeBrowser(FlowViewer):
             flow_valid=torch.from_numpy(episode.flow_valid[t])[None, None],
         )
         self.update(shown)
+        if self.flow_error is not None:
+            self.flow_error.content = flow_error_text(shown)
         self.images.show(episode.rgb[t], episode.rgb[t + 1], None if prediction is None else prediction.next_rgb)
         return shown
 
@@ -241,8 +270,9 @@ class TrainingView(FlowViewer):
 
     Every ``every`` steps it predicts sample 0 of the step's batch with the
     model being trained (seeded, so the noise is the same each time) and shows
-    its predicted flow against the ground truth in 3D, the predicted next frame
-    against the true one, and the step and losses. Training's own random
+    its predicted flow against the ground truth in 3D (with its end-point
+    errors, :func:`flow_error_text`), the predicted next frame against the
+    true one, and the step and losses. Training's own random
     streams are untouched, so a run with the view trains exactly as one without.
 
     Example::
@@ -282,7 +312,8 @@ class TrainingView(FlowViewer):
         if self.images is None:
             self.images = _ImagePanel(self.server, (sample.height, sample.width, 3), predicted=True)
         self.images.show(sample.rgb[0], batch.next_frame.rgb[0], prediction.next_rgb[0])
-        self.status.content = f"**step {step}** — " + ", ".join(f"{k} {v:.4f}" for k, v in sorted(losses.items()))
+        self.status.content = (f"**step {step}** — " + ", ".join(f"{k} {v:.4f}" for k, v in sorted(losses.items()))
+                               + "\n\n" + flow_error_text(shown))
         self.updates += 1
         return shown
 

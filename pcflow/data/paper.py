@@ -320,6 +320,14 @@ class PaperFormat:
     def num_steps(self, split: str, episode_id: str) -> int:
         return int(self._episode(split, episode_id).actions.shape[0])
 
+    def actions(self, split: str, episode_id: str) -> np.ndarray:
+        """``(T, A)`` float32 (no frames are read)."""
+        return self._episode(split, episode_id).actions
+
+    def metadata(self, split: str, episode_id: str) -> dict:
+        """The paper format records no task metadata (action bounds come from the data)."""
+        return {}
+
     def read_window(self, split: str, episode_id: str, start: int, length: int) -> Window:
         return self._episode(split, episode_id).window(start, length)
 

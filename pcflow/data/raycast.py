@@ -22,6 +22,8 @@ from pcflow.synthetic import look_at, tabletop_scene
 __all__ = ["raycast_episode", "RAYCAST_TASK"]
 
 RAYCAST_TASK = "raycast-tabletop"
+#: bounds of the actions (dx, dy metres, dyaw radians) the episodes draw uniformly
+ACTION_LOW, ACTION_HIGH = (-0.02, -0.02, -0.15), (0.02, 0.02, 0.15)
 
 
 def _planar_motion(dx: float, dy: float, dyaw: float) -> np.ndarray:
@@ -51,7 +53,7 @@ def raycast_episode(seed: int, num_steps: int, image_size: int = 64, num_objects
     T_wc = look_at(eye=(0.0, -0.6, 0.7), target=(0.0, 0.0, 0.0)).double()
     N = scene.num_bodies
     poses = [poses0.double()]
-    actions = rng.uniform([-0.02, -0.02, -0.15], [0.02, 0.02, 0.15], size=(num_steps, 3))
+    actions = rng.uniform(ACTION_LOW, ACTION_HIGH, size=(num_steps, 3))
     for t in range(num_steps):
         new = poses[-1].clone()
         for i in range(1, N):
@@ -88,5 +90,6 @@ def raycast_episode(seed: int, num_steps: int, image_size: int = 64, num_objects
         states=states.astype(np.float64),
         metadata={"task": RAYCAST_TASK, "seed": int(seed), "num_objects": num_objects,
                   "body_names": ["table"] + [f"object{i}" for i in range(1, N)],
-                  "action_space": "dx, dy, dyaw of object 1 (world frame)"},
+                  "action_space": "dx, dy, dyaw of object 1 (world frame)",
+                  "action_low": list(ACTION_LOW), "action_high": list(ACTION_HIGH)},
     )

@@ -373,6 +373,10 @@ class EpisodeStore:
     def metadata(self, split: str, episode_id: str) -> dict:
         return dict(self._open_episode(split, episode_id).attrs["metadata"])
 
+    def actions(self, split: str, episode_id: str) -> np.ndarray:
+        """``(T, A)`` float32 (no frames are read)."""
+        return np.asarray(self._open_episode(split, episode_id).actions, dtype=np.float32)
+
     def read_episode(self, split: str, episode_id: str) -> Episode:
         """The whole episode (every field exactly as written)."""
         opened = self._open_episode(split, episode_id)

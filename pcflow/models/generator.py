@@ -236,6 +236,16 @@ class GeneratorConfig:
         action_hidden: width of the action MLPs.
         action_time_embedding: also add the action to the timestep embedding.
         flow_scale: flow enters ``c_t`` as ``flow * flow_scale`` (100: cm).
+        context_noise_max: context-frame noise augmentation (GameNGen, DIAMOND):
+            in training, the context latent ``z_t`` gets Gaussian noise of a
+            standard deviation drawn uniformly from ``[0, context_noise_max]``
+            per sample, and the level enters ``c_t`` as one more constant
+            channel; the residual target is taken from the *noised* context, so
+            the denoiser learns to remove context errors rather than carry them
+            forward. Autoregressive rollouts feed back imperfect frames; without
+            it their errors compound step by step. 0: off (the paper).
+        context_noise_sample: the fixed level used when sampling (small: enough
+            to tell the denoiser its context is imperfect).
         residual: diffuse the change ``z_{t+1} - z_t`` instead of ``z_{t+1}``
             (the sample is added back to ``z_t``). Consecutive frames differ
             only where things move, so an under-trained denoiser then degrades
@@ -259,6 +269,8 @@ class GeneratorConfig:
     action_hidden: int = 256
     action_time_embedding: bool = True
     flow_scale: float = 100.0
+    context_noise_max: float = 0.0
+    context_noise_sample: float = 0.0
     residual: bool = True
 
     def __post_init__(self) -> None:
@@ -282,6 +294,9 @@ class GeneratorConfig:
             raise ValueError(f"scheduler prediction_type must be one of {PREDICTION_TYPES}, got {prediction!r}")
         if not self.flow_scale > 0:
             raise ValueError(f"flow_scale must be > 0, got {self.flow_scale!r}")
+        if not 0 <= self.context_noise_max < float("inf") or not 0 <= self.context_noise_sample <= self.context_noise_max:
+            raise ValueError(f"need 0 <= context_noise_sample <= context_noise_max, got {self.context_noise_sample!r} "
+                             f"and {self.context_noise_max!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -378,8 +393,25 @@ class FlowConditionedGenerator(nn.Module):
 
     @property
     def condition_in_channels(self) -> int:
-        """Depth (1) plus flow (3) unless Vanilla."""
-        return 4 if self.use_flow else 1
+        """Depth (1) plus flow (3) unless Vanilla, plus the context-noise level when augmenting."""
+        return (4 if self.use_flow else 1) + (1 if self.config.context_noise_max > 0 else 0)
+
+    def noised_context(self, z_t: torch.Tensor, training: bool,
+                       generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(z_t + level * noise, level (B,))`` for context-noise augmentation; ``(z_t, None)`` when it is off.
+
+        ``training``: the level is drawn from ``U[0, context_noise_max]`` per sample; otherwise it is
+        ``context_noise_sample``.
+        """
+        if self.config.context_noise_max <= 0:
+            return z_t, None
+        B = z_t.shape[0]
+        if training:
+            level = torch.rand(B, device=z_t.device, dtype=z_t.dtype, generator=generator) * self.config.context_noise_max
+        else:
+            level = torch.full((B,), self.config.context_noise_sample, device=z_t.device, dtype=z_t.dtype)
+        noise = torch.randn(z_t.shape, device=z_t.device, dtype=z_t.dtype, generator=generator)
+        return z_t + level.view(B, 1, 1, 1) * noise, level
 
     def export_config(self) -> GeneratorConfig:
         """A config that rebuilds this architecture without any pretrained folder (for checkpoints)."""
@@ -390,13 +422,15 @@ class FlowConditionedGenerator(nn.Module):
                                    scheduler=dict(self.scheduler_config))
 
     # ----------------------------------------------------------- conditioning
-    def conditioning(self, depth: torch.Tensor, flow: torch.Tensor | None, actions: torch.Tensor):
+    def conditioning(self, depth: torch.Tensor, flow: torch.Tensor | None, actions: torch.Tensor,
+                     context_level: torch.Tensor | None = None):
         """``c_t`` ``(B, condition_out_channels, h, w)``, action tokens ``(B, K, D)``, class labels ``(B, A)`` or None.
 
         Args:
             depth: ``(B, 1, H, W)`` metres (0 = invalid).
             flow: ``(B, 3, H, W)`` metres, camera frame of t (None for Vanilla).
-            actions: ``(B, A)``.
+            actions: ``(B, A)``, normalised.
+            context_level: ``(B,)`` the context-noise level (required when ``context_noise_max > 0``).
         """
         if self.use_flow:
             if flow is None:
@@ -406,15 +440,20 @@ class FlowConditionedGenerator(nn.Module):
             if flow is not None:
                 raise ValueError("this generator has no flow input (Vanilla): pass flow=None")
             image = depth
+        if self.config.context_noise_max > 0:
+            if context_level is None:
+                raise ValueError("this generator augments its context with noise: pass context_level (B,)")
+            image = torch.cat([image, context_level.to(image).view(-1, 1, 1, 1).expand_as(depth)], dim=1)
         c = self.condition(image)
         tokens = self.action_tokens(actions)
         labels = actions if self.config.action_time_embedding else None
         return c, tokens, labels
 
     def denoise(self, noisy: torch.Tensor, timesteps: torch.Tensor, z_t: torch.Tensor, depth: torch.Tensor,
-                flow: torch.Tensor | None, actions: torch.Tensor) -> torch.Tensor:
+                flow: torch.Tensor | None, actions: torch.Tensor,
+                context_level: torch.Tensor | None = None) -> torch.Tensor:
         """The UNet's prediction (noise, v or clean target) ``(B, C, h, w)`` for ``noisy`` latents at ``timesteps`` ``(B,)``."""
-        return self._unet(noisy, timesteps, z_t, *self.conditioning(depth, flow, actions))
+        return self._unet(noisy, timesteps, z_t, *self.conditioning(depth, flow, actions, context_level))
 
     def _unet(self, noisy, timesteps, z_t, c, tokens, labels) -> torch.Tensor:
         if c.shape[-2:] != z_t.shape[-2:]:
@@ -430,6 +469,7 @@ class FlowConditionedGenerator(nn.Module):
         T = self.noise_scheduler.config.num_train_timesteps
         timesteps = torch.randint(0, T, (B,), device=z_next.device, generator=generator)
         noise = torch.randn(z_next.shape, device=z_next.device, dtype=z_next.dtype, generator=generator)
+        z_t, level = self.noised_context(z_t, training=True, generator=generator)
         clean = z_next - z_t if self.config.residual else z_next
         noisy = self.noise_scheduler.add_noise(clean, noise, timesteps)
         if self.prediction_type == "epsilon":
@@ -438,7 +478,7 @@ class FlowConditionedGenerator(nn.Module):
             target = clean
         else:
             target = self.noise_scheduler.get_velocity(clean, noise, timesteps)
-        return F.mse_loss(self.denoise(noisy, timesteps, z_t, depth, flow, actions), target)
+        return F.mse_loss(self.denoise(noisy, timesteps, z_t, depth, flow, actions, level), target)
 
     # ------------------------------------------------------------- sampling
     def make_scheduler(self, kind: str = "pndm"):
@@ -460,12 +500,13 @@ class FlowConditionedGenerator(nn.Module):
     def sample(self, z_t: torch.Tensor, depth: torch.Tensor, flow: torch.Tensor | None, actions: torch.Tensor,
                num_inference_steps: int = 20, scheduler: str = "pndm",
                generator: torch.Generator | None = None) -> torch.Tensor:
-        """Sample ``z_{t+1}`` ``(B, C, h, w)`` given ``z_t`` and the conditioning (DDIM with eta 0)."""
+        """Sample ``z_{t+1}`` ``(B, C, h, w)`` given ``z_t`` and the conditioning (``scheduler``: PNDM or DDIM, eta 0)."""
         num_inference_steps = check_int("num_inference_steps", num_inference_steps)
         sampler = self.make_scheduler(scheduler)
         sampler.set_timesteps(num_inference_steps, device=z_t.device)
+        z_t, level = self.noised_context(z_t, training=False, generator=generator)
         # conditioning does not depend on the diffusion step: compute it once.
-        cond = self.conditioning(depth, flow, actions)
+        cond = self.conditioning(depth, flow, actions, level)
         x = torch.randn(z_t.shape, device=z_t.device, dtype=z_t.dtype, generator=generator) * sampler.init_noise_sigma
         for t in sampler.timesteps:
             model_input = sampler.scale_model_input(x, t)

@@ -24,6 +24,12 @@ Usage::
     rollout = model.rollout(frame0, actions_BTA, seed=0)   # .rgb (B,T,3,H,W), .flows, .depths
     model.save_pretrained("ckpt/"); WorldModel.from_pretrained("ckpt/")
 
+Actions are always in the robot's units: a config with ``action_low`` /
+``action_high`` (``pcflow train`` sets them from the data) maps them to
+``[-1, 1]`` inside both stages (:mod:`pcflow.data.actions`; the backbone is
+built with the same bounds, so it stays usable on its own); a config without them (checkpoints from before
+normalisation) feeds them raw.
+
 Next depth in rollouts: geometric by default (:mod:`pcflow.models.depth`);
 ``set_depth_estimator`` plugs in a learned one (e.g. Depth Anything v2 from a local folder).
 """
@@ -40,10 +46,13 @@ from typing import Any, Literal, NamedTuple
 import torch
 from torch import nn
 
+from backbones.base import point_errors
 from pcflow._checks import check_int, check_tensor
+from pcflow.data.actions import check_action_bounds, normalize_actions
 from pcflow.data.batch import TransitionBatch
 from pcflow.frames import RGBDFrame
 from pcflow.io import atomic_write_bytes
+from pcflow.metrics import FlowErrors
 from pcflow.models.depth import geometric_next_depth
 from pcflow.models.generator import SCHEDULERS, GeneratorConfig
 from pcflow.points import PointCloud
@@ -87,6 +96,9 @@ class WorldModelConfig:
         num_inference_steps: sampler steps (paper 20).
         scheduler: ``"pndm"`` (paper) or ``"ddim"``.
         depth_fill_iterations: hole-fill rounds of the geometric next depth.
+        action_low, action_high: ``A`` floats each: actions in ``[low, high]``
+            reach both stages as ``[-1, 1]`` (None: raw, the official code's
+            behaviour and that of checkpoints written before this option).
     """
 
     variant: Literal["flowdreamer", "septrain", "vanilla", "minknet", "gtflow"] = "flowdreamer"
@@ -101,6 +113,8 @@ class WorldModelConfig:
     num_inference_steps: int = 20
     scheduler: Literal["pndm", "ddim"] = "pndm"
     depth_fill_iterations: int = 2
+    action_low: tuple[float, ...] | None = None
+    action_high: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.generator, dict):
@@ -108,6 +122,10 @@ class WorldModelConfig:
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown world-model variant {self.variant!r}; variants: {list(VARIANTS)}")
         self.action_dim = check_int("action_dim", self.action_dim)
+        self.action_low, self.action_high = check_action_bounds(self.action_low, self.action_high, self.action_dim)
+        if {"action_low", "action_high"} & set(self.backbone_options):
+            raise ValueError("set action_low/action_high on the world model, not in backbone_options: "
+                             "both stages take the world model's bounds")
         if (self.backbone is None) == (self.variant in _WITH_BACKBONE):
             need = "needs a backbone" if self.variant in _WITH_BACKBONE else "has no flow backbone (set backbone=None)"
             raise ValueError(f"variant {self.variant!r} {need}")
@@ -211,6 +229,7 @@ class WorldModel(nn.Module):
             from backbones import make_backbone
 
             self.backbone = make_backbone(config.backbone, config.backbone_preset, action_dim=config.action_dim,
+                                          action_low=config.action_low, action_high=config.action_high,
                                           **config.backbone_options)
         else:
             self.backbone = None
@@ -248,6 +267,11 @@ class WorldModel(nn.Module):
         """Use ``estimator(rgb (B,3,H,W)) -> depth (B,1,H,W)`` for the next depth instead of geometry (None: geometric)."""
         self.__dict__["depth_estimator"] = estimator
 
+    def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        """``(..., A)`` robot-unit actions as stage 2 sees them (``[-1, 1]`` at the config's bounds; the
+        backbone applies the same map itself)."""
+        return normalize_actions(actions, self.config.action_low, self.config.action_high)
+
     # ------------------------------------------------------------------ checks
     def _check(self, frame: RGBDFrame, actions: torch.Tensor) -> None:
         if not isinstance(frame, RGBDFrame):
@@ -274,11 +298,13 @@ class WorldModel(nn.Module):
     def training_step(self, batch: TransitionBatch, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         """Teacher-forced single-step losses on ``batch``.
 
-        Returns ``{"loss": total (differentiable), "diffusion": L_diff}`` plus
-        ``"flow": L_flow`` (stage-1 flow MSE in its scaled units) for the
-        variants with a backbone; for SepTrain ``flow`` is reported but not in
-        ``loss`` (stage 1 is frozen). ``generator`` seeds the diffusion noise
-        and timesteps.
+        Returns ``{"loss": total (differentiable), "diffusion": L_diff}`` plus,
+        for the variants with a backbone, ``"flow": L_flow`` (stage 1's loss in
+        its scaled units) and, for the log, ``"flow_epe_moving_mm"`` /
+        ``"zero_flow_epe_moving_mm"``: the batch's end-point error on moving
+        points and that of predicting no motion (NaN when nothing moves). For
+        SepTrain ``flow`` is reported but not in ``loss`` (stage 1 is frozen).
+        ``generator`` seeds the diffusion noise and timesteps.
         """
         if not isinstance(batch, TransitionBatch):
             raise ValueError(f"batch must be a TransitionBatch, got {type(batch).__name__}")
@@ -289,13 +315,15 @@ class WorldModel(nn.Module):
             prediction = self._stage1(frame, batch.actions, frame.to_points(with_colors=False))
             flow = prediction.image
             losses["flow"] = self.backbone.loss(prediction, batch)
+            losses.update(_moving_point_errors(prediction, batch))
         elif self.variant == "gtflow":
             flow = batch.flow * batch.flow_valid
         else:
             flow = None
         latent = self.generator.latent
         z_t, z_next = latent.encode(frame.rgb), latent.encode(batch.next_frame.rgb)
-        losses["diffusion"] = self.generator.loss(z_next, z_t, frame.depth, flow, batch.actions, generator)
+        losses["diffusion"] = self.generator.loss(z_next, z_t, frame.depth, flow,
+                                                  self.normalize_actions(batch.actions), generator)
         losses["loss"] = losses["diffusion"]
         if self.variant in _JOINT:
             losses["loss"] = losses["diffusion"] + self.config.alpha * losses["flow"]
@@ -358,7 +386,8 @@ class WorldModel(nn.Module):
         stage2_flow = -flow_image if (reverse_flow and flow_image is not None) else flow_image
         latent = self.generator.latent
         z_t = latent.encode(frame.rgb)
-        z_next = self.generator.sample(z_t, frame.depth, stage2_flow, actions, steps, scheduler, rng)
+        z_next = self.generator.sample(z_t, frame.depth, stage2_flow, self.normalize_actions(actions), steps,
+                                       scheduler, rng)
         next_rgb = latent.decode(z_next)
         estimator = self.__dict__["depth_estimator"]
         if estimator is not None:
@@ -456,6 +485,14 @@ class WorldModel(nn.Module):
                         (("missing", missing), ("unexpected", unexpected), ("shape mismatch", shapes)) if items]
             raise ValueError(f"{source} does not match this {self.variant} world model; " + "; ".join(problems))
         self.load_state_dict(state)
+
+
+@torch.no_grad()
+def _moving_point_errors(prediction, batch: TransitionBatch) -> dict[str, torch.Tensor]:
+    error, valid = point_errors(prediction, batch)
+    summary = FlowErrors().update(prediction.flow, prediction.flow - error, valid).summary()
+    return {"flow_epe_moving_mm": torch.tensor(1e3 * summary["epe_moving_m"]),
+            "zero_flow_epe_moving_mm": torch.tensor(1e3 * summary["zero_flow_epe_moving_m"])}
 
 
 def train_world_model(model: WorldModel, batches: Iterable[TransitionBatch], steps: int, lr: float = 1e-4,

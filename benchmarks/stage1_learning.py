@@ -1,0 +1,179 @@
+"""Stage 1 past its plateau: the flow backbone's learning curve on what moves, on held-out episodes.
+
+Collects a push data set (MuJoCo, 64x64 by default) unless it exists, trains
+the world model's default stage 1 (``unet2d`` at the ``small`` size) on flow
+alone with :func:`backbones.train_backbone`, and every ``eval_every`` steps
+scores it on the test episodes: the end-point error on *moving* points
+(ground-truth flow > 1 mm), for all of them and separately for the pusher's and
+the blocks' points (from segmentation), each as a ratio to predicting zero
+flow on the same points (1.0 = learnt nothing), beside the static-point EPE.
+
+Run from the repository root (defaults: about 15 minutes on 2 CPU cores)::
+
+    python benchmarks/stage1_learning.py
+    python benchmarks/stage1_learning.py --loss mse --action-normalization none   # the paper's set-up
+
+The last line is ``moving-point EPE / zero flow: X`` (all moving test points).
+``main(...)`` takes the options as keyword arguments and returns the curve.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a file, this folder would come first and shadow the `backbones` package
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from torch.utils.data import DataLoader  # noqa: E402
+
+from backbones import make_backbone, point_errors, train_backbone  # noqa: E402
+from pcflow.data.actions import action_bounds  # noqa: E402
+from pcflow.data.datasets import TransitionDataset, open_source  # noqa: E402
+from pcflow.metrics import FlowErrors  # noqa: E402
+from pcflow.models import world_model_config  # noqa: E402
+
+#: point groups scored separately: the body-name prefix in the episode's ``body_names``
+GROUPS = {"pusher": ("effector",), "blocks": ("block",)}
+
+
+def _group_maps(source, split: str, dataset: TransitionDataset) -> torch.Tensor:
+    """``(N, H, W)`` int8 per test transition: 1 = pusher pixel, 2 = block pixel, 0 = anything else."""
+    maps, cache = [], {}
+    for episode_id, start in dataset.index:
+        if episode_id not in cache:
+            episode = source.read_episode(split, episode_id)
+            names = episode.metadata["body_names"]
+            lookup = np.zeros(len(names) + 1, dtype=np.int8)  # index -1 (no body) -> the last entry, 0
+            for code, prefixes in enumerate(GROUPS.values(), start=1):
+                for body, name in enumerate(names):
+                    if name.startswith(prefixes):
+                        lookup[body] = code
+            cache = {episode_id: lookup[episode.segmentation]}
+        maps.append(torch.from_numpy(cache[episode_id][start]))
+    return torch.stack(maps)
+
+
+@torch.no_grad()
+def score(backbone, batches: list, groups: torch.Tensor) -> dict[str, dict[str, float]]:
+    """:class:`FlowErrors` summaries on all points and per group, over the fixed test batches."""
+    backbone.eval()
+    errors = {"all": FlowErrors(), **{name: FlowErrors() for name in GROUPS}}
+    offset = 0
+    for batch in batches:
+        prediction = backbone(batch.frame, batch.actions)
+        error, valid = point_errors(prediction, batch)
+        target = prediction.flow - error
+        points = prediction.points
+        group = groups[offset:offset + batch.batch_size].flatten(1)[points.batch_idx, points.pixel_idx]
+        errors["all"].update(prediction.flow, target, valid)
+        for code, name in enumerate(GROUPS, start=1):
+            errors[name].update(prediction.flow, target, valid & (group == code))
+        offset += batch.batch_size
+    backbone.train()
+    return {name: e.summary() for name, e in errors.items()}
+
+
+def main(
+    data: Path = Path("data/stage1_push64"),
+    task: str = "push",
+    image_size: int = 64,
+    episodes: int = 100,
+    episode_steps: int = 30,
+    collect_workers: int = 2,
+    steps: int = 1500,
+    batch_size: int = 16,
+    lr: float = 1e-3,
+    warmup_steps: int = 100,
+    loss: str = "balanced",
+    action_normalization: str = "bounds",
+    use_xyz: bool = False,
+    base_channels: int | None = None,
+    eval_every: int = 250,
+    max_test_transitions: int = 480,
+    seed: int = 0,
+    threads: int = 1,
+    out: Path | None = None,
+) -> dict:
+    """Train and score stage 1 (see the module docstring).
+
+    Args:
+        data: the episode store (collected here when missing: ``episodes`` of
+            ``episode_steps`` steps, split 80/10/10).
+        steps, batch_size, lr, warmup_steps: the AdamW run (linear warm-up, then constant).
+        loss: ``balanced`` or ``mse`` (the backbone's ``loss`` option).
+        action_normalization: ``bounds``, ``data`` or ``none`` (see :mod:`pcflow.data.actions`).
+        use_xyz: also feed the backbone the camera-frame point map.
+        base_channels: the U-Net's first width (None: the ``small`` world model's, 16).
+        eval_every: steps between scores on the test transitions.
+        max_test_transitions: score at most this many test transitions (in order).
+        seed: model initialisation and data order.
+        threads: torch CPU threads.
+        out: also write the curve as JSON here.
+    """
+    torch.set_num_threads(threads)
+    from pcflow.data.store import is_store
+
+    if not is_store(data):
+        from pcflow.data.collect import collect
+
+        collect(data, task, episodes, num_steps=episode_steps, seed=0, workers=collect_workers,
+                image_size=image_size, split_fractions=(0.8, 0.1, 0.1))
+    source = open_source(data)
+    train_set, test_set = TransitionDataset(source, "train"), TransitionDataset(source, "test")
+    test_set.index = test_set.index[:max_test_transitions]
+    test_batches = [test_set.collate([test_set[j] for j in range(i, min(i + 32, len(test_set)))])
+                    for i in range(0, len(test_set), 32)]
+    groups = _group_maps(source, "test", test_set)
+    low, high = action_bounds(source, "train", action_normalization)
+
+    stage1 = world_model_config("flowdreamer", "small")
+    options = {**stage1.backbone_options, **({} if base_channels is None else {"base_channels": base_channels})}
+    torch.manual_seed(seed)
+    backbone = make_backbone(stage1.backbone, stage1.backbone_preset, action_dim=int(train_set[0].actions.shape[-1]),
+                             action_low=low, action_high=high, loss=loss, use_xyz=use_xyz, **options)
+    loader = DataLoader(train_set, batch_size=batch_size, shuffle=True, drop_last=True, collate_fn=train_set.collate,
+                        generator=torch.Generator().manual_seed(seed))
+    print(f"stage 1 on {data}: {len(train_set)} train / {len(test_set)} test transitions, {steps} steps x batch "
+          f"{batch_size}, lr {lr:g} (warm-up {warmup_steps}), loss {loss}, actions {action_normalization}, "
+          f"use_xyz {use_xyz}, {backbone.num_parameters() / 1e6:.2f} M parameters, seed {seed}")
+    print("| step | s | moving EPE mm (all) | / zero | pusher / zero | blocks / zero | static EPE mm |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
+    curve, start = [], time.perf_counter()
+
+    def record(step: int, _losses=None) -> None:
+        if step % eval_every and step != steps:
+            return
+        scores = score(backbone, test_batches, groups)
+        row = {"step": step, "seconds": time.perf_counter() - start, **{
+            f"{name}_{key}": value for name, summary in scores.items() for key, value in summary.items()}}
+        curve.append(row)
+        print(f"| {step} | {row['seconds']:.0f} | {1e3 * row['all_epe_moving_m']:.2f} | {row['all_moving_ratio']:.3f} "
+              f"| {row['pusher_moving_ratio']:.3f} | {row['blocks_moving_ratio']:.3f} | "
+              f"{1e3 * row['all_epe_static_m']:.3f} |", flush=True)
+
+    record(0)
+    train_backbone(backbone, loader, steps, lr=lr, seed=seed, warmup_steps=warmup_steps, on_step=record)
+    final = curve[-1]
+    result = {"options": {"data": str(data), "steps": steps, "batch_size": batch_size, "lr": lr,
+                          "warmup_steps": warmup_steps, "loss": loss, "action_normalization": action_normalization,
+                          "use_xyz": use_xyz, "base_channels": options["base_channels"], "seed": seed,
+                          "zero_flow_epe_moving_mm": 1e3 * final["all_zero_flow_epe_moving_m"]},
+              "curve": curve}
+    if out is not None:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(result, indent=2))
+    print(f"pusher moving-point EPE / zero flow: {final['pusher_moving_ratio']:.3f}; "
+          f"blocks: {final['blocks_moving_ratio']:.3f}")
+    print(f"moving-point EPE / zero flow: {final['all_moving_ratio']:.3f}")
+    return result
+
+
+if __name__ == "__main__":
+    import tyro
+
+    tyro.cli(main)

@@ -1,0 +1,109 @@
+"""Action normalisation: the API speaks the robot's units, the networks see ``[-1, 1]``.
+
+Robot actions come in physical units (push: metres of effector motion, at
+most +-0.03). Fed raw, a freshly initialised action MLP barely distinguishes
+an action from no action (its output changes by ~3 % between ``a`` and ``0``;
+mapped to ``[-1, 1]``, by ~100 %), and stage 1 sat on a loss plateau for
+~1000 steps because of it. So every model maps actions affinely from
+``[low, high]`` to ``[-1, 1]`` *inside* (as diffusion-policy does with
+min/max, and LeRobot with dataset statistics): the bounds are part of the
+model's config, saved in its checkpoint, and callers (``predict``,
+``rollout``, planners) always pass actions in the robot's units.
+
+Where the bounds come from (:func:`action_bounds`):
+
+* ``"bounds"``: the task's own action bounds, recorded by ``pcflow collect``
+  in every episode's metadata (``action_low`` / ``action_high``); data sets
+  without them (e.g. the paper format) fall back to the training actions'
+  min/max;
+* ``"data"``: the min/max of the training split's actions;
+* ``"none"``: no normalisation (actions reach the networks raw, as in the
+  official FlowDreamer code; checkpoints written before normalisation existed
+  load this way).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+import torch
+
+__all__ = ["ACTION_NORMALIZATION", "action_bounds", "check_action_bounds", "normalize_actions"]
+
+ACTION_NORMALIZATION = ("bounds", "data", "none")
+
+#: A data dimension whose min equals its max (an action axis that never varies) gets this half-width.
+_MIN_HALF_RANGE = 1e-6
+
+
+def check_action_bounds(low: Sequence[float] | None, high: Sequence[float] | None,
+                        action_dim: int) -> tuple[tuple[float, ...], tuple[float, ...]] | tuple[None, None]:
+    """Validate ``(low, high)`` for ``action_dim``-d actions; returns them as tuples of floats (or ``(None, None)``)."""
+    if low is None and high is None:
+        return None, None
+    if low is None or high is None:
+        raise ValueError("action_low and action_high must be given together (or both None: raw actions)")
+    low, high = tuple(float(v) for v in low), tuple(float(v) for v in high)
+    if len(low) != action_dim or len(high) != action_dim:
+        raise ValueError(f"action_low and action_high must have action_dim = {action_dim} entries, "
+                         f"got {len(low)} and {len(high)}")
+    if not all(math.isfinite(v) for v in low + high):
+        raise ValueError(f"action bounds must be finite, got low {list(low)} and high {list(high)}")
+    if not all(h > lo for lo, h in zip(low, high)):
+        raise ValueError(f"action_high must exceed action_low on every axis, got low {list(low)} and high {list(high)}")
+    return low, high
+
+
+def normalize_actions(actions: torch.Tensor, low: Sequence[float] | None,
+                      high: Sequence[float] | None) -> torch.Tensor:
+    """``(..., A)`` actions in the robot's units -> ``[-1, 1]`` at the bounds (unchanged when bounds are None).
+
+    Values outside the bounds map outside ``[-1, 1]`` (no clipping: a planner's
+    sample slightly outside is still a valid input).
+    """
+    if low is None:
+        return actions
+    low_t = torch.as_tensor(low, dtype=actions.dtype, device=actions.device)
+    high_t = torch.as_tensor(high, dtype=actions.dtype, device=actions.device)
+    return (actions - low_t) * (2.0 / (high_t - low_t)) - 1.0
+
+
+def action_bounds(source, split: str = "train",
+                  mode: Literal["bounds", "data", "none"] = "bounds") -> tuple[list[float], list[float]] | tuple[None, None]:
+    """The normalisation bounds of a data set's actions (see the module docstring).
+
+    Args:
+        source: an episode source (:class:`~pcflow.data.store.EpisodeStore`,
+            :class:`~pcflow.data.paper.PaperFormat`).
+        split: the split whose episodes decide (the training split: never look at held-out data).
+        mode: ``"bounds"``, ``"data"`` or ``"none"``.
+
+    Returns:
+        ``(low, high)`` lists of ``A`` floats, or ``(None, None)`` for ``"none"``.
+    """
+    if mode not in ACTION_NORMALIZATION:
+        raise ValueError(f"action normalisation must be one of {ACTION_NORMALIZATION}, got {mode!r}")
+    if mode == "none":
+        return None, None
+    episodes = source.episode_ids(split)
+    if not episodes:
+        raise ValueError(f"no {split} episodes to take action bounds from")
+    if mode == "bounds":
+        recorded = [source.metadata(split, e) for e in episodes]
+        lows = {tuple(m["action_low"]) for m in recorded if "action_low" in m and "action_high" in m}
+        highs = {tuple(m["action_high"]) for m in recorded if "action_low" in m and "action_high" in m}
+        if len(lows) > 1 or len(highs) > 1:
+            raise ValueError(f"the {split} episodes record different action bounds ({sorted(lows)} / {sorted(highs)}): "
+                             "use action normalisation 'data', or collect with one task configuration")
+        complete = all("action_low" in m and "action_high" in m for m in recorded)
+        if complete:
+            return [float(v) for v in next(iter(lows))], [float(v) for v in next(iter(highs))]
+    actions = np.concatenate([source.actions(split, e) for e in episodes]).astype(np.float64)
+    if actions.size == 0 or not np.isfinite(actions).all():
+        raise ValueError(f"the {split} actions are empty or not finite: cannot compute normalisation bounds")
+    low, high = actions.min(0), actions.max(0)
+    centre, half = (low + high) / 2, np.maximum((high - low) / 2, _MIN_HALF_RANGE)
+    return (centre - half).tolist(), (centre + half).tolist()
