@@ -1,6 +1,6 @@
 """MinkUNet34B on the voxelised point cloud, with FiLM for the action (the paper's MinkNet baseline).
 
-The architecture is MinkowskiEngine's example MinkUNet34B (REFERENCE.md
+The architecture is MinkowskiEngine's example MinkUNet34B (docs/backbones.md
 "MinkUNet34B"): BasicBlock (two 3x3x3 convs, residual, expansion 1), LAYERS
 (2, 3, 4, 6, 2, 2, 2, 2), PLANES (32, 64, 128, 256, 256, 128, 64, 32),
 INIT_DIM 32; a kernel-5 stride-1 stem; four kernel-2 stride-2 convs each

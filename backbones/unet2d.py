@@ -1,6 +1,6 @@
 """A conditional 2-D U-Net flow backbone on the image grid (FlowDreamer's stage 1).
 
-Architecture (after the official code, REFERENCE.md "Flow U-Net"): input RGB in
+Architecture (after the official FlowDreamer code, docs/backbones.md): input RGB in
 ``[-1, 1]`` + raw metric depth (+ optionally the camera-frame xyz point map),
 a residual block per level (conv3x3, GroupNorm, SiLU; two convs and a skip),
 4 max-pool levels with widths ``base x (1, 2, 4, 8, 16)`` (128-256-512-1024-2048

@@ -37,7 +37,7 @@ from pcflow.train import load_checkpoint_model  # noqa: E402
 
 def main(ckpt: Path, data: Path, steps: tuple[int, ...] = (1, 2, 4, 8, 20), scheduler: str = "ddim",
          transitions: int = 64, window: int = 15, max_windows: int = 16, seed: int = 0, threads: int = 1,
-         share: float = 0.95) -> list[dict]:
+         share: float = 0.95, timestep_spacing: str | None = "trailing") -> list[dict]:
     """Score every sampler setting (see the module docstring); returns one row per setting.
 
     Args:
@@ -50,9 +50,13 @@ def main(ckpt: Path, data: Path, steps: tuple[int, ...] = (1, 2, 4, 8, 20), sche
         seed: sampling noise (the same for every setting).
         threads: torch CPU threads.
         share: the knee is the fewest steps reaching this share of the reference's moving-region PSNR.
+        timestep_spacing: the samplers' spacing (``trailing``, today's default, starts every sampler at
+            t = 999; checkpoints from before it was the default store ``leading``); None: the checkpoint's.
     """
     torch.set_num_threads(threads)
     model = load_checkpoint_model(ckpt).eval()
+    if timestep_spacing is not None:
+        model.generator.scheduler_config["timestep_spacing"] = timestep_spacing
     test = TransitionDataset(data, "test")
     batch = test.collate([test[i] for i in range(min(transitions, len(test)))])
     rows = []
@@ -69,7 +73,8 @@ def main(ckpt: Path, data: Path, steps: tuple[int, ...] = (1, 2, 4, 8, 20), sche
                          "rollout_psnr": rollout["psnr"], "copy_t1_psnr_moving": one_step["copy_frame_psnr_moving"],
                          "copy_rollout_psnr_moving": rollout["copy_frame"]["psnr_moving"]})
     reference = max(rows, key=lambda r: r["steps"])
-    print(f"{model.variant} from {ckpt}, {scheduler.upper()}, {batch.batch_size} test transitions (t+1, "
+    spacing = model.generator.scheduler_config.get("timestep_spacing", "leading")
+    print(f"{model.variant} from {ckpt}, {scheduler.upper()} ({spacing} spacing), {batch.batch_size} test transitions (t+1, "
           f"teacher-forced) and {max_windows} windows of {window} steps; reference: {reference['steps']} steps")
     print("| steps | ms / frame | t+1 PSNR moving | t+1 PSNR | rollout PSNR moving | rollout PSNR | "
           "share of reference (rollout, moving) |")

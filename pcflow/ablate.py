@@ -106,7 +106,7 @@ class AblationConfig:
     context_noise_sample: float = 0.0
     size: Literal["tiny", "small"] = "small"
     window: int = 15
-    num_inference_steps: int = 10
+    num_inference_steps: int = 2
     scheduler: Literal["pndm", "ddim"] = "ddim"
     eval_batch_size: int = 8
     reversed_flow: bool = True

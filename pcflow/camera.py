@@ -1,6 +1,6 @@
 """Pinhole camera intrinsics, unprojection and projection.
 
-Conventions (see DESIGN.md):
+Conventions (docs/geometry.md):
 
 * camera frame is OpenCV / "RDF": x right, y down, z forward;
 * pixel ``(u, v)`` is (column, row), integer at the pixel centre, and a pixel

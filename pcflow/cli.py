@@ -275,16 +275,57 @@ SUBCOMMANDS = {"info": info, "demo": demo, "collect": collect, "train": train, "
                "convert": convert, "view": view, "plan": plan}
 
 
+#: Source folders whose ``ValueError`` is a check of pcflow's (a user error), not a library's failure.
+_OWN_CODE = tuple(str(Path(__file__).resolve().parents[1] / name) + os.sep for name in ("pcflow", "viz", "backbones"))
+
+
+def _raised_by_pcflow(error: BaseException) -> bool:
+    """Whether ``error`` was raised by pcflow's own code (the innermost frame of its traceback is in pcflow,
+    viz or backbones), as its argument checks are, rather than inside torch, numpy or another library."""
+    tb = error.__traceback__
+    if tb is None:
+        return False
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    return os.path.abspath(tb.tb_frame.f_code.co_filename).startswith(_OWN_CODE)
+
+
+def _missing_dependency(error: ImportError) -> bool:
+    """An optional package that is not installed (not a broken import inside pcflow)."""
+    name = (getattr(error, "name", None) or "").split(".")[0]
+    if isinstance(error, ModuleNotFoundError) and name and name not in ("pcflow", "viz", "backbones"):
+        return True
+    return "pip install" in str(error) or "make setup" in str(error)
+
+
+def _user_error(error: BaseException) -> bool:
+    """Errors the CLI reports as one line: see :func:`main`."""
+    from pcflow.errors import PcflowError
+
+    if isinstance(error, (PcflowError, FileNotFoundError, NotADirectoryError, IsADirectoryError)):
+        return True
+    if isinstance(error, ImportError):
+        return _missing_dependency(error)
+    return isinstance(error, ValueError) and _raised_by_pcflow(error)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``pcflow`` console script.
 
-    Bad arguments and bad input files (``ValueError``, missing files) end with
-    a one-line message and exit status 2 instead of a traceback.
+    User errors end with a one-line message (``pcflow: error: ...``) and exit
+    status 2 instead of a traceback: every :class:`~pcflow.errors.PcflowError`
+    (bad files, checkpoints, output folders; the base class of pcflow's user
+    errors), a ``ValueError`` raised by pcflow's own argument checks, a missing
+    file, and an ``ImportError`` for a missing optional dependency. Anything
+    else (a bug, or an error from inside torch or numpy) keeps its traceback.
+    ``PCFLOW_TRACEBACK=1`` shows the traceback of user errors too.
     """
     try:
         tyro.extras.subcommand_cli_from_dict(SUBCOMMANDS, args=argv, prog="pcflow",
                                              description="pcflow: point-cloud RGB-D world models with 3D scene flow.")
-    except (ValueError, FileNotFoundError, ImportError) as error:
+    except Exception as error:
+        if not _user_error(error) or os.environ.get("PCFLOW_TRACEBACK"):
+            raise
         print(f"pcflow: error: {error}", file=sys.stderr)
         raise SystemExit(2) from None
 

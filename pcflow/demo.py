@@ -144,7 +144,7 @@ def run_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 128, s
 def run_world_model_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 64, episodes: int = 40,
                          episode_steps: int = 20, train_steps: int = 600, batch_size: int = 8,
                          lr: float = 1e-3, warmup_steps: int = 50, threads: int = 1, model_size: str = "small",
-                         compare_vanilla: bool = True, num_inference_steps: int = 10) -> dict:
+                         compare_vanilla: bool = True, num_inference_steps: int = 2) -> dict:
     """Collect -> train FlowDreamer (and Vanilla beside it) -> evaluate -> report, in ~8 minutes on 2 CPU cores.
 
     Args:

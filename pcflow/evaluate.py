@@ -23,6 +23,11 @@ copying the frame),
 ``rollout_XX.gif`` and ``.png`` (GT | prediction | GT flow | predicted flow),
 ``flow_legend.png``, and ``rollouts/`` (an episode store of the predicted
 frames, depths and flows: ``pcflow view OUT/rollouts``).
+
+Each run replaces ``rollouts/`` only when it is eval's own store (marked with
+:data:`ROLLOUT_STORE_MARK`) and refuses an ``out`` that is a file, a
+``rollouts/`` that is anything else, or report files it did not write
+(``docs/reliability.md``, "What jobs write and never delete").
 """
 
 from __future__ import annotations
@@ -39,7 +44,8 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from pcflow.io import atomic_write_bytes, save_png
+from pcflow.errors import OutputFolderError
+from pcflow.io import atomic_write_bytes, check_output_dir, read_json, save_png
 from pcflow.metrics import (
     PSNR_CAP_DB,
     FeatureMetricPaths,
@@ -73,6 +79,11 @@ METRIC_COLUMNS = (
 IMAGE_METRICS = ("psnr", "ssim", "psnr_moving", "ssim_moving")
 
 COPY_FRAME_NAME = "Copy the context frame (reference)"
+
+#: the collection record that marks ``out/rollouts`` as eval's own store (only such a store is ever deleted)
+ROLLOUT_STORE_MARK = {"written_by": "pcflow eval", "predicted": True}
+#: files eval writes into ``out`` (beside rollout_XX.gif/.png and rollouts/)
+_REPORT_FILES = ("metrics.json", "metrics.md", "flow_legend.png")
 
 
 @dataclass
@@ -322,6 +333,55 @@ def copy_frame_baseline(data: str | Path, window: int, split: str = "test") -> d
     return {**_summarise_images(_copy_frame_metrics(windows, _moving_regions(windows))), "windows": len(dataset)}
 
 
+def _is_rollout_store(path: Path) -> bool:
+    """Whether ``path`` is an episode store eval wrote: marked so (:data:`ROLLOUT_STORE_MARK`), or (stores of
+    earlier versions) holding only episodes whose metadata says ``"predicted": True``."""
+    from pcflow.data.store import EpisodeStore, EpisodeStoreError, is_store
+
+    if not is_store(path):
+        return False
+    try:
+        store = EpisodeStore(path)
+        if store.attrs.get("collection") == ROLLOUT_STORE_MARK:
+            return True
+        return all(store.metadata(split, eid).get("predicted") is True for split, eid in store.episodes())
+    except EpisodeStoreError:
+        return False
+
+
+def _prepare_report_folder(out: Path) -> None:
+    """Check ``out`` can take the report and start ``out/rollouts`` afresh, deleting only what eval wrote.
+
+    ``out`` must not be a file, nor hold report files (metrics.json, ...) that are not an earlier eval report's;
+    an existing ``out/rollouts`` is deleted only when it is eval's rollout store (else refused, untouched).
+    """
+    from pcflow.data.store import EpisodeStore
+
+    check_output_dir(out)
+    if out.is_dir():
+        earlier = (out / "metrics.json").is_file()
+        if earlier:
+            try:
+                earlier = {"per_window", "copy_frame"} <= set(read_json(out / "metrics.json", ""))
+            except ValueError:
+                earlier = False
+        foreign = [name for name in _REPORT_FILES if (out / name).exists()] if not earlier else []
+        if foreign:
+            raise OutputFolderError(f"--out {out} holds {foreign} that are not an earlier pcflow eval report's (no "
+                                    "eval metrics.json); eval would overwrite them, so it refuses: pass a new or "
+                                    "empty --out folder", out)
+    rollouts = out / "rollouts"
+    if rollouts.exists() or rollouts.is_symlink():
+        empty = rollouts.is_dir() and not rollouts.is_symlink() and not any(rollouts.iterdir())
+        if not empty and (rollouts.is_symlink() or not _is_rollout_store(rollouts)):
+            raise OutputFolderError(f"{rollouts} exists and is not a rollout store written by pcflow eval (eval "
+                                    "replaces its own rollouts/ on every run and deletes nothing else): move it away "
+                                    "or pass another --out", rollouts)
+        shutil.rmtree(rollouts)  # the rollout store is appended to window batch by window batch: start it afresh
+    out.mkdir(parents=True, exist_ok=True)
+    EpisodeStore(rollouts, mode="a", collection=ROLLOUT_STORE_MARK)
+
+
 def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     """Run the protocol of the module docstring; returns the metrics (also in ``out/metrics.json``).
 
@@ -343,9 +403,7 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
         raise ValueError(f"no {config.split} episode of {config.data} has {config.window} steps: "
                          "collect longer episodes or lower --window")
     out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
-    # the rollout store is appended to window batch by window batch: start it afresh
-    shutil.rmtree(out / "rollouts", ignore_errors=True)
+    _prepare_report_folder(out)
     features = FeatureMetrics(config.metrics, device) if config.metrics.any else None
     has_stage1 = model.backbone is not None
     per_window: dict[str, list] = {key: [] for key in ("episode", "start", *IMAGE_METRICS, "flow_epe",

@@ -1,15 +1,26 @@
-"""Atomic file writes and image files."""
+"""Atomic file writes, image files, and the shared readers of pcflow's own JSON and safetensors files.
+
+The readers turn a damaged file into one :class:`~pcflow.errors.PcflowError`
+(or the subclass the caller names) that names the file, says what is wrong and
+the fix, instead of a ``JSONDecodeError``, a bare ``KeyError`` or safetensors'
+header error (``docs/reliability.md``, "Files and checkpoints").
+"""
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-__all__ = ["atomic_write_bytes", "save_png", "to_uint8_image"]
+from pcflow.errors import OutputFolderError, PcflowError, file_message
+
+__all__ = ["atomic_write_bytes", "save_png", "to_uint8_image", "read_json", "load_safetensors", "check_output_dir"]
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
@@ -59,3 +70,74 @@ def save_png(path: str | Path, image: torch.Tensor | np.ndarray) -> Path:
     buffer = io.BytesIO()
     Image.fromarray(to_uint8_image(image)).save(buffer, format="PNG")
     return atomic_write_bytes(path, buffer.getvalue())
+
+
+# ------------------------------------------------------------------ reading pcflow's own files
+def read_json(path: str | Path, fix: str, keys: Sequence[str] = (), error: type[PcflowError] = PcflowError
+              ) -> dict[str, Any]:
+    """The JSON object in ``path``, with the top-level ``keys`` required.
+
+    A missing file raises ``FileNotFoundError`` (callers say what they looked
+    for); a file that is not UTF-8 JSON, not an object, or lacks a key raises
+    ``error`` naming the file, what is wrong, and ``fix``.
+    """
+    path = Path(path)
+    try:
+        text = path.read_bytes().decode("utf-8")
+        document = json.loads(text)
+    except FileNotFoundError:
+        raise
+    except UnicodeDecodeError as e:
+        raise error(file_message(path, f"is invalid: not JSON text (byte {e.start} is not UTF-8: the file is damaged)", fix),
+                    path) from e
+    except json.JSONDecodeError as e:
+        where = "it is empty" if not text.strip() else f"{e.msg} at line {e.lineno} column {e.colno}"
+        raise error(file_message(path, f"is invalid JSON ({where}; truncated, damaged or mis-edited)", fix),
+                    path) from e
+    except OSError as e:
+        raise error(file_message(path, f"cannot be read ({type(e).__name__}: {e})", fix), path) from e
+    if not isinstance(document, dict):
+        raise error(file_message(path, f"is invalid: it must hold a JSON object, got a {type(document).__name__}", fix), path)
+    missing = [key for key in keys if key not in document]
+    if missing:
+        raise error(file_message(path, f"is invalid: it has no {', '.join(repr(k) for k in missing)} entry (it has "
+                                       f"{sorted(document)})", fix), path)
+    return document
+
+
+def load_safetensors(path: str | Path, fix: str, device: str | torch.device = "cpu",
+                     error: type[PcflowError] = PcflowError) -> dict[str, torch.Tensor]:
+    """The tensors of a safetensors file; a truncated, damaged or non-safetensors file raises ``error``.
+
+    safetensors never unpickles: a pickle renamed ``.safetensors`` is refused
+    here as not safetensors, never run.
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no {path.name} at {str(path)!r}")
+    try:
+        return load_file(str(path), device=str(device))
+    except (SafetensorError, OSError) as e:
+        size = path.stat().st_size
+        raise error(file_message(path, f"is not a readable safetensors file ({e}; {size} bytes): it is truncated, "
+                                       "damaged or not a safetensors file", fix), path) from e
+
+
+def check_output_dir(path: str | Path, option: str = "--out") -> Path:
+    """Check ``path`` can be a job's output folder: an existing folder, or creatable (no file in the way).
+
+    Raises :class:`~pcflow.errors.OutputFolderError` naming ``option`` when
+    ``path`` or one of its parents is a file. Creates nothing.
+    """
+    path = Path(path)
+    for candidate in (path, *path.parents):
+        if candidate.is_dir():
+            return path
+        if candidate.exists():
+            where = "is a file" if candidate == path else f"is inside {candidate}, which is a file"
+            raise OutputFolderError(f"{option} {path} {where}, not a folder: pass a folder path "
+                                    "(a new or empty folder for a new job)", candidate)
+    return path

@@ -45,7 +45,8 @@ from torch.utils.data import DataLoader, Sampler
 
 from pcflow._checks import check_int
 from pcflow.data.batch import TransitionBatch
-from pcflow.io import atomic_write_bytes
+from pcflow.errors import CheckpointError, OutputFolderError, PcflowError, file_message
+from pcflow.io import atomic_write_bytes, check_output_dir, load_safetensors, read_json
 
 __all__ = ["TrainConfig", "StepBatchSampler", "TrainResult", "train", "micro_batch_seed", "latest_checkpoint",
            "load_checkpoint_model"]
@@ -56,6 +57,14 @@ STATE_JSON = "trainer_state.json"
 STATE_TENSORS = "trainer_state.safetensors"
 MODEL_DIR = "model"
 LOG_CSV = "log.csv"
+RUN_CONFIG = "config.json"
+#: what makes a checkpoint folder complete: resume trusts nothing less
+_CHECKPOINT_FILES = (STATE_JSON, STATE_TENSORS, f"{MODEL_DIR}/config.json", f"{MODEL_DIR}/model.safetensors")
+#: entries of a run's config.json that mark a folder as a pcflow training run
+_RUN_KEYS = frozenset({"data", "out", "preset", "size", "steps", "batch_size", "seed"})
+#: the fix for a damaged checkpoint
+_CHECKPOINT_FIX = ("the checkpoint is damaged: delete this step_* folder to resume from the one before it "
+                   "(or re-copy the run)")
 
 
 #: Options that name files: a relative and an absolute spelling of one path are the same option.
@@ -264,13 +273,32 @@ class _StepModule(nn.Module):
 
 
 # ------------------------------------------------------------------ checkpoints
+def _complete_checkpoint(path: Path) -> bool:
+    return all((path / name).is_file() for name in _CHECKPOINT_FILES)
+
+
 def latest_checkpoint(out: Path) -> Path | None:
-    """The checkpoint folder named by ``out/checkpoints/latest``, or None."""
-    pointer = Path(out) / CHECKPOINTS / LATEST
-    if not pointer.is_file():
+    """The checkpoint to resume ``out`` from: the folder ``out/checkpoints/latest`` names when it is complete,
+    else (the pointer lost, unreadable or naming an incomplete folder) the newest complete ``step_*`` folder;
+    None when there is no complete checkpoint.
+
+    Complete means every file a checkpoint has is there (trainer state JSON and
+    tensors, the model's config.json and weights); their contents are checked
+    when they are loaded (:func:`_load_checkpoint` names a damaged file).
+    """
+    root = Path(out) / CHECKPOINTS
+    pointer = root / LATEST
+    if pointer.is_file():
+        try:
+            name = pointer.read_bytes().decode("utf-8").strip()
+        except (OSError, UnicodeDecodeError):
+            name = ""
+        if name.startswith("step_") and "/" not in name and _complete_checkpoint(root / name):
+            return root / name
+    if not root.is_dir():
         return None
-    path = pointer.parent / pointer.read_text().strip()
-    return path if (path / STATE_JSON).is_file() else None
+    complete = sorted(p for p in root.glob("step_*") if p.is_dir() and _complete_checkpoint(p))
+    return complete[-1] if complete else None
 
 
 def _optimizer_to_tensors(state: dict) -> tuple[dict[str, torch.Tensor], dict]:
@@ -341,42 +369,113 @@ def _check_resumable(saved: dict, config, checkpoint: Path) -> None:
 
 
 def _load_checkpoint(path: Path, model, optimizer, scheduler) -> int:
-    """Restore weights, optimiser, scheduler and RNG states from ``path``; returns its step."""
-    from safetensors.torch import load_file
+    """Restore weights, optimiser, scheduler and RNG states from ``path``; returns its step.
 
+    A damaged or foreign file raises :class:`~pcflow.errors.CheckpointError` naming it.
+    """
     from pcflow.models import WorldModel
 
-    document = json.loads((path / STATE_JSON).read_text())
+    document = read_json(path / STATE_JSON, _CHECKPOINT_FIX, keys=("step", "optimizer", "scheduler", "rng"),
+                         error=CheckpointError)
     saved = WorldModel.from_pretrained(path / MODEL_DIR)
     model.load_weights(saved.state_dict(), source=str(path / MODEL_DIR))
-    tensors = load_file(str(path / STATE_TENSORS))
-    optimizer.load_state_dict(_optimizer_from_tensors(tensors, document["optimizer"]))
-    scheduler.load_state_dict(document["scheduler"])
-    torch.set_rng_state(tensors["rng.torch"])
-    if torch.cuda.is_available():
-        keys = sorted((k for k in tensors if k.startswith("rng.cuda.")), key=lambda k: int(k.rsplit(".", 1)[1]))
-        states = [tensors[k] for k in keys]
-        if len(states) == torch.cuda.device_count():
-            torch.cuda.set_rng_state_all(states)
-    kind, keys, pos, has_gauss, gauss = document["rng"]["numpy"]
-    np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, gauss))
-    version, internal, gauss_next = document["rng"]["python"]
-    random.setstate((version, tuple(internal), gauss_next))
-    return int(document["step"])
+    tensors = load_safetensors(path / STATE_TENSORS, _CHECKPOINT_FIX, error=CheckpointError)
+    try:
+        optimizer.load_state_dict(_optimizer_from_tensors(tensors, document["optimizer"]))
+        scheduler.load_state_dict(document["scheduler"])
+        torch.set_rng_state(tensors["rng.torch"])
+        if torch.cuda.is_available():
+            keys = sorted((k for k in tensors if k.startswith("rng.cuda.")), key=lambda k: int(k.rsplit(".", 1)[1]))
+            states = [tensors[k] for k in keys]
+            if len(states) == torch.cuda.device_count():
+                torch.cuda.set_rng_state_all(states)
+        kind, keys, pos, has_gauss, gauss = document["rng"]["numpy"]
+        np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, gauss))
+        version, internal, gauss_next = document["rng"]["python"]
+        random.setstate((version, tuple(internal), gauss_next))
+        return check_int("step", document["step"], 0)
+    except (KeyError, ValueError, TypeError, IndexError, RuntimeError) as e:
+        raise CheckpointError(file_message(path, f"holds a trainer state this run cannot restore "
+                                                 f"({type(e).__name__}: {e})", _CHECKPOINT_FIX), path) from e
 
 
 def load_checkpoint_model(path: str | Path, map_location: str | torch.device = "cpu"):
     """A :class:`~pcflow.models.WorldModel` from a run folder (its final ``model/`` or latest checkpoint),
-    a checkpoint folder, or a ``save_pretrained`` folder."""
+    a checkpoint folder, or a ``save_pretrained`` folder.
+
+    A damaged checkpoint raises :class:`~pcflow.errors.CheckpointError` naming the file; a folder without
+    a model ``FileNotFoundError``.
+    """
     from pcflow.models import WorldModel
 
     path = Path(path)
+    if path.is_file():
+        raise CheckpointError(f"--ckpt {path} is a file: pass the run folder of pcflow train (or its model/ folder)",
+                              path)
     latest = latest_checkpoint(path)
     for candidate in (path / MODEL_DIR, path, None if latest is None else latest / MODEL_DIR):
         if candidate is not None and (candidate / "model.safetensors").is_file():
             return WorldModel.from_pretrained(candidate, map_location)
     raise FileNotFoundError(f"{str(path)!r} holds no world model: expected a run folder (model/ or checkpoints/), "
                             "a checkpoint folder or a save_pretrained folder")
+
+
+def _check_run_folder(out: Path) -> None:
+    """``out`` must be new, empty, or a pcflow training run (its config.json says so): train writes config.json,
+    log.csv, checkpoints/ and model/ there and must not overwrite anyone else's files."""
+    check_output_dir(out)
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    config_path = out / RUN_CONFIG
+    if config_path.is_file():
+        try:
+            document = read_json(config_path, "")
+        except PcflowError:
+            what = f"its {RUN_CONFIG} is not a readable JSON object"
+        else:
+            if _RUN_KEYS <= set(document):
+                return
+            what = f"its {RUN_CONFIG} is not a pcflow train config (no {sorted(_RUN_KEYS - set(document))})"
+    else:
+        what = f"it has no {RUN_CONFIG} of a pcflow run"
+    entries = sorted(p.name for p in out.iterdir())
+    listing = ", ".join(entries[:8]) + (f" and {len(entries) - 8} more" if len(entries) > 8 else "")
+    raise OutputFolderError(f"--out {out} is a folder that is not a pcflow training run ({what}; it holds {listing}): "
+                            f"pcflow train would overwrite its {RUN_CONFIG} and {LOG_CSV}, so it refuses: pass a new or "
+                            "empty --out folder", out)
+
+
+def _check_resume_state(out: Path, config: TrainConfig) -> Path | None:
+    """The checkpoint this run resumes from (None: a fresh run), after checking that resuming (or starting
+    afresh) cannot mix or overwrite runs. Reads only JSON."""
+    checkpoint = latest_checkpoint(out)
+    has_steps = (out / CHECKPOINTS).is_dir() and any(p.is_dir() for p in (out / CHECKPOINTS).glob("step_*"))
+    if not config.resume:
+        if checkpoint is not None or has_steps or (out / MODEL_DIR).exists():
+            raise ValueError(f"{out} already holds a run; pass a new --out (or resume it) instead of overwriting it")
+        return None
+    if checkpoint is None:
+        if has_steps:
+            raise CheckpointError(f"{out / CHECKPOINTS} holds no complete checkpoint (each needs "
+                                  f"{list(_CHECKPOINT_FILES)}), so the run cannot be resumed: re-copy the run, or move "
+                                  f"{out / CHECKPOINTS} away to start it afresh", out / CHECKPOINTS)
+        if (out / MODEL_DIR).exists():
+            raise OutputFolderError(f"{out} holds a trained {MODEL_DIR}/ but no checkpoint to resume from, so training "
+                                    f"would overwrite it: pass a new --out", out)
+        return None
+    state = read_json(checkpoint / STATE_JSON, _CHECKPOINT_FIX, keys=("step", "config"), error=CheckpointError)
+    try:
+        step = check_int("step", state["step"], 0)
+    except ValueError as e:
+        raise CheckpointError(file_message(checkpoint / STATE_JSON, f"is invalid ({e})", _CHECKPOINT_FIX)) from e
+    if not isinstance(state["config"], dict):
+        raise CheckpointError(file_message(checkpoint / STATE_JSON, "is invalid: its 'config' is not an object",
+                                           _CHECKPOINT_FIX))
+    _check_resumable(state["config"], config, checkpoint)
+    if config.steps < step:
+        raise PcflowError(f"cannot resume {checkpoint}: the checkpoint is at step {step}, past --steps {config.steps}; "
+                          f"pass --steps >= {step} to continue this run, or a new --out for a shorter run", checkpoint)
+    return checkpoint
 
 
 # ------------------------------------------------------------------ logging
@@ -472,13 +571,19 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
     rank, world_size, local_rank = _distributed()
     device = _device(config, local_rank)
     out = config.out
-    if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(out / "config.json", json.dumps(config.to_dict(), indent=2).encode())
+    # Start-up checks everything before anything is written: the output folder, the data, the resume state
+    # (options, step), the model and the checkpoint it loads. A refused run leaves the folder as it was.
+    _check_run_folder(out)
+    if not config.data.exists():
+        raise PcflowError(f"--data {config.data} does not exist: pass an episode store (pcflow collect --out) or a "
+                          "paper-format folder", config.data)
+    checkpoint = _check_resume_state(out, config)
     source = open_source(config.data)
     dataset = TransitionDataset(source, "train")
     if len(dataset) == 0:
-        raise ValueError(f"{config.data} has no training transitions")
+        raise PcflowError(f"--data {config.data} has no training transitions ({len(source.episode_ids('train'))} "
+                          "train episodes): collect more episodes, or give the train split a share "
+                          "(pcflow collect --split-fractions)", config.data)
     action_dim = int(dataset[0].actions.shape[-1])
     model = _build_model(config, source, action_dim).to(device)
     parameters = model.trainable_parameters()
@@ -486,13 +591,12 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
     warmup = config.warmup_steps
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: min(1.0, (s + 1) / warmup) if warmup else 1.0)
-
-    checkpoint = latest_checkpoint(out) if config.resume else None
-    if not config.resume and (latest_checkpoint(out) is not None or (out / MODEL_DIR).exists()):
-        raise ValueError(f"{out} already holds a run; pass a new --out (or resume it) instead of overwriting it")
-    if checkpoint is not None:
-        _check_resumable(json.loads((checkpoint / STATE_JSON).read_text())["config"], config, checkpoint)
     start = _load_checkpoint(checkpoint, model, optimizer, scheduler) if checkpoint is not None else 0
+    if world_size > 1:
+        dist.barrier()  # every rank has checked the folder before rank 0 writes into it
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(out / RUN_CONFIG, json.dumps(config.to_dict(), indent=2).encode())
     if checkpoint is None and model.frozen_stage1:
         _stage1(model, dataset, config, device, rank, world_size)
     end = config.steps if not config.max_steps_this_run else min(config.steps, start + config.max_steps_this_run)

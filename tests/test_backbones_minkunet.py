@@ -19,7 +19,7 @@ pytestmark = [pytest.mark.minkowski,
 
 
 def reference_minkunet34b(ME, in_channels: int, out_channels: int) -> nn.Module:
-    """MinkUNet34B as in MinkowskiEngine's examples/minkunet.py (REFERENCE.md), with BatchNorm.
+    """MinkUNet34B as in MinkowskiEngine's examples/minkunet.py, with BatchNorm.
 
     Only its modules are built (for counting); they are registered in the
     example's order.

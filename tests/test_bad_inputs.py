@@ -1,17 +1,32 @@
-"""Bad input to the geometry core and the MuJoCo camera: a clear error, never a silently wrong answer.
+"""Bad input: a clear error, never a silently wrong answer.
 
-One table row per case: what is built, the exception, a fragment of its message
-(the argument, what was wrong, the fix). Then the opt-outs (they let the input
-through), and hypothesis properties of the checks. See docs/reliability.md.
+Part one, the geometry core and the MuJoCo camera: one table row per case
+(``CASES``): what is built, the exception, a fragment of its message (the
+argument, what was wrong, the fix). Then the opt-outs (they let the input
+through), and hypothesis properties of the checks.
+
+Part two, files, checkpoints, output folders and the CLI (``FILE_CASES``):
+each row corrupts a copy of a tiny store, paper-format episode, checkpoint or
+training run in the test's ``tmp_path`` and expects an error naming the file
+and the fix; then what the jobs must not overwrite or delete, resume, the CLI's
+one-line errors, and hypothesis properties of random corruption.
+See docs/reliability.md.
 """
 
+import dataclasses
+import inspect
+import json
 import math
+import shutil
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import tifffile
 import torch
 from conftest import random_rigid
-from hypothesis import given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from pcflow import (
@@ -29,8 +44,16 @@ from pcflow import (
 )
 from pcflow._checks import MAX_MEDIAN_DEPTH_M, RIGID_ATOL, check_rigid, check_transforms
 from pcflow.camera import pixel_rays
+from pcflow.data.collect import collect
+from pcflow.data.paper import PaperFormat, read_paper_episode, write_paper_episode
+from pcflow.data.raycast import raycast_episode
+from pcflow.data.store import EpisodeStore, EpisodeStoreError
+from pcflow.errors import CheckpointError, OutputFolderError, PcflowError
+from pcflow.evaluate import EvalConfig, evaluate
+from pcflow.models import WorldModel, world_model_config
 from pcflow.splat import sample_depth
 from pcflow.synthetic import tabletop_scene
+from pcflow.train import TrainConfig, latest_checkpoint, load_checkpoint_model, train
 
 H, W = 6, 8
 CAM = CameraIntrinsics.from_fov(60.0, W, H)
@@ -506,3 +529,772 @@ def test_random_millimetre_depth_is_refused(seed, low, spread):
     metric = RGBDFrame.from_numpy(np.zeros((4, 5, 3), np.uint8), depth, CameraIntrinsics.from_fov(50.0, 5, 4),
                                   depth_scale=1000)
     assert torch.allclose(metric.depth[0, 0], torch.from_numpy(depth.astype(np.float32) / 1000))
+
+
+# ======================================================================================================
+# Part two: files, checkpoints, output folders and the CLI (docs/reliability.md, "Files and checkpoints")
+# ======================================================================================================
+TASK = "raycast-tabletop"
+FRACTIONS = (0.5, 0.25, 0.25)  # 4 episodes: train 000000 and 000003, val 000001, test 000002
+EP = ("train", "000000")
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """What the rows corrupt, made once (each row works on a copy in its own tmp_path): a ray-cast store of
+    4 episodes x 3 steps at 16x16, one episode for paper-format folders, a tiny world model, a 2-step run."""
+    root = tmp_path_factory.mktemp("files")
+    store = root / "store"
+    collect(store, TASK, 4, num_steps=3, seed=0, workers=1, image_size=16, split_fractions=FRACTIONS, progress=False)
+    model = WorldModel(world_model_config("flowdreamer", size="tiny", action_dim=2))
+    model.save_pretrained(root / "model")
+    WorldModel(world_model_config("vanilla", size="tiny", action_dim=2)).save_pretrained(root / "vanilla")
+    run = root / "run"
+    train(run_config(store, run))
+    return SimpleNamespace(store=store, episode=raycast_episode(seed=1, num_steps=3, image_size=16),
+                           model=root / "model", vanilla=root / "vanilla", run=run)
+
+
+def run_config(data, out, **overrides) -> TrainConfig:
+    options = dict(data=data, out=out, size="tiny", steps=2, batch_size=2, checkpoint_every=1, progress=False,
+                   tensorboard=False, threads=1)
+    options.update(overrides)
+    return TrainConfig(**options)
+
+
+def copy(source: Path, tmp: Path, name: str) -> Path:
+    shutil.copytree(source, tmp / name)
+    return tmp / name
+
+
+def edit_json(path: Path, edit) -> Path:
+    document = json.loads(path.read_text())
+    edit(document)
+    path.write_text(json.dumps(document))
+    return path
+
+
+def truncate(path: Path, fraction: float = 0.5) -> Path:
+    data = path.read_bytes()
+    path.write_bytes(data[:int(len(data) * fraction)])
+    return path
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    """Every file under ``folder`` with its bytes: what a refused job must leave as it was."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+# --- paper format
+def paper(f, tmp, **changes) -> Path:
+    """A paper-format episode folder ``tmp/paper/train/ep`` (lossless video) of the fixture's episode."""
+    episode = dataclasses.replace(f.episode, **changes) if changes else f.episode
+    return write_paper_episode(tmp / "paper" / "train" / "ep", episode, video="lossless")
+
+
+def paper_with_tiff(f, tmp, name: str, array: np.ndarray) -> Path:
+    folder = paper(f, tmp)
+    tifffile.imwrite(folder / name, array, photometric="minisblack")
+    return folder
+
+
+def paper_with_annotation(f, tmp, edit) -> Path:
+    folder = paper(f, tmp)
+    edit_json(folder / "annotation.json", edit)
+    return folder
+
+
+def scaled_poses(document):
+    document["camera_poses"] = (2 * np.asarray(document["camera_poses"])).tolist()
+    document["camera_poses"][3][3] = 1.0  # one (static) pose: R scaled by 2, last row kept
+
+
+def depth_with_a_negative(f):
+    depth = f.episode.depth.copy()
+    depth[1, 0, 0] = -0.5
+    return depth
+
+
+def read_window(folder: Path):
+    """Read through PaperFormat, as the datasets do."""
+    return PaperFormat(folder.parent.parent).read_window("train", folder.name, 0, 1)
+
+
+# --- the episode store
+def episode_dir(root: Path) -> Path:
+    return root / EP[0] / EP[1]
+
+
+def store_with(f, tmp, change) -> Path:
+    """A copy of the fixture's store with ``change(episode folder)`` applied to episode train/000000."""
+    root = copy(f.store, tmp, "store")
+    change(episode_dir(root))
+    return root
+
+
+def read_store_episode(root: Path):
+    return EpisodeStore(root).read_episode(*EP)
+
+
+def write_array(folder: Path, name: str, change) -> None:
+    import zarr
+
+    array = zarr.open_array(str(folder / name), mode="r+")
+    array[...] = change(array[...])
+
+
+def nan_actions(actions):
+    actions[1] = np.nan
+    return actions
+
+
+def scaled_first_pose(poses):
+    poses[0, :3, :3] *= 2
+    return poses
+
+
+def attrs(edit):
+    return lambda folder: edit_json(folder / "zarr.json", lambda doc: edit(doc["attributes"]))
+
+
+def collect_again(root, **overrides):
+    options = dict(num_steps=3, seed=0, workers=1, image_size=16, split_fractions=FRACTIONS, progress=False)
+    options.update(overrides)
+    return collect(root, TASK, 4, **options)
+
+
+# --- checkpoints and runs
+def model_with_config(f, tmp, edit):
+    folder = copy(f.model, tmp, "model")
+    edit_json(folder / "config.json", edit)
+    return WorldModel.from_pretrained(folder)
+
+
+def model_with_weights(f, tmp, change):
+    folder = copy(f.model, tmp, "model")
+    change(folder / "model.safetensors")
+    return WorldModel.from_pretrained(folder)
+
+
+def resume_with(f, tmp, change, **overrides):
+    """Resume a copy of the fixture's 2-step run to 3 steps after ``change(run folder)``."""
+    run = copy(f.run, tmp, "run")
+    change(run)
+    return train(run_config(f.store, run, **{"steps": 3, **overrides}))
+
+
+def in_latest(name: str, change):
+    return lambda run: change(latest_checkpoint(run) / name)
+
+
+def every_checkpoint(change):
+    def apply(run):
+        for step in (run / "checkpoints").glob("step_*"):
+            change(step)
+    return apply
+
+
+def train_into(f, tmp, prepare, **overrides):
+    """Train into ``tmp/out`` after ``prepare(tmp/out)``."""
+    out = tmp / "out"
+    prepare(out)
+    return train(run_config(f.store, out, **overrides))
+
+
+def a_file(path: Path) -> None:
+    path.write_text("mine")
+
+
+def a_folder_with(name: str, text: str = "mine"):
+    def make(out: Path) -> None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / name).write_text(text)
+    return make
+
+
+def evaluate_into(f, tmp, prepare):
+    out = tmp / "report"
+    prepare(out)
+    return evaluate(EvalConfig(ckpt=f.run, data=f.store, out=out, window=1, max_windows=1, batch_size=1,
+                               num_inference_steps=1, gifs=0))
+
+
+def pickle_that_writes(marker: Path) -> bytes:
+    """A pickle whose loading would create ``marker``: what must never happen to a file pcflow reads."""
+    import io
+    import pickle
+
+    class Payload:
+        def __reduce__(self):
+            return (Path.write_text, (marker, "unpickled"))
+
+    buffer = io.BytesIO()
+    pickle.dump(Payload(), buffer)
+    return buffer.getvalue()
+
+
+S, C, O = EpisodeStoreError, CheckpointError, OutputFolderError
+FILE_CASES = [
+    # --- paper format: depth.tiff units (float depth is metres; the note is tested below)
+    ("paper-float-mm-depth", lambda f, t: read_paper_episode(paper_with_tiff(f, t, "depth.tiff", f.episode.depth * 1000)),
+     S, "train/ep/depth.tiff holds float32 depth whose median valid value is"),
+    ("paper-float-mm-depth-fix", lambda f, t: read_paper_episode(paper_with_tiff(f, t, "depth.tiff", f.episode.depth * 1000)),
+     S, "this looks like millimetres (more than 20 m): store uint16 millimetres (the format; pcflow.data.paper.depth_to_mm)"),
+    ("paper-float-negative-depth", lambda f, t: read_paper_episode(paper_with_tiff(f, t, "depth.tiff", depth_with_a_negative(f))),
+     S, "depth.tiff has negative depth (minimum -0.5) in frames 0..3: float depth is metres >= 0"),
+    ("paper-int32-depth", lambda f, t: read_paper_episode(paper_with_tiff(
+        f, t, "depth.tiff", np.full((4, 16, 16), 1000, np.int32))), S,
+     "depth.tiff must hold uint16 millimetres (65535 = invalid) or float metres, got dtype int32"),
+    # --- paper format: every array against T, H, W
+    ("paper-flow-wrong-width", lambda f, t: read_paper_episode(paper_with_tiff(
+        f, t, "flow.tiff", np.zeros((3, 16, 8, 3), np.float16))), S,
+     "train/ep/flow.tiff does not fit the episode: flow must have shape (3, 16, 16, 3), got (3, 16, 8, 3) "
+     "(3 actions in annotation.json, 16x16 depth images)"),
+    ("paper-flow-too-few-steps", lambda f, t: read_paper_episode(paper_with_tiff(
+        f, t, "flow.tiff", np.zeros((2, 16, 16, 3), np.float16))), S, "flow must have shape (3, 16, 16, 3), got (2, 16, 16, 3)"),
+    ("paper-flow-two-components", lambda f, t: read_paper_episode(paper_with_tiff(
+        f, t, "flow.tiff", np.zeros((3, 16, 16, 2), np.float16))), S, "got (3, 16, 16, 2)"),
+    ("paper-flow-integer", lambda f, t: read_paper_episode(paper_with_tiff(
+        f, t, "flow.tiff", np.zeros((3, 16, 16, 3), np.int16))), S, "flow.tiff must hold float scene flow in metres"),
+    ("paper-depth-too-few-frames", lambda f, t: read_paper_episode(paper_with_tiff(
+        f, t, "depth.tiff", np.zeros((3, 16, 16), np.uint16))), S,
+     "depth.tiff does not fit the episode: depth must have shape (4, 16, 16), got (3, 16, 16)"),
+    ("paper-segmentation-wrong-size", lambda f, t: read_paper_episode(paper_with_tiff(
+        f, t, "segmentation.tiff", np.zeros((4, 8, 16), np.int32))), S,
+     "segmentation.tiff does not fit the episode: segmentation must have shape (4, 16, 16)"),
+    ("paper-video-other-episode", lambda f, t: _swap_video(f, t), S,
+     "rgb.mp4 has 3 frames of 16x16 (H x W), expected T+1 = 4 frames of 16x16 (the actions and depth.tiff)"),
+    # --- paper format: annotation.json
+    ("paper-negative-focal", lambda f, t: read_paper_episode(paper_with_annotation(
+        f, t, lambda d: d["camera_intrinsics"][0].__setitem__(0, -20.0))), S,
+     "train/ep/annotation.json has invalid 'camera_intrinsics' for the 16x16 images (CameraIntrinsics.fx must be > 0"),
+    ("paper-negative-focal-via-dataset", lambda f, t: read_window(paper_with_annotation(
+        f, t, lambda d: d["camera_intrinsics"][0].__setitem__(0, -20.0))), S, "train/ep/annotation.json has invalid"),
+    ("paper-K-shape", lambda f, t: read_paper_episode(paper_with_annotation(
+        f, t, lambda d: d.__setitem__("camera_intrinsics", [[20.0, 0.0, 8.0], [0.0, 20.0, 8.0]]))), S,
+     "K must have shape (3, 3)"),
+    ("paper-poses-scaled", lambda f, t: read_paper_episode(paper_with_annotation(f, t, scaled_poses)), S,
+     "annotation.json is inconsistent: T_world_camera[0] must be a rigid transform"),
+    ("paper-poses-count", lambda f, t: read_paper_episode(paper_with_annotation(
+        f, t, lambda d: d.__setitem__("camera_poses", [np.eye(4).tolist()] * 2))), S,
+     "'camera_poses': they must be one 4x4 pose or T+1 = 4 of them, got shape (2, 4, 4)"),
+    ("paper-actions-nan", lambda f, t: read_paper_episode(paper_with_annotation(
+        f, t, lambda d: d["actions"][1].__setitem__(0, float("nan")))), S, "annotation.json is inconsistent: actions have 1 NaN"),
+    ("paper-actions-strings", lambda f, t: read_paper_episode(paper_with_annotation(
+        f, t, lambda d: d.__setitem__("actions", [["left", "up"]] * 3))), S, "annotation.json has an invalid 'actions'"),
+    ("paper-actions-empty", lambda f, t: read_paper_episode(paper_with_annotation(
+        f, t, lambda d: d.__setitem__("actions", []))), S, "'actions': they must be T >= 1 rows of A numbers, got shape (0,)"),
+    ("paper-annotation-bad-json", lambda f, t: read_paper_episode(
+        _write(paper(f, t) / "annotation.json", '{"actions": [').parent), S,
+     "train/ep/annotation.json is invalid JSON (Expecting value at line 1 column 14"),
+    ("paper-annotation-empty", lambda f, t: read_paper_episode(_write(paper(f, t) / "annotation.json", "").parent), S,
+     "annotation.json is invalid JSON (it is empty"),
+    ("paper-annotation-truncated", lambda f, t: read_paper_episode(truncate(paper(f, t) / "annotation.json").parent), S,
+     "annotation.json is invalid JSON"),
+    ("paper-annotation-missing-key", lambda f, t: read_paper_episode(paper_with_annotation(
+        f, t, lambda d: d.pop("camera_poses"))), S,
+     "annotation.json is invalid: it has no 'camera_poses' entry (it has ['actions', 'camera_intrinsics', 'pcflow'])"),
+    ("paper-annotation-a-list", lambda f, t: read_paper_episode(_write(paper(f, t) / "annotation.json", "[1, 2]").parent), S,
+     "annotation.json is invalid: it must hold a JSON object, got a list"),
+    ("paper-annotation-binary", lambda f, t: read_paper_episode(_write(paper(f, t) / "annotation.json", b"\xff\xfe{").parent), S,
+     "annotation.json is invalid: not JSON text (byte 0 is not UTF-8"),
+    ("paper-bad-extras", lambda f, t: read_paper_episode(paper_with_annotation(
+        f, t, lambda d: d["pcflow"].__setitem__("body_poses", [[1.0]]))), S, "annotation.json has invalid pcflow extras"),
+    # --- paper format: truncated files
+    ("paper-truncated-depth", lambda f, t: read_paper_episode(truncate(paper(f, t) / "depth.tiff").parent), S,
+     "train/ep/depth.tiff is not a readable TIFF stack"),
+    ("paper-truncated-depth-fix", lambda f, t: read_paper_episode(truncate(paper(f, t) / "depth.tiff").parent), S,
+     "the file is truncated, damaged or from another episode: re-copy the episode folder"),
+    ("paper-truncated-flow", lambda f, t: read_paper_episode(truncate(paper(f, t) / "flow.tiff", 0.3).parent), S,
+     "train/ep/flow.tiff is not a readable TIFF stack"),
+    ("paper-truncated-video", lambda f, t: read_paper_episode(truncate(paper(f, t) / "rgb.mp4").parent), S,
+     "train/ep/rgb.mp4 has no decodable video frames"),
+    ("paper-empty-depth", lambda f, t: read_paper_episode(_write(paper(f, t) / "depth.tiff", b"").parent), S,
+     "depth.tiff is not a readable TIFF stack"),
+    # --- the episode store: an episode is complete only with its metadata and every array, consistent
+    ("store-array-missing", lambda f, t: read_store_episode(store_with(f, t, lambda e: shutil.rmtree(e / "flow"))), S,
+     "train/000000 is incomplete: arrays ['flow'] are missing: re-run the pcflow collect command"),
+    ("store-metadata-missing", lambda f, t: read_store_episode(store_with(f, t, lambda e: (e / "zarr.json").unlink())), S,
+     "train/000000 is incomplete (no "),
+    ("store-metadata-bad-json", lambda f, t: read_store_episode(store_with(f, t, lambda e: _write(e / "zarr.json", "{"))),
+     S, "train/000000/zarr.json is invalid JSON"),
+    ("store-metadata-no-intrinsics", lambda f, t: read_store_episode(store_with(
+        f, t, attrs(lambda a: a.pop("intrinsics")))), S, "zarr.json has no ['intrinsics'] attributes"),
+    ("store-negative-focal", lambda f, t: read_store_episode(store_with(
+        f, t, attrs(lambda a: a["intrinsics"].__setitem__("fx", -5.0)))), S,
+     "train/000000 has invalid intrinsics in"),
+    ("store-negative-focal-names-the-field", lambda f, t: EpisodeStore(store_with(
+        f, t, attrs(lambda a: a["intrinsics"].__setitem__("fx", -5.0)))).num_steps(*EP), S, "CameraIntrinsics.fx must be > 0"),
+    ("store-steps-disagree", lambda f, t: read_store_episode(store_with(f, t, attrs(lambda a: a.__setitem__("num_steps", 4)))),
+     S, "is inconsistent: array 'rgb' must have shape (5, 16, 16, 3), got (4, 16, 16, 3) (T=4 steps of 16x16 images)"),
+    ("store-array-shape", lambda f, t: read_store_episode(store_with(f, t, lambda e: edit_json(
+        e / "flow" / "zarr.json", lambda d: d.__setitem__("shape", [3, 16, 8, 3])))), S,
+     "array 'flow' must have shape (3, 16, 16, 3), got (3, 16, 8, 3)"),
+    ("store-array-dtype", lambda f, t: read_store_episode(store_with(f, t, lambda e: edit_json(
+        e / "depth" / "zarr.json", lambda d: d.__setitem__("data_type", "float64")))), S,
+     "array 'depth' must have dtype float32, got float64"),
+    ("store-nan-actions", lambda f, t: read_store_episode(store_with(f, t, lambda e: write_array(e, "actions", nan_actions))),
+     S, "train/000000 is inconsistent: actions have 3 NaN/inf values"),
+    ("store-scaled-pose", lambda f, t: read_store_episode(store_with(
+        f, t, lambda e: write_array(e, "T_world_camera", scaled_first_pose))), S,
+     "is inconsistent: T_world_camera[0] must be a rigid transform"),
+    ("store-truncated-chunk", lambda f, t: read_store_episode(store_with(
+        f, t, lambda e: truncate(e / "rgb" / "c" / "1" / "0" / "0" / "0"))), S, "train/000000 is corrupt: reading 'rgb' failed"),
+    ("store-root-bad-json", lambda f, t: EpisodeStore(_write(copy(f.store, t, "s") / "zarr.json", "{").parent), S,
+     "s/zarr.json is invalid JSON"),
+    ("store-missing", lambda f, t: EpisodeStore(t / "nowhere"), S, "nowhere does not exist: pass the folder pcflow collect"),
+    ("store-out-is-a-file", lambda f, t: EpisodeStore(_write(t / "data.txt", "mine"), mode="a"), O,
+     "data.txt is a file, not a folder: pass a folder path"),
+    # --- pcflow collect: --out and resume conflicts
+    ("collect-out-is-a-file", lambda f, t: collect_again(_write(t / "data.txt", "mine")), O,
+     "data.txt is a file, not a folder"),
+    ("collect-out-inside-a-file", lambda f, t: collect_again(_write(t / "data.txt", "mine") / "store"), O,
+     "data.txt/store is inside"),
+    ("collect-resume-other-seed", lambda f, t: collect_again(copy(f.store, t, "s"), seed=1), S,
+     "differs in ['seed']: store has {'seed': 0}, asked for {'seed': 1}); resuming must repeat the original --seed"),
+    ("collect-resume-other-steps", lambda f, t: collect_again(copy(f.store, t, "s"), num_steps=5), S,
+     "differs in ['num_steps']"),
+    ("collect-resume-other-steps-flag", lambda f, t: collect_again(copy(f.store, t, "s"), num_steps=5), S,
+     "resuming must repeat the original --steps: use another --out folder or the same options"),
+    ("collect-into-a-store-without-options", lambda f, t: collect_again(EpisodeStore(t / "r", mode="a").root), S,
+     "records no collection options (pcflow convert or pcflow eval wrote it)"),
+    ("collect-foreign-episode", lambda f, t: collect_again(store_with(
+        f, t, attrs(lambda a: a["metadata"].__setitem__("seed", 7)))), S,
+     "train/000000 is complete but is not the episode this collection writes there (seed: 7 there,"),
+    # --- world-model checkpoints: config.json
+    ("ckpt-config-bad-json", lambda f, t: WorldModel.from_pretrained(
+        _write(copy(f.model, t, "m") / "config.json", '{"format": ').parent), C,
+     "m/config.json is invalid JSON (Expecting value at line 1 column 12"),
+    ("ckpt-config-bad-json-fix", lambda f, t: WorldModel.from_pretrained(
+        _write(copy(f.model, t, "m") / "config.json", '{"format": ').parent), C,
+     "undo the hand edit, or re-save the checkpoint (WorldModel.save_pretrained)"),
+    ("ckpt-config-truncated", lambda f, t: WorldModel.from_pretrained(truncate(copy(f.model, t, "m") / "config.json").parent),
+     C, "config.json is invalid JSON"),
+    ("ckpt-config-no-config", lambda f, t: model_with_config(f, t, lambda d: d.pop("config")), C,
+     "config.json is invalid: it has no 'config' entry"),
+    ("ckpt-config-format", lambda f, t: model_with_config(f, t, lambda d: d.__setitem__("format", "diffusers")), C,
+     "is not a pcflow world-model config (format 'diffusers', expected 'pcflow.world_model')"),
+    ("ckpt-config-unknown-field", lambda f, t: model_with_config(f, t, lambda d: d["config"].__setitem__("alpah", 1.0)), C,
+     "config.json is invalid: world-model config has unknown field(s) ['alpah']"),
+    ("ckpt-config-unknown-generator-field", lambda f, t: model_with_config(
+        f, t, lambda d: d["config"]["generator"].__setitem__("flow_scael", 1.0)), C, "unknown field(s) ['generator.flow_scael']"),
+    ("ckpt-config-mistyped", lambda f, t: model_with_config(f, t, lambda d: d["config"].__setitem__("alpha", "1.0")), C,
+     "world-model config field 'alpha' must be float, got str '1.0'"),
+    ("ckpt-config-mistyped-int", lambda f, t: model_with_config(f, t, lambda d: d["config"].__setitem__("action_dim", 2.5)),
+     C, "field 'action_dim' must be int, got float 2.5"),
+    ("ckpt-config-mistyped-variant", lambda f, t: model_with_config(
+        f, t, lambda d: d["config"].__setitem__("variant", "flowdremer")), C,
+     "field 'variant' must be one of ['flowdreamer', 'septrain', 'vanilla', 'minknet', 'gtflow'], got str 'flowdremer'"),
+    ("ckpt-config-mistyped-generator", lambda f, t: model_with_config(
+        f, t, lambda d: d["config"]["generator"].__setitem__("condition_channels", "16")), C,
+     "field 'generator.condition_channels' must be a list of ints, got str '16'"),
+    ("ckpt-config-generator-not-an-object", lambda f, t: model_with_config(
+        f, t, lambda d: d["config"].__setitem__("generator", [1])), C, "field 'generator' must be GeneratorConfig, got list"),
+    ("ckpt-config-bad-value", lambda f, t: model_with_config(
+        f, t, lambda d: d["config"]["generator"].__setitem__("condition_channels", [])), C,
+     "config.json is invalid: condition_channels must be non-empty"),
+    ("ckpt-config-unbuildable", lambda f, t: model_with_config(
+        f, t, lambda d: d["config"]["generator"]["unet"].__setitem__("block_out_channels", [])), C,
+     "config.json describes a world model that cannot be built"),
+    # --- world-model checkpoints: model.safetensors
+    ("ckpt-weights-truncated", lambda f, t: model_with_weights(f, t, truncate), C,
+     "model/model.safetensors is not a readable safetensors file (Error while deserializing header"),
+    ("ckpt-weights-truncated-fix", lambda f, t: model_with_weights(f, t, truncate), C,
+     "it is truncated, damaged or not a safetensors file: re-copy it, or re-save the checkpoint"),
+    ("ckpt-weights-empty", lambda f, t: model_with_weights(f, t, lambda p: p.write_bytes(b"")), C, "header too small"),
+    ("ckpt-weights-a-pickle", lambda f, t: model_with_weights(f, t, lambda p: p.write_bytes(pickle_that_writes(t / "x"))),
+     C, "model.safetensors is not a readable safetensors file"),
+    ("ckpt-weights-other-variant", lambda f, t: model_with_weights(
+        f, t, lambda p: shutil.copy(f.vanilla / "model.safetensors", p)), C,
+     "model.safetensors does not match this flowdreamer world model; missing: backbone"),
+    ("ckpt-pickled-weights-only", lambda f, t: WorldModel.from_pretrained(_pickled_folder(t)), C,
+     "holds pickled weights ['pytorch_model.bin'], which pcflow refuses to load"),
+    ("ckpt-a-file", lambda f, t: load_checkpoint_model(_write(t / "model.safetensors", b"x")), C,
+     "model.safetensors is a file: pass the run folder of pcflow train"),
+    # --- trainer checkpoints: resume trusts only complete, readable state
+    ("resume-state-bad-json", lambda f, t: resume_with(f, t, in_latest("trainer_state.json", lambda p: _write(p, "{"))), C,
+     "step_00000002/trainer_state.json is invalid JSON"),
+    ("resume-state-bad-json-fix", lambda f, t: resume_with(f, t, in_latest("trainer_state.json", lambda p: _write(p, "{"))),
+     C, "the checkpoint is damaged: delete this step_* folder to resume from the one before it"),
+    ("resume-state-no-rng", lambda f, t: resume_with(f, t, in_latest("trainer_state.json", lambda p: edit_json(
+        p, lambda d: d.pop("rng")))), C, "trainer_state.json is invalid: it has no 'rng' entry"),
+    ("resume-state-bad-step", lambda f, t: resume_with(f, t, in_latest("trainer_state.json", lambda p: edit_json(
+        p, lambda d: d.__setitem__("step", "2")))), C, "trainer_state.json is invalid (step must be an integer >= 0, got '2')"),
+    ("resume-state-bad-optimizer", lambda f, t: resume_with(f, t, in_latest("trainer_state.json", lambda p: edit_json(
+        p, lambda d: d["optimizer"].__setitem__("param_groups", [])))), C,
+     "step_00000002 holds a trainer state this run cannot restore (ValueError"),
+    ("resume-state-tensors-truncated", lambda f, t: resume_with(f, t, in_latest("trainer_state.safetensors", truncate)), C,
+     "step_00000002/trainer_state.safetensors is not a readable safetensors file"),
+    ("resume-state-tensors-a-pickle", lambda f, t: resume_with(f, t, in_latest(
+        "trainer_state.safetensors", lambda p: p.write_bytes(pickle_that_writes(t / "x")))), C,
+     "trainer_state.safetensors is not a readable safetensors file"),
+    ("resume-model-truncated", lambda f, t: resume_with(f, t, in_latest("model/model.safetensors", truncate)), C,
+     "step_00000002/model/model.safetensors is not a readable safetensors file"),
+    ("resume-model-config-edited", lambda f, t: resume_with(f, t, in_latest("model/config.json", lambda p: edit_json(
+        p, lambda d: d["config"].__setitem__("alpha", None)))), C, "field 'alpha' must be float, got NoneType None"),
+    ("resume-no-complete-checkpoint", lambda f, t: resume_with(f, t, every_checkpoint(
+        lambda step: (step / "trainer_state.safetensors").unlink())), C,
+     "run/checkpoints holds no complete checkpoint (each needs ['trainer_state.json', 'trainer_state.safetensors', "
+     "'model/config.json', 'model/model.safetensors']), so the run cannot be resumed"),
+    ("resume-model-without-checkpoints", lambda f, t: resume_with(f, t, lambda run: shutil.rmtree(run / "checkpoints")), O,
+     "holds a trained model/ but no checkpoint to resume from, so training would overwrite it: pass a new --out"),
+    ("resume-steps-below-the-checkpoint", lambda f, t: resume_with(f, t, lambda run: None, steps=1), PcflowError,
+     "the checkpoint is at step 2, past --steps 1; pass --steps >= 2 to continue this run, or a new --out"),
+    ("resume-changed-options", lambda f, t: resume_with(f, t, lambda run: None, lr=5e-4), V,
+     "(lr: 0.0001 -> 0.0005); use the original options or a new --out"),
+    # --- pcflow train: --out and --data, before anything is written
+    ("train-out-is-a-file", lambda f, t: train_into(f, t, a_file), O, "out is a file, not a folder: pass a folder path"),
+    ("train-out-inside-a-file", lambda f, t: train(run_config(f.store, _write(t / "notes", "mine") / "run")), O,
+     "notes/run is inside"),
+    ("train-out-foreign-folder", lambda f, t: train_into(f, t, a_folder_with("notes.txt")), O,
+     "out is a folder that is not a pcflow training run (it has no config.json of a pcflow run; it holds notes.txt): "
+     "pcflow train would overwrite its config.json and log.csv, so it refuses: pass a new or empty --out folder"),
+    ("train-out-foreign-config", lambda f, t: train_into(f, t, a_folder_with("config.json", '{"lr": 1}')), O,
+     "its config.json is not a pcflow train config (no ['batch_size', 'data', 'out', 'preset', 'seed', 'size', 'steps'])"),
+    ("train-out-broken-config", lambda f, t: train_into(f, t, a_folder_with("config.json", "{")), O,
+     "its config.json is not a readable JSON object; it holds config.json"),
+    ("train-out-foreign-log", lambda f, t: train_into(f, t, a_folder_with("log.csv", "step,loss\n")), O,
+     "it holds log.csv"),
+    ("train-data-missing", lambda f, t: train(run_config(t / "nowhere", t / "out")), PcflowError,
+     "nowhere does not exist: pass an episode store"),
+    ("train-data-not-a-store", lambda f, t: train(run_config(_folder_with(t / "d", "x.txt"), t / "out")), S,
+     "is neither a pcflow episode store (zarr.json) nor a paper-format data set"),
+    ("train-data-no-train-split", lambda f, t: train(run_config(_no_train_split(t), t / "out")), PcflowError,
+     "has no training transitions (0 train episodes): collect more episodes, or give the train split a share"),
+    # --- pcflow eval: --out, and rollouts/ is deleted only when eval wrote it
+    ("eval-out-is-a-file", lambda f, t: evaluate_into(f, t, a_file), O, "report is a file, not a folder"),
+    ("eval-rollouts-foreign", lambda f, t: evaluate_into(f, t, lambda out: a_folder_with("holiday.jpg")(out / "rollouts")),
+     O, "report/rollouts exists and is not a rollout store written by pcflow eval"),
+    ("eval-rollouts-a-file", lambda f, t: evaluate_into(f, t, lambda out: a_folder_with("rollouts")(out)), O,
+     "report/rollouts exists and is not a rollout store written by pcflow eval"),
+    ("eval-rollouts-a-data-store", lambda f, t: evaluate_into(f, t, lambda out: shutil.copytree(f.store, out / "rollouts")),
+     O, "move it away or pass another --out"),
+    ("eval-foreign-metrics", lambda f, t: evaluate_into(f, t, a_folder_with("metrics.json", '{"mine": 1}')), O,
+     "report holds ['metrics.json'] that are not an earlier pcflow eval report's"),
+]
+
+
+def _write(path: Path, content: str | bytes) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    else:
+        path.write_text(content)
+    return path
+
+
+def _folder_with(folder: Path, name: str) -> Path:
+    _write(folder / name, "mine")
+    return folder
+
+
+def _pickled_folder(tmp: Path) -> Path:
+    _write(tmp / "p" / "pytorch_model.bin", pickle_that_writes(tmp / "unpickled"))
+    return tmp / "p"
+
+
+def _swap_video(f, tmp) -> Path:
+    """An episode folder whose rgb.mp4 is another (shorter) episode's."""
+    short = write_paper_episode(tmp / "paper" / "train" / "short", raycast_episode(seed=2, num_steps=2, image_size=16),
+                                video="lossless")
+    folder = paper(f, tmp)
+    shutil.copy(short / "rgb.mp4", folder / "rgb.mp4")
+    return read_paper_episode(folder)
+
+
+def _no_train_split(tmp: Path) -> Path:
+    collect(tmp / "d", TASK, 2, num_steps=1, image_size=16, split_fractions=(0.0, 0.5, 0.5), progress=False)
+    return tmp / "d"
+
+
+@pytest.mark.filterwarnings("ignore:.*reads float depth as metres")  # the note: test_float_depth_tiff_is_read_as_metres
+@pytest.mark.parametrize("build, error, fragment", [case[1:] for case in FILE_CASES], ids=[case[0] for case in FILE_CASES])
+def test_bad_file_raises_a_clear_error(files, tmp_path, build, error, fragment):
+    with pytest.raises(error) as raised:
+        build(files, tmp_path)
+    message = str(raised.value)
+    assert fragment in message, f"{fragment!r} not in {message!r}"
+    if isinstance(raised.value, PcflowError) and raised.value.path is not None:
+        assert str(raised.value.path) in message  # the error names the file or folder at fault
+    assert not (tmp_path / "x").exists() and not (tmp_path / "unpickled").exists()  # nothing was unpickled
+
+
+def test_file_case_ids_are_unique():
+    ids = [case[0] for case in FILE_CASES]
+    assert len(ids) == len(set(ids))
+
+
+def test_file_errors_are_one_family():
+    """Every file/checkpoint/output error is a PcflowError, itself a ValueError (callers catching ValueError)."""
+    for cls in (EpisodeStoreError, CheckpointError, OutputFolderError):
+        assert issubclass(cls, PcflowError) and issubclass(cls, ValueError)
+
+
+# ---------------------------------------------------------------- float depth TIFFs are metres, with a note
+def test_float_depth_tiff_is_read_as_metres_with_a_note(files, tmp_path):
+    metres = files.episode.depth.copy()
+    metres[0, 0, :3] = (np.nan, np.inf, 0.0)  # all three mark invalid pixels
+    folder = paper_with_tiff(files, tmp_path, "depth.tiff", metres)
+    with pytest.warns(UserWarning, match="pcflow reads float depth as metres .0, NaN and inf = invalid., not as the "
+                                         "format's uint16 millimetres"):
+        episode = read_paper_episode(folder)
+    expected = np.where(np.isfinite(metres), metres, 0.0)
+    assert episode.depth.dtype == np.float32 and np.array_equal(episode.depth, expected)  # not divided by 1000
+    assert not episode.flow_valid[0, 0, :3].any()
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # said once per data set, not per episode or read
+        read_window(folder)
+
+
+# ---------------------------------------------------------------- what jobs never overwrite or delete
+def test_refused_runs_leave_the_run_folder_as_it_was(files, tmp_path):
+    run = copy(files.run, tmp_path, "run")
+    before = snapshot(run)
+    for overrides in ({"steps": 1}, {"steps": 3, "lr": 5e-4}, {"steps": 3, "resume": False}, {"steps": 3, "data": tmp_path}):
+        with pytest.raises(ValueError):
+            train(run_config(**{"data": files.store, "out": run, **overrides}))
+        assert snapshot(run) == before, overrides  # config.json still describes what the run ran with
+    (latest_checkpoint(run) / "trainer_state.json").write_text("{")
+    damaged = snapshot(run)
+    with pytest.raises(CheckpointError):
+        train(run_config(files.store, run, steps=3))
+    assert snapshot(run) == damaged
+
+
+def test_refused_output_folders_are_left_untouched(files, tmp_path):
+    mine = tmp_path / "mine"
+    a_folder_with("notes.txt")(mine)
+    a_folder_with("log.csv", "my,own\n")(mine)
+    before = snapshot(mine)
+    with pytest.raises(OutputFolderError):
+        train(run_config(files.store, mine))
+    assert snapshot(mine) == before and sorted(p.name for p in mine.iterdir()) == ["log.csv", "notes.txt"]
+    with pytest.raises(PcflowError, match="does not exist"):
+        train(run_config(tmp_path / "nowhere", tmp_path / "fresh"))
+    assert not (tmp_path / "fresh").exists()  # nothing written before the checks pass
+    # eval: a rollouts/ folder that eval did not write stays, file for file
+    report = tmp_path / "report"
+    a_folder_with("holiday.jpg", "pixels")(report / "rollouts")
+    with pytest.raises(OutputFolderError):
+        evaluate_into(files, tmp_path, lambda out: None)
+    assert (report / "rollouts" / "holiday.jpg").read_text() == "pixels"
+    assert not (report / "metrics.json").exists()
+
+
+def test_train_accepts_new_empty_and_own_folders(files, tmp_path):
+    (tmp_path / "empty").mkdir()
+    for out in (tmp_path / "new" / "run", tmp_path / "empty"):
+        assert train(run_config(files.store, out, steps=1)).finished
+    run = copy(files.run, tmp_path, "run")
+    (run / "NOTES.md").write_text("a user's note beside a run")  # a run keeps being a run; the note stays
+    assert train(run_config(files.store, run, steps=3)).step == 3
+    assert (run / "NOTES.md").read_text() == "a user's note beside a run"
+
+
+def test_eval_replaces_only_its_own_rollouts(files, tmp_path):
+    from pcflow.evaluate import ROLLOUT_STORE_MARK
+
+    out = tmp_path / "report"
+    evaluate_into(files, tmp_path, lambda out: None)
+    rollouts = EpisodeStore(out / "rollouts")
+    assert rollouts.attrs["collection"] == ROLLOUT_STORE_MARK and len(rollouts) == 1
+    (out / "NOTES.md").write_text("mine")
+    # a rollout store of an earlier pcflow (no mark, every episode "predicted") is eval's own too
+    edit_json(out / "rollouts" / "zarr.json", lambda d: d["attributes"].__setitem__("collection", None))
+    metrics = evaluate_into(files, tmp_path, lambda out: None)
+    assert metrics["windows"] == 1 and len(EpisodeStore(out / "rollouts")) == 1
+    assert (out / "NOTES.md").read_text() == "mine"
+
+
+# ---------------------------------------------------------------- resume
+def test_collect_rewrites_incomplete_episodes_and_skips_complete_ones(files, tmp_path):
+    root = copy(files.store, tmp_path, "store")
+    (root / "train" / "000000" / "zarr.json").unlink()  # metadata missing: once counted as finished
+    shutil.rmtree(root / "train" / "000003" / "flow")  # an array missing
+    edit_json(root / "val" / "000001" / "zarr.json", lambda d: d["attributes"].__setitem__("num_steps", 2))
+    (root / "NOTES.md").write_text("mine")
+    report = collect_again(root)
+    assert (report.collected, report.skipped) == (3, 1)
+    store, reference = EpisodeStore(root), EpisodeStore(files.store)
+    assert store.episodes() == reference.episodes()
+    for key in reference.episodes():
+        a, b = store.read_episode(*key), reference.read_episode(*key)
+        for name in ("rgb", "depth", "flow", "flow_valid", "actions", "T_world_camera"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), (key, name)
+    assert (root / "NOTES.md").read_text() == "mine"
+    assert collect_again(root).collected == 0  # now everything is finished
+
+
+def test_convert_resumes_over_incomplete_episodes(files, tmp_path):
+    from pcflow.data.collect import convert
+
+    assert convert(files.store, tmp_path / "paper", video="lossless", progress=False) == 4
+    assert convert(tmp_path / "paper", tmp_path / "back", progress=False) == 4
+    shutil.rmtree(tmp_path / "back" / "train" / "000000" / "flow")  # incomplete: redone, not skipped or refused
+    assert convert(tmp_path / "paper", tmp_path / "back", progress=False) == 1
+    again, reference = EpisodeStore(tmp_path / "back").read_episode(*EP), EpisodeStore(files.store).read_episode(*EP)
+    assert np.array_equal(again.rgb, reference.rgb) and np.array_equal(again.actions, reference.actions)
+
+
+def test_resume_trusts_only_complete_checkpoints(files, tmp_path):
+    run = copy(files.run, tmp_path, "run")
+    checkpoints = run / "checkpoints"
+    (checkpoints / "latest").write_bytes(b"\xff\x00garbage")  # an unreadable pointer
+    assert latest_checkpoint(run) == checkpoints / "step_00000002"
+    (checkpoints / "latest").write_text("step_00000002")
+    (checkpoints / "step_00000002" / "model" / "model.safetensors").unlink()  # the newest is incomplete
+    assert latest_checkpoint(run) == checkpoints / "step_00000001"
+    resumed = train(run_config(files.store, run, steps=3))
+    assert resumed.finished and len(resumed.history) == 2  # steps 2 and 3, from the complete step 1
+    reference = train(run_config(files.store, tmp_path / "reference", steps=3))
+    for a, b in zip(resumed.history, reference.history[1:]):
+        assert a == pytest.approx(b, rel=1e-5, abs=1e-7)
+
+
+# ---------------------------------------------------------------- the CLI
+def test_cli_prints_one_line_for_user_errors(files, tmp_path, capsys, monkeypatch):
+    from pcflow.cli import main
+
+    monkeypatch.delenv("PCFLOW_TRACEBACK", raising=False)
+    commands = [
+        (["train", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "out"), "--size", "tiny"],
+         f"pcflow: error: --data {tmp_path / 'nowhere'} does not exist"),
+        (["eval", "--ckpt", str(_write(tmp_path / "model.safetensors", b"x")), "--data", str(files.store)],
+         "is a file: pass the run folder of pcflow train"),
+        (["collect", "--task", TASK, "--episodes", "0", "--out", str(tmp_path / "s")],
+         "pcflow: error: episodes must be an integer >= 1, got 0"),  # a plain ValueError of pcflow's checks
+        (["collect", "--task", TASK, "--episodes", "1", "--out", str(_write(tmp_path / "file", "mine"))],
+         "is a file, not a folder"),
+    ]
+    for argv, fragment in commands:
+        with pytest.raises(SystemExit) as exit_:
+            main(argv)
+        err = capsys.readouterr().err
+        assert exit_.value.code == 2 and fragment in err and err.count("\n") == 1 and "Traceback" not in err, err
+
+
+def test_cli_keeps_the_traceback_of_everything_else(monkeypatch, capsys):
+    import pcflow.cli as cli
+
+    def raising(error):
+        def boom() -> None:
+            """Raise."""
+            raise error
+        return {"boom": boom}
+
+    monkeypatch.delenv("PCFLOW_TRACEBACK", raising=False)
+    for error in (KeyError("step"), TypeError("bug"), ValueError("from a library, not pcflow's checks"),
+                  ImportError("cannot import name 'x' from 'pcflow.y'"), RuntimeError("CUDA error")):
+        monkeypatch.setattr(cli, "SUBCOMMANDS", raising(error))
+        with pytest.raises(type(error)):
+            cli.main(["boom"])
+    for error in (PcflowError("bad file"), ModuleNotFoundError("No module named 'open3d'", name="open3d"),
+                  FileNotFoundError("no such file"), ImportError("the episode store needs zarr: pip install zarr")):
+        monkeypatch.setattr(cli, "SUBCOMMANDS", raising(error))
+        with pytest.raises(SystemExit):
+            cli.main(["boom"])
+        assert capsys.readouterr().err.startswith("pcflow: error: ")
+    monkeypatch.setenv("PCFLOW_TRACEBACK", "1")
+    monkeypatch.setattr(cli, "SUBCOMMANDS", raising(PcflowError("bad file")))
+    with pytest.raises(PcflowError):
+        cli.main(["boom"])
+
+
+# ---------------------------------------------------------------- what the viewer binds to
+def test_servers_bind_to_localhost_by_default():
+    from pcflow import cli
+    from viz.app import FlowViewer, show_flow
+
+    for function, name in ((FlowViewer.__init__, "host"), (show_flow, "host"), (cli.view, "host"),
+                           (cli.train, "view_host")):
+        assert inspect.signature(function).parameters[name].default == "127.0.0.1", function
+
+
+# ---------------------------------------------------------------- properties: random corruption
+NAMES = ("rgb", "depth", "segmentation", "flow", "flow_valid", "actions", "T_world_camera", "body_poses", "states")
+
+
+def truncated_or_flipped(data, files_to_truncate, files_to_flip) -> tuple[Path, bytes]:
+    """Cut one of ``files_to_truncate`` short (any length), or change 1-4 random bytes of one of ``files_to_flip``;
+    returns ``(path, original bytes)`` to restore."""
+    flip = data.draw(st.booleans(), label="flip")
+    path = data.draw(st.sampled_from(sorted(files_to_flip if flip else files_to_truncate)), label="file")
+    original = path.read_bytes()
+    if flip:
+        damaged = bytearray(original)
+        for i in data.draw(st.lists(st.integers(0, len(original) - 1), min_size=1, max_size=4, unique=True), label="at"):
+            damaged[i] ^= data.draw(st.integers(1, 255), label="xor")
+        path.write_bytes(bytes(damaged))
+    else:
+        path.write_bytes(original[:data.draw(st.integers(0, len(original) - 1), label="length")])
+    return path, original
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_corrupt_store_episode_gives_a_clear_error_or_the_exact_arrays(files, tmp_path, data):
+    """Any file of an episode cut short, or random bytes changed in a chunk (zstd checksums them): an
+    EpisodeStoreError naming the episode, or exactly what was written (a cut that only drops a trailing
+    newline). The JSON metadata has no checksum: a changed digit in it is not covered (docs/reliability.md)."""
+    root = tmp_path / "store"
+    if not root.exists():
+        shutil.copytree(files.store, root)
+    folder = episode_dir(root)
+    every_file = [p for p in folder.rglob("*") if p.is_file()]
+    path, original = truncated_or_flipped(data, every_file, [p for p in every_file if p.name != "zarr.json"])
+    try:
+        try:
+            got = read_store_episode(root)
+        except EpisodeStoreError as e:
+            assert str(folder) in str(e) and e.path is not None
+            return
+        reference = read_store_episode(files.store)
+        for name in NAMES:
+            x, y = getattr(got, name), getattr(reference, name)
+            assert (x is None) == (y is None) and (x is None or (x.dtype == y.dtype and np.array_equal(x, y))), name
+        assert got.intrinsics == reference.intrinsics and got.metadata == reference.metadata
+    finally:
+        path.write_bytes(original)
+
+
+def _read_truncated(path, data, read, error):
+    """Cut ``path`` at a drawn length, ``read()`` it, restore it; returns what was read, or None when ``read``
+    raised ``error`` naming ``path`` (any other outcome fails the test)."""
+    original = path.read_bytes()
+    path.write_bytes(original[:data.draw(st.integers(0, len(original) - 1), label="length")])
+    try:
+        return read()
+    except error as e:
+        assert str(path) in str(e)
+        return None
+    finally:
+        path.write_bytes(original)
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_truncated_checkpoint_gives_a_clear_error_or_the_exact_weights(files, tmp_path, data):
+    """A world-model checkpoint cut short anywhere: a CheckpointError naming the file, or the saved weights."""
+    folder = tmp_path / "model"
+    if not folder.exists():
+        shutil.copytree(files.model, folder)
+    path = data.draw(st.sampled_from([folder / "config.json", folder / "model.safetensors"]), label="file")
+    model = _read_truncated(path, data, lambda: load_checkpoint_model(folder), CheckpointError)
+    if model is not None:
+        expected = WorldModel.from_pretrained(files.model).state_dict()
+        assert all(torch.equal(v, expected[k]) for k, v in model.state_dict().items())
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_truncated_paper_tiff_gives_a_clear_error_or_the_exact_arrays(files, tmp_path, data):
+    folder = tmp_path / "paper" / "train" / "ep"
+    if not folder.exists():
+        paper(files, tmp_path)
+    reference = read_paper_episode(folder)
+    path = data.draw(st.sampled_from([folder / "depth.tiff", folder / "flow.tiff"]), label="file")
+    got = _read_truncated(path, data, lambda: read_paper_episode(folder), EpisodeStoreError)
+    if got is not None:
+        assert np.array_equal(got.depth, reference.depth) and np.array_equal(got.flow, reference.flow)

@@ -158,8 +158,9 @@ def test_predict_is_seeded_and_reverse_flow_hook(batches):
     fed = model.predict(frame, actions, seed=3, num_inference_steps=3, flow=-a.flow)
     assert torch.equal(reversed_.next_rgb, fed.next_rgb)
     assert torch.equal(reversed_.next_depth, a.next_depth)  # depth follows the forward flow
-    ddim = model.predict(frame, actions, seed=3, num_inference_steps=3, scheduler="ddim")
-    assert not torch.equal(ddim.next_rgb, a.next_rgb)
+    assert model.config.scheduler == "ddim"  # the pixel presets' default (docs/results.md, sampler steps)
+    pndm = model.predict(frame, actions, seed=3, num_inference_steps=3, scheduler="pndm")
+    assert not torch.equal(pndm.next_rgb, a.next_rgb)
 
 
 def test_rollout_shapes_and_determinism(batches):
@@ -413,3 +414,13 @@ def test_training_step_logs_moving_point_errors(batches):
     losses = tiny("flowdreamer").training_step(batches[0])
     assert losses["zero_flow_epe_moving_mm"] > 1.0  # the box moves centimetres
     assert torch.isfinite(losses["flow_epe_moving_mm"])
+
+
+@pytest.mark.parametrize("scheduler", ["ddim", "pndm"])
+def test_few_step_samplers_start_from_pure_noise(scheduler):
+    gen = GeneratorConfig(**GeneratorConfig.PRESETS["tiny"]).build(action_dim=2, use_flow=True)
+    for steps in (1, 2, 4):
+        sampler = gen.make_scheduler(scheduler)
+        sampler.set_timesteps(steps)
+        # "leading" spacing would start a 1-step sampler at t = 1: a clean frame asked of pure noise
+        assert int(sampler.timesteps[0]) == 999, (steps, sampler.timesteps)

@@ -6,6 +6,13 @@ Episode ``i`` of a run with ``seed`` is generated from
 ``f"{i:06d}"``: the data depend only on the options, never on the number of
 workers or on interruptions. Re-running the same command skips the finished
 episodes, deletes half-written ones (killed writers) and writes the rest.
+
+An episode counts as finished only when it is complete and consistent
+(:meth:`~pcflow.data.store.EpisodeStore.check_episode`: its metadata and
+every array present, of the shapes its ``T``, ``H``, ``W`` imply) and holds
+what this collection writes there (task, seed, steps, image size); an
+incomplete one is the job's own and is rewritten, a complete one that holds
+something else is refused, never overwritten.
 """
 
 from __future__ import annotations
@@ -83,6 +90,29 @@ def _collect_one(root: str, config: dict, job: _Job) -> int:
     return episode.num_steps
 
 
+def _finished(store: EpisodeStore, job: _Job, config: dict) -> bool:
+    """Whether ``job``'s episode is in ``store``, complete and consistent; False for an incomplete one (the job's
+    own: it is rewritten). A complete episode holding something else raises: it is not overwritten."""
+    episode_id = f"{job.index:06d}"
+    try:
+        store.check_episode(job.split, episode_id)
+    except EpisodeStoreError:
+        return False
+    metadata = store.metadata(job.split, episode_id)
+    camera = store._open_episode(job.split, episode_id).intrinsics
+    found = {"task": metadata.get("task"), "seed": metadata.get("seed"), "index": metadata.get("index"),
+             "num_steps": store.num_steps(job.split, episode_id), "image_size": [camera.height, camera.width]}
+    wanted = {"task": config["task"], "seed": job.seed, "index": job.index, "num_steps": config["num_steps"],
+              "image_size": [config["image_size"]] * 2}
+    differs = {k: (found[k], wanted[k]) for k in wanted if found[k] != wanted[k]}
+    if differs:
+        details = ", ".join(f"{k}: {a!r} there, {b!r} here" for k, (a, b) in differs.items())
+        raise EpisodeStoreError(f"episode {store.root / job.split / episode_id} is complete but is not the episode "
+                                f"this collection writes there ({details}); pcflow does not overwrite it: move it "
+                                "away, or collect into another --out", store.root / job.split / episode_id)
+    return True
+
+
 @dataclass
 class CollectReport:
     """What :func:`collect` did."""
@@ -147,9 +177,9 @@ def collect(
               "split_fractions": fractions, "task_kwargs": dict(task_kwargs or {})}
     store = EpisodeStore(out, mode="a", collection=config)
     cleaned = store.clean_partial()
-    done = set(store.episodes())
-    jobs = [_Job(i, split, episode_seed(seed, i)) for i, split in enumerate(splits)
-            if (split, f"{i:06d}") not in done]
+    present = set(store.episodes())
+    jobs = [job for job in (_Job(i, split, episode_seed(seed, i)) for i, split in enumerate(splits))
+            if (job.split, f"{job.index:06d}") not in present or not _finished(store, job, config)]
     skipped = episodes - len(jobs)
     start, transitions = time.perf_counter(), 0
     bar = tqdm(total=episodes, initial=skipped, desc=f"collect {task}", unit="episode", disable=not progress)
@@ -207,7 +237,8 @@ def convert(src: str | Path, dst: str | Path, flow_frame: Literal["world", "came
         writer.clean_partial()
 
         def write(split: str, episode_id: str, episode: Episode) -> None:
-            writer.write_episode(split, episode_id, episode)
+            # an incomplete episode folder left there (has_episode is False for it) is replaced
+            writer.write_episode(split, episode_id, episode, overwrite=(writer.root / split / episode_id).exists())
 
         def exists(split: str, episode_id: str) -> bool:
             return writer.has_episode(split, episode_id)

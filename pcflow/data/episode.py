@@ -29,17 +29,73 @@ import numpy as np
 
 from pcflow.camera import CameraIntrinsics
 
-__all__ = ["Episode"]
+__all__ = ["Episode", "FIELDS", "field_layouts", "layout_mismatch", "trajectory_problem"]
+
+#: The array fields of an episode, in storage order (``body_poses`` and ``states`` are optional).
+FIELDS = ("rgb", "depth", "segmentation", "flow", "flow_valid", "actions", "T_world_camera", "body_poses", "states")
+OPTIONAL_FIELDS = ("body_poses", "states")
 
 
-def _check(name: str, value, shape: tuple, dtype) -> np.ndarray:
+def field_layouts(T: int, H: int, W: int) -> dict[str, tuple[tuple[int | None, ...], np.dtype]]:
+    """``{field: (shape, dtype)}`` of an episode of ``T`` steps at ``H x W`` (``None``: any size).
+
+    The one statement of the layout (the module docstring's table): the
+    :class:`Episode` checks, the episode store's completeness check and the
+    paper-format reader all compare against it.
+    """
+    return {
+        "rgb": ((T + 1, H, W, 3), np.dtype(np.uint8)),
+        "depth": ((T + 1, H, W), np.dtype(np.float32)),
+        "segmentation": ((T + 1, H, W), np.dtype(np.int32)),
+        "flow": ((T, H, W, 3), np.dtype(np.float32)),
+        "flow_valid": ((T, H, W), np.dtype(np.bool_)),
+        "actions": ((T, None), np.dtype(np.float32)),
+        "T_world_camera": ((T + 1, 4, 4), np.dtype(np.float64)),
+        "body_poses": ((T + 1, None, 4, 4), np.dtype(np.float64)),
+        "states": ((T + 1, None), np.dtype(np.float64)),
+    }
+
+
+def _pretty(shape: tuple[int | None, ...]) -> str:
+    return "(" + ", ".join("?" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+
+
+def layout_mismatch(name: str, shape: tuple[int, ...], dtype, expected: tuple[tuple[int | None, ...], np.dtype],
+                    check_dtype: bool = True) -> str | None:
+    """What is wrong with an array of ``shape`` / ``dtype`` against ``expected`` (a :func:`field_layouts`
+    entry), as ``"name must have shape (4, 16, 16, 3), got (4, 16, 8, 3)"``; None when it matches."""
+    want_shape, want_dtype = expected
+    shape = tuple(int(s) for s in shape)
+    if len(shape) != len(want_shape) or any(w is not None and s != w for s, w in zip(shape, want_shape)):
+        return f"{name} must have shape {_pretty(want_shape)}, got {shape}"
+    if check_dtype and np.dtype(dtype) != want_dtype:
+        return f"{name} must have dtype {want_dtype}, got {np.dtype(dtype)}"
+    return None
+
+
+def trajectory_problem(actions: np.ndarray, T_world_camera: np.ndarray) -> str | None:
+    """What is wrong with an episode's actions (must be finite) and camera poses (must be rigid, as
+    :func:`~pcflow._checks.check_rigid` demands of every frame); None when both are fine. O(T)."""
+    import torch
+
+    from pcflow._checks import check_rigid
+
+    bad = int((~np.isfinite(actions)).sum())
+    if bad:
+        return f"actions have {bad} NaN/inf values"
+    try:
+        check_rigid("T_world_camera", torch.from_numpy(np.ascontiguousarray(T_world_camera, dtype=np.float64)))
+    except ValueError as e:
+        return str(e)
+    return None
+
+
+def _check(name: str, value, expected: tuple[tuple[int | None, ...], np.dtype]) -> np.ndarray:
     if not isinstance(value, np.ndarray):
         raise ValueError(f"Episode.{name} must be a numpy array, got {type(value).__name__}")
-    if value.ndim != len(shape) or any(s is not None and value.shape[i] != s for i, s in enumerate(shape)):
-        pretty = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")"
-        raise ValueError(f"Episode.{name} must have shape {pretty}, got {value.shape}")
-    if value.dtype != dtype:
-        raise ValueError(f"Episode.{name} must have dtype {np.dtype(dtype)}, got {value.dtype}")
+    problem = layout_mismatch(f"Episode.{name}", value.shape, value.dtype, expected)
+    if problem:
+        raise ValueError(problem)
     return value
 
 
@@ -63,20 +119,17 @@ class Episode:
         if not isinstance(self.intrinsics, CameraIntrinsics):
             raise ValueError(f"Episode.intrinsics must be a CameraIntrinsics, got {type(self.intrinsics).__name__}")
         H, W = self.intrinsics.height, self.intrinsics.width
-        _check("actions", self.actions, (None, None), np.float32)
-        T = self.actions.shape[0]
+        if not isinstance(self.actions, np.ndarray):
+            raise ValueError(f"Episode.actions must be a numpy array, got {type(self.actions).__name__}")
+        T = self.actions.shape[0] if self.actions.ndim else 0
+        layouts = field_layouts(T, H, W)
+        _check("actions", self.actions, layouts["actions"])
         if T < 1:
             raise ValueError("an Episode needs at least one action")
-        _check("rgb", self.rgb, (T + 1, H, W, 3), np.uint8)
-        _check("depth", self.depth, (T + 1, H, W), np.float32)
-        _check("segmentation", self.segmentation, (T + 1, H, W), np.int32)
-        _check("flow", self.flow, (T, H, W, 3), np.float32)
-        _check("flow_valid", self.flow_valid, (T, H, W), np.bool_)
-        _check("T_world_camera", self.T_world_camera, (T + 1, 4, 4), np.float64)
-        if self.body_poses is not None:
-            _check("body_poses", self.body_poses, (T + 1, None, 4, 4), np.float64)
-        if self.states is not None:
-            _check("states", self.states, (T + 1, None), np.float64)
+        for name in FIELDS:
+            value = getattr(self, name)
+            if name != "actions" and not (name in OPTIONAL_FIELDS and value is None):
+                _check(name, value, layouts[name])
         if not (np.isfinite(self.depth).all() and (self.depth >= 0).all()):
             raise ValueError("Episode.depth must be finite and >= 0 (0 = invalid)")
         if not isinstance(self.metadata, dict):

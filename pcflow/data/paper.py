@@ -18,6 +18,18 @@ and writing rotate it with the camera pose of frame t (``flow_frame="world"``,
 the default). ``flow_frame="camera"`` reads/writes it untouched, for data made
 in the camera frame.
 
+**Depth files.** The format's ``depth.tiff`` is uint16 millimetres (65535 =
+invalid). A *float* ``depth.tiff`` (float16/32/64) is read as metres, not
+divided by 1000: 0, NaN and inf are invalid, negative values are refused, and
+a file whose valid median exceeds :data:`~pcflow._checks.MAX_MEDIAN_DEPTH_M`
+(millimetres stored as floats) is refused with the fix. A ``UserWarning``
+says so once per data set. Other dtypes are refused.
+
+**Errors.** Every problem of an episode folder (a missing, truncated or
+damaged file, bad JSON or a missing key in ``annotation.json``, an array of the
+wrong size, invalid intrinsics or poses) raises
+:class:`~pcflow.data.store.EpisodeStoreError` naming the file and the fix.
+
 The format has no flow mask and no segmentation: the reader marks flow valid
 where frame t has depth, and segmentation is ``-1`` unless pcflow wrote the
 optional ``segmentation.tiff``. pcflow also writes its extras (body poses,
@@ -35,17 +47,19 @@ from __future__ import annotations
 import json
 import shutil
 import uuid
+import warnings
 from collections import OrderedDict
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NoReturn
 
 import numpy as np
 
 from pcflow.camera import CameraIntrinsics
-from pcflow.data.episode import Episode
+from pcflow.data.episode import Episode, field_layouts, layout_mismatch, trajectory_problem
 from pcflow.data.store import SPLITS, EpisodeStoreError, episode_folders
 from pcflow.data.window import Window, check_window_range
-from pcflow.io import atomic_write_bytes
+from pcflow.errors import file_message
+from pcflow.io import atomic_write_bytes, read_json
 
 __all__ = ["PaperFormat", "read_paper_episode", "write_paper_episode", "is_paper_format",
            "depth_to_mm", "mm_to_depth"]
@@ -53,6 +67,17 @@ __all__ = ["PaperFormat", "read_paper_episode", "write_paper_episode", "is_paper
 FlowFrame = Literal["world", "camera"]
 _INVALID_MM = 65535
 _FILES = ("rgb.mp4", "depth.tiff", "flow.tiff", "annotation.json")
+_ANNOTATION_KEYS = ("actions", "camera_intrinsics", "camera_poses")
+#: The fix for a damaged file of an episode folder.
+_RECOPY = "the file is truncated, damaged or from another episode: re-copy the episode folder (or re-write it with " \
+          "pcflow convert)"
+#: data-set roots whose float depth files were noted (one warning per root and process)
+_NOTED_FLOAT_DEPTH: set[Path] = set()
+
+
+def _fail(path: Path, problem: str, fix: str = _RECOPY, cause: BaseException | None = None) -> NoReturn:
+    """Raise the reader's error: ``"<path> <problem>: <fix>"``."""
+    raise EpisodeStoreError(file_message(path, problem, fix), path) from cause
 
 
 def _check_flow_frame(flow_frame: str) -> None:
@@ -172,7 +197,7 @@ def _decode_video(path: Path) -> np.ndarray:
     finally:
         capture.release()
     if not frames:
-        raise EpisodeStoreError(f"{path} has no decodable video frames")
+        _fail(path, "has no decodable video frames")
     return np.stack(frames)
 
 
@@ -190,9 +215,10 @@ class _TiffStack:
                 self._memmap = tifffile.memmap(path, mode="r")
                 self._tif.close()
                 self._tif = None
-            self.shape = tuple((self._memmap if self._tif is None else self._tif.series[0]).shape)
+            source = self._memmap if self._tif is None else self._tif.series[0]
+            self.shape, self.dtype = tuple(source.shape), np.dtype(source.dtype)
         except Exception as e:
-            raise EpisodeStoreError(f"{path} is not a readable TIFF stack: {type(e).__name__}: {e}") from e
+            _fail(path, f"is not a readable TIFF stack ({type(e).__name__}: {e})", cause=e)
 
     def read(self, index: slice) -> np.ndarray:
         try:
@@ -201,56 +227,129 @@ class _TiffStack:
             pages = range(self.shape[0])[index]
             return np.stack([self._tif.pages[i].asarray() for i in pages])
         except Exception as e:
-            raise EpisodeStoreError(f"{self.path} is corrupt: {type(e).__name__}: {e}") from e
+            _fail(self.path, f"is corrupt ({type(e).__name__}: {e})", cause=e)
+
+
+def _check_layout(path: Path, name: str, stack: _TiffStack, expected, what: str) -> None:
+    """A TIFF stack's shape must match its :func:`field_layouts` entry (dtypes are checked by the caller)."""
+    problem = layout_mismatch(name, stack.shape, stack.dtype, expected, check_dtype=False)
+    if problem:
+        _fail(path, f"does not fit the episode: {problem} ({what})")
+
+
+def _annotation_array(path: Path, annotation: dict, key: str, dtype) -> np.ndarray:
+    try:
+        return np.asarray(annotation[key], dtype=dtype)
+    except (ValueError, TypeError) as e:
+        _fail(path, f"has an invalid {key!r}: it must be a (nested) list of numbers ({e})", cause=e)
 
 
 class _PaperEpisode:
-    """One opened episode folder: annotation parsed, stacks mapped, video decoded lazily."""
+    """One opened episode folder: annotation parsed, stacks mapped, every array checked against T, H, W;
+    the video decoded lazily."""
 
     def __init__(self, folder: Path, flow_frame: FlowFrame):
         missing = [name for name in _FILES if not (folder / name).is_file()]
         if missing:
-            raise EpisodeStoreError(f"episode {folder} is missing {missing}")
-        try:
-            annotation = json.loads((folder / "annotation.json").read_text())
-            self.actions = np.asarray(annotation["actions"], dtype=np.float32)
-            K = np.asarray(annotation["camera_intrinsics"], dtype=np.float64)
-            poses = np.asarray(annotation["camera_poses"], dtype=np.float64)
-        except (json.JSONDecodeError, KeyError, ValueError, TypeError) as e:
-            raise EpisodeStoreError(f"{folder / 'annotation.json'} is invalid: {type(e).__name__}: {e}") from e
+            raise EpisodeStoreError(f"episode {folder} is missing {missing}: re-copy the episode folder (a paper-"
+                                    f"format episode has {list(_FILES)})", folder)
+        path = folder / "annotation.json"
+        annotation = read_json(path, _RECOPY, keys=_ANNOTATION_KEYS, error=EpisodeStoreError)
+        self.actions = _annotation_array(path, annotation, "actions", np.float32)
+        if self.actions.ndim != 2 or self.actions.shape[0] < 1:
+            _fail(path, f"has invalid 'actions': they must be T >= 1 rows of A numbers, got shape {self.actions.shape}")
+        K = _annotation_array(path, annotation, "camera_intrinsics", np.float64)
+        poses = _annotation_array(path, annotation, "camera_poses", np.float64)
         self.folder = folder
-        self.extras = annotation.get("pcflow") or {}
+        extras = annotation.get("pcflow") or {}
+        self.extras = extras if isinstance(extras, dict) else {}
         self.flow_frame = flow_frame
         self.depth = _TiffStack(folder / "depth.tiff")
         self.flow = _TiffStack(folder / "flow.tiff")
         T = self.actions.shape[0]
-        if self.actions.ndim != 2 or self.depth.shape[0] != T + 1 or self.flow.shape[:1] != (T,):
-            raise EpisodeStoreError(f"episode {folder}: {T} actions need {T + 1} depth frames and {T} flows, got "
-                                    f"depth {self.depth.shape} and flow {self.flow.shape}")
+        if len(self.depth.shape) != 3:
+            _fail(self.depth.path, f"must be a stack of T+1 = {T + 1} (H, W) depth images, got shape {self.depth.shape}")
         H, W = self.depth.shape[1:3]
-        self.intrinsics = CameraIntrinsics.from_matrix(K, width=W, height=H)
+        layouts = field_layouts(T, H, W)
+        what = f"{T} actions in annotation.json, {H}x{W} depth images"
+        _check_layout(self.depth.path, "depth", self.depth, layouts["depth"], what)
+        _check_layout(self.flow.path, "flow", self.flow, layouts["flow"], what)
+        self.float_depth = self.depth.dtype.kind == "f"
+        if self.depth.dtype != np.uint16 and not self.float_depth:
+            _fail(self.depth.path, f"must hold uint16 millimetres (65535 = invalid) or float metres, got dtype "
+                                   f"{self.depth.dtype}", "convert it with pcflow.data.paper.depth_to_mm(metres)")
+        if self.flow.dtype.kind != "f":
+            _fail(self.flow.path, f"must hold float scene flow in metres (the format: float16), got dtype "
+                                  f"{self.flow.dtype}", "re-write it as float16 metres")
+        self.segmentation = None
+        if (folder / "segmentation.tiff").is_file():
+            self.segmentation = _TiffStack(folder / "segmentation.tiff")
+            _check_layout(self.segmentation.path, "segmentation", self.segmentation, layouts["segmentation"], what)
+        try:
+            self.intrinsics = CameraIntrinsics.from_matrix(K, width=W, height=H)
+        except ValueError as e:
+            _fail(path, f"has invalid 'camera_intrinsics' for the {W}x{H} images ({e})",
+                  "fix the 3x3 matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (fx, fy > 0) or re-copy the file", e)
         if poses.shape == (4, 4):
             poses = np.repeat(poses[None], T + 1, axis=0)
         if poses.shape != (T + 1, 4, 4):
-            raise EpisodeStoreError(f"{folder / 'annotation.json'}: camera_poses must be 4x4 or {T + 1} of them, "
-                                    f"got shape {poses.shape}")
+            _fail(path, f"has invalid 'camera_poses': they must be one 4x4 pose or T+1 = {T + 1} of them, got shape "
+                        f"{poses.shape}")
+        problem = trajectory_problem(self.actions, poses)
+        if problem:
+            _fail(path, f"is inconsistent: {problem}", "fix the values or re-copy the file")
         self.T_world_camera = poses
+        if self.float_depth:
+            self._note_float_depth()
         self._rgb: np.ndarray | None = None
+
+    def _note_float_depth(self) -> None:
+        """Float depth is metres: refuse it when it looks like millimetres; say once per data set how it is read."""
+        import torch
+
+        from pcflow._checks import MAX_MEDIAN_DEPTH_M, _median_valid
+
+        first = self.depth.read(slice(0, 1))[0].astype(np.float32)
+        median = _median_valid(torch.from_numpy(np.where(np.isfinite(first), first, 0.0)))
+        if median is not None and median > MAX_MEDIAN_DEPTH_M:
+            _fail(self.depth.path, f"holds {self.depth.dtype} depth whose median valid value is {median:.4g}: float "
+                                   f"depth is read as metres, and this looks like millimetres (more than "
+                                   f"{MAX_MEDIAN_DEPTH_M:g} m)", "store uint16 millimetres (the format; "
+                                   "pcflow.data.paper.depth_to_mm) or float metres")
+        root = self.folder.parent.parent
+        if root not in _NOTED_FLOAT_DEPTH:
+            _NOTED_FLOAT_DEPTH.add(root)
+            warnings.warn(f"{self.depth.path} (and any other float depth.tiff under {root}) holds {self.depth.dtype} "
+                          "depth: pcflow reads float depth as metres (0, NaN and inf = invalid), not as the format's "
+                          "uint16 millimetres", UserWarning, stacklevel=4)
+
+    def _depth_metres(self, frames: slice) -> np.ndarray:
+        raw = self.depth.read(frames)
+        if not self.float_depth:
+            return mm_to_depth(raw)
+        finite = np.isfinite(raw)
+        if (raw[finite] < 0).any():
+            _fail(self.depth.path, f"has negative depth (minimum {raw[finite].min():.4g}) in frames "
+                                   f"{frames.start}..{frames.stop - 1}: float depth is metres >= 0 (0, NaN = invalid)",
+                  "mark invalid pixels with 0 or NaN")
+        return np.where(finite, raw, 0.0).astype(np.float32)
 
     @property
     def rgb(self) -> np.ndarray:
         if self._rgb is None:
             rgb = _decode_video(self.folder / "rgb.mp4")
-            if rgb.shape[:3] != (self.actions.shape[0] + 1, *self.intrinsics.size):
-                raise EpisodeStoreError(f"{self.folder / 'rgb.mp4'} has frames {rgb.shape[:3]}, expected "
-                                        f"{(self.actions.shape[0] + 1, *self.intrinsics.size)}")
+            expected = (self.actions.shape[0] + 1, *self.intrinsics.size)
+            if rgb.shape[:3] != expected:
+                _fail(self.folder / "rgb.mp4", f"has {rgb.shape[0]} frames of {rgb.shape[1]}x{rgb.shape[2]} (H x W), "
+                                               f"expected T+1 = {expected[0]} frames of {expected[1]}x{expected[2]} "
+                                               "(the actions and depth.tiff)")
             self._rgb = rgb
         return self._rgb
 
     def window(self, start: int, length: int) -> Window:
         check_window_range(self.folder.name, self.actions.shape[0], start, length)
         frames, steps = slice(start, start + length + 1), slice(start, start + length)
-        depth = mm_to_depth(self.depth.read(frames))
+        depth = self._depth_metres(frames)
         flow = self.flow.read(steps).astype(np.float32)
         T_wc = self.T_world_camera[frames]
         if self.flow_frame == "world":
@@ -261,18 +360,21 @@ class _PaperEpisode:
                       intrinsics=self.intrinsics, episode_id=self.folder.name, start=start)
 
     def episode(self) -> Episode:
-        import tifffile
-
         T = self.actions.shape[0]
         w = self.window(0, T)
-        seg_path = self.folder / "segmentation.tiff"
-        segmentation = (tifffile.imread(seg_path).astype(np.int32) if seg_path.is_file()
+        segmentation = (self.segmentation.read(slice(None)).astype(np.int32) if self.segmentation is not None
                         else np.full(w.depth.shape, -1, dtype=np.int32))
-        extra = {name: None if self.extras.get(name) is None else np.asarray(self.extras[name], dtype=np.float64)
-                 for name in ("body_poses", "states")}
-        return Episode(rgb=w.rgb, depth=w.depth, segmentation=segmentation, flow=w.flow, flow_valid=w.flow_valid,
-                       actions=w.actions, intrinsics=self.intrinsics, T_world_camera=w.T_world_camera,
-                       metadata=dict(self.extras.get("metadata") or {}), **extra)
+        path = self.folder / "annotation.json"
+        extra = {}
+        for name in ("body_poses", "states"):
+            value = self.extras.get(name)
+            extra[name] = None if value is None else _annotation_array(path, self.extras, name, np.float64)
+        try:
+            return Episode(rgb=w.rgb, depth=w.depth, segmentation=segmentation, flow=w.flow, flow_valid=w.flow_valid,
+                           actions=w.actions, intrinsics=self.intrinsics, T_world_camera=w.T_world_camera,
+                           metadata=dict(self.extras.get("metadata") or {}), **extra)
+        except (ValueError, TypeError) as e:
+            _fail(path, f"has invalid pcflow extras ({e})", "delete its 'pcflow' entry or re-copy the file", e)
 
 
 def read_paper_episode(folder: str | Path, flow_frame: FlowFrame = "world") -> Episode:

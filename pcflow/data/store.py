@@ -23,6 +23,13 @@ corrupted chunk fails loudly instead of decoding to garbage, and every chunk is
 written (also all-zero ones), so a missing chunk file is detected by count
 instead of silently reading as zeros.
 
+**Complete and consistent**: every read opens an episode through
+:meth:`EpisodeStore.check_episode` (metadata and every array present, each of
+the shape and dtype its ``T``, ``H``, ``W`` imply, every chunk file there,
+finite actions, rigid poses); anything less raises :class:`EpisodeStoreError`
+naming the episode and the fix, and ``pcflow collect`` rewrites such an episode
+on resume.
+
 **Atomic per episode**: an episode is written into ``root/.partial/`` and
 renamed into ``root/<split>/<episode_id>`` only when complete (one
 ``rename(2)``, atomic on a local POSIX filesystem). A process killed mid-write
@@ -45,8 +52,10 @@ from typing import Literal
 import numpy as np
 
 from pcflow.camera import CameraIntrinsics
-from pcflow.data.episode import Episode
+from pcflow.data.episode import FIELDS, Episode, field_layouts, layout_mismatch, trajectory_problem
 from pcflow.data.window import Window, check_window_range
+from pcflow.errors import PcflowError
+from pcflow.io import check_output_dir, read_json
 
 __all__ = [
     "EpisodeStore", "EpisodeStoreError", "STORE_FORMAT", "STORE_VERSION", "SPLITS",
@@ -60,10 +69,22 @@ SPLITS = ("train", "val", "test")
 _PARTIAL = ".partial"
 _FRAME_ARRAYS = ("rgb", "depth", "segmentation", "flow", "flow_valid")
 _WHOLE_ARRAYS = ("actions", "T_world_camera", "body_poses", "states")
+_REQUIRED_ARRAYS = _FRAME_ARRAYS + ("actions", "T_world_camera")
+_EPISODE_ATTRS = ("num_steps", "intrinsics", "chunks", "metadata")
+#: The fix for a damaged or incomplete episode of a store.
+_REPAIR = ("re-run the pcflow collect command that made the store (it rewrites incomplete episodes), "
+           "or delete this episode folder")
+#: collection options as ``pcflow collect`` spells them
+_COLLECT_FLAGS = {"num_steps": "--steps", "image_size": "--image-size", "split_fractions": "--split-fractions",
+                  "task_kwargs": "task_kwargs"}
 
 
-class EpisodeStoreError(ValueError):
-    """A store or episode on disk that cannot be read: missing, corrupt, partial or too new."""
+class EpisodeStoreError(PcflowError):
+    """A store or episode on disk that cannot be read: missing, corrupt, partial, inconsistent or too new.
+
+    Also raised for paper-format folders. A :class:`~pcflow.errors.PcflowError`
+    (so a ``ValueError``): the message names the episode or file and the fix.
+    """
 
 
 def episode_seed(seed: int, index: int) -> int:
@@ -174,6 +195,8 @@ class EpisodeStore:
         self.root = Path(root)
         self.mode = mode
         self._open: dict[tuple[str, str], _OpenEpisode] = {}
+        if mode == "a":
+            check_output_dir(self.root)
         if mode == "a" and not (self.root / "zarr.json").exists():
             self._create(collection)
         self.attrs = self._check_root()
@@ -187,7 +210,7 @@ class EpisodeStore:
         zarr = _zarr()
         if self.root.exists() and any(self.root.iterdir()):
             raise EpisodeStoreError(f"{self.root} exists and is not an episode store (no zarr.json); "
-                                    "choose an empty or new folder")
+                                    "choose an empty or new folder", self.root)
         # Built beside its final place and renamed in, so a kill during creation never leaves a
         # zarr folder without the attributes that mark it as a store (and readers never see one).
         self.root.parent.mkdir(parents=True, exist_ok=True)
@@ -211,11 +234,12 @@ class EpisodeStore:
     def _check_root(self) -> dict:
         meta = self.root / "zarr.json"
         if not meta.is_file():
-            raise EpisodeStoreError(f"{self.root} is not an episode store (no zarr.json)")
-        try:
-            attrs = json.loads(meta.read_text()).get("attributes", {})
-        except json.JSONDecodeError as e:
-            raise EpisodeStoreError(f"{meta} is not valid JSON: {e}") from e
+            what = "does not exist" if not self.root.exists() else "is not an episode store (no zarr.json)"
+            raise EpisodeStoreError(f"{self.root} {what}: pass the folder pcflow collect (or convert) wrote", self.root)
+        attrs = read_json(meta, "the store's root file is damaged: restore it from a copy, or re-collect into a new "
+                                "folder", error=EpisodeStoreError).get("attributes", {})
+        if not isinstance(attrs, dict):
+            attrs = {}
         if attrs.get("format") != STORE_FORMAT:
             raise EpisodeStoreError(f"{self.root} is a zarr folder but not a pcflow episode store "
                                     f"(format={attrs.get('format')!r})")
@@ -229,13 +253,17 @@ class EpisodeStore:
     def _check_collection(self, collection: dict) -> None:
         recorded = self.attrs.get("collection")
         wanted = json.loads(json.dumps(collection))
+        if recorded is None:
+            raise EpisodeStoreError(
+                f"{self.root} is an episode store that records no collection options (pcflow convert or pcflow eval "
+                "wrote it), so collecting into it could mix data sets: collect into another --out folder", self.root)
         if recorded != wanted:
-            diff = sorted(k for k in set(recorded or {}) | set(wanted)
-                          if (recorded or {}).get(k) != wanted.get(k))
+            diff = sorted(k for k in set(recorded) | set(wanted) if recorded.get(k) != wanted.get(k))
+            flags = ", ".join(_COLLECT_FLAGS.get(k, "--" + k.replace("_", "-")) for k in diff)
             raise EpisodeStoreError(
                 f"{self.root} was collected with a different config (differs in {diff}: store has "
-                f"{ {k: (recorded or {}).get(k) for k in diff} }, asked for { {k: wanted.get(k) for k in diff} }); "
-                "use another --out folder or the same options")
+                f"{ {k: recorded.get(k) for k in diff} }, asked for { {k: wanted.get(k) for k in diff} }); "
+                f"resuming must repeat the original {flags}: use another --out folder or the same options", self.root)
 
     # ---------------------------------------------------------- listing
     def _episode_dir(self, split: str, episode_id: str) -> Path:
@@ -254,7 +282,24 @@ class EpisodeStore:
         return [(split, eid) for split in SPLITS for eid in self.episode_ids(split)]
 
     def has_episode(self, split: str, episode_id: str) -> bool:
-        return (self._episode_dir(split, episode_id) / "zarr.json").is_file()
+        """Whether ``split/episode_id`` is there and complete (see :meth:`check_episode`)."""
+        try:
+            self.check_episode(split, episode_id)
+        except EpisodeStoreError:
+            return False
+        return True
+
+    def check_episode(self, split: str, episode_id: str) -> None:
+        """Raise :class:`EpisodeStoreError` unless the episode is complete and consistent.
+
+        Complete: its metadata (``zarr.json`` with the intrinsics, step count,
+        chunk counts and metadata) and every array are present, each array has
+        the shape and dtype of :func:`~pcflow.data.episode.field_layouts` for
+        its ``T``, ``H``, ``W``, every chunk file is there, its actions are
+        finite and its camera poses rigid. Reads the metadata and the two small
+        arrays, not the frames (zstd checksums guard those when they are read).
+        """
+        self._open_episode(split, episode_id)
 
     def __len__(self) -> int:
         return len(self.episodes())
@@ -327,44 +372,78 @@ class EpisodeStore:
 
     # ------------------------------------------------------------ reading
     def _name(self, split: str, episode_id: str) -> str:
-        return f"episode {split}/{episode_id} of {self.root}"
+        return f"episode {self.root / split / episode_id}"
 
     def _open_episode(self, split: str, episode_id: str) -> _OpenEpisode:
         key = (split, episode_id)
         opened = self._open.get(key)
         if opened is not None:
             return opened
-        zarr = _zarr()
-        folder = self._episode_dir(split, episode_id)
-        if not (folder / "zarr.json").is_file():
-            raise EpisodeStoreError(f"{self._name(split, episode_id)} does not exist "
-                                    f"(or is not complete: no {folder / 'zarr.json'})")
-        try:
-            group = zarr.open_group(str(folder), mode="r")
-            attrs = dict(group.attrs)
-            arrays = {name: group[name] for name in attrs["chunks"]}
-        except Exception as e:
-            raise EpisodeStoreError(f"{self._name(split, episode_id)} is corrupt: {type(e).__name__}: {e}") from e
-        for name, expected in attrs["chunks"].items():
-            chunk_dir = folder / name / "c"
-            found = sum(len(files) for _, _, files in os.walk(chunk_dir))
-            if found != expected:
-                raise EpisodeStoreError(f"{self._name(split, episode_id)} is corrupt: array {name!r} has "
-                                        f"{found} of {expected} chunk files")
-        opened = _OpenEpisode(arrays=arrays, attrs=attrs, actions=self._read(split, episode_id, arrays, "actions"),
-                              T_world_camera=self._read(split, episode_id, arrays, "T_world_camera"),
-                              intrinsics=CameraIntrinsics(**attrs["intrinsics"]))
+        opened = self._verify(split, episode_id)
         if len(self._open) >= 64:  # bound the open handles of a long-running worker
             self._open.pop(next(iter(self._open)))
         self._open[key] = opened
         return opened
+
+    def _verify(self, split: str, episode_id: str) -> _OpenEpisode:
+        """Open one episode, checking it is complete and consistent (:meth:`check_episode`)."""
+        zarr = _zarr()
+        folder = self._episode_dir(split, episode_id)
+        name = self._name(split, episode_id)
+
+        def fail(problem: str, cause: BaseException | None = None):
+            raise EpisodeStoreError(f"{name} {problem}: {_REPAIR}", folder) from cause
+
+        meta = folder / "zarr.json"
+        if not folder.is_dir():
+            raise EpisodeStoreError(f"{name} does not exist: check the split and episode id "
+                                    f"(EpisodeStore.episodes() lists them)", folder)
+        if not meta.is_file():
+            fail(f"is incomplete (no {meta})")
+        attrs = read_json(meta, _REPAIR, keys=("attributes",), error=EpisodeStoreError)["attributes"]
+        missing = [k for k in _EPISODE_ATTRS if not isinstance(attrs, dict) or k not in attrs]
+        if missing:
+            fail(f"is incomplete: {meta} has no {missing} attributes")
+        try:
+            intrinsics = CameraIntrinsics(**attrs["intrinsics"])
+        except (TypeError, ValueError) as e:
+            fail(f"has invalid intrinsics in {meta} ({e})", e)
+        T, chunks = attrs["num_steps"], attrs["chunks"]
+        if isinstance(T, bool) or not isinstance(T, int) or T < 1 or not isinstance(chunks, dict):
+            fail(f"has invalid attributes in {meta} (num_steps={T!r}, chunks={chunks!r})")
+        layouts = field_layouts(T, intrinsics.height, intrinsics.width)
+        absent = [n for n in _REQUIRED_ARRAYS if n not in chunks or not (folder / n / "zarr.json").is_file()]
+        if absent:
+            fail(f"is incomplete: arrays {absent} are missing")
+        unknown = sorted(set(chunks) - set(FIELDS))
+        if unknown:
+            fail(f"lists unknown arrays {unknown} in {meta}")
+        try:
+            group = zarr.open_group(str(folder), mode="r", zarr_format=3)
+            arrays = {n: group[n] for n in chunks}
+        except Exception as e:
+            fail(f"is corrupt: {type(e).__name__}: {e}", e)
+        for n, array in arrays.items():
+            problem = layout_mismatch(f"array {n!r}", array.shape, array.dtype, layouts[n])
+            if problem:
+                fail(f"is inconsistent: {problem} (T={T} steps of {intrinsics.height}x{intrinsics.width} images)")
+            expected = chunks[n]
+            found = sum(len(files) for _, _, files in os.walk(folder / n / "c"))
+            if found != expected or expected != array.nchunks:
+                fail(f"is corrupt: array {n!r} has {found} of {array.nchunks} chunk files")
+        actions = self._read(split, episode_id, arrays, "actions")
+        poses = self._read(split, episode_id, arrays, "T_world_camera")
+        problem = trajectory_problem(actions, poses)
+        if problem:
+            fail(f"is inconsistent: {problem}")
+        return _OpenEpisode(arrays=arrays, attrs=attrs, actions=actions, T_world_camera=poses, intrinsics=intrinsics)
 
     def _read(self, split: str, episode_id: str, arrays: dict, name: str, index=slice(None)) -> np.ndarray:
         try:
             return np.asarray(arrays[name][index])
         except Exception as e:
             raise EpisodeStoreError(f"{self._name(split, episode_id)} is corrupt: reading {name!r} failed "
-                                    f"({type(e).__name__}: {e})") from e
+                                    f"({type(e).__name__}: {e}): {_REPAIR}", self._episode_dir(split, episode_id)) from e
 
     def num_steps(self, split: str, episode_id: str) -> int:
         """``T`` of one episode (reads only its metadata)."""
@@ -385,7 +464,8 @@ class EpisodeStore:
         try:
             return Episode(intrinsics=opened.intrinsics, metadata=opened.attrs["metadata"], **fields)
         except ValueError as e:
-            raise EpisodeStoreError(f"{self._name(split, episode_id)} is inconsistent: {e}") from e
+            raise EpisodeStoreError(f"{self._name(split, episode_id)} is inconsistent: {e}: {_REPAIR}",
+                                    self._episode_dir(split, episode_id)) from e
 
     def read_window(self, split: str, episode_id: str, start: int, length: int) -> Window:
         """Frames ``start .. start+length`` and their transitions, reading only those chunks."""

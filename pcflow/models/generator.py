@@ -204,6 +204,10 @@ PIXEL_SCHEDULE: dict[str, Any] = {
     "clip_sample_range": 1.0,
     "set_alpha_to_one": False,
     "steps_offset": 1,
+    # Samplers start at t = 999 whatever the number of steps ("trailing", Lin et al. 2024). The default
+    # "leading" spacing starts a 1-step sampler at t = 1, i.e. it asks for a clean frame from pure noise
+    # labelled almost noise-free: measured on push, 1 DDIM step gave 7 dB instead of 27.
+    "timestep_spacing": "trailing",
 }
 
 

@@ -38,6 +38,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import types
+import typing
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,8 +52,9 @@ from backbones.base import point_errors
 from pcflow._checks import check_int, check_tensor
 from pcflow.data.actions import check_action_bounds, normalize_actions
 from pcflow.data.batch import TransitionBatch
+from pcflow.errors import CheckpointError, file_message
 from pcflow.frames import RGBDFrame
-from pcflow.io import atomic_write_bytes
+from pcflow.io import atomic_write_bytes, load_safetensors, read_json
 from pcflow.metrics import FlowErrors
 from pcflow.models.depth import geometric_next_depth
 from pcflow.models.generator import SCHEDULERS, GeneratorConfig
@@ -93,8 +96,9 @@ class WorldModelConfig:
         backbone_options: further backbone config overrides.
         generator: stage 2 (:class:`~pcflow.models.generator.GeneratorConfig`).
         alpha: weight of ``L_flow`` in the joint loss (paper 1).
-        num_inference_steps: sampler steps (paper 20).
-        scheduler: ``"pndm"`` (paper) or ``"ddim"``.
+        num_inference_steps: sampler steps (paper 20; the pixel presets of
+            :func:`world_model_config` use 2, measured to match 20).
+        scheduler: ``"pndm"`` (paper) or ``"ddim"`` (the pixel presets').
         depth_fill_iterations: hole-fill rounds of the geometric next depth.
         action_low, action_high: ``A`` floats each: actions in ``[low, high]``
             reach both stages as ``[-1, 1]`` (None: raw, the official code's
@@ -141,11 +145,81 @@ class WorldModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> WorldModelConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"world-model config has unknown field(s) {sorted(unknown)}")
-        return cls(**data)
+        """The config of :meth:`to_dict`'s ``data``; an unknown or mistyped field raises ``ValueError`` naming it
+        (``generator.<field>`` for the generator's)."""
+        _check_fields(cls, data, "")
+        if isinstance(data.get("generator"), dict):
+            _check_fields(GeneratorConfig, data["generator"], "generator.")
+        try:
+            return cls(**data)
+        except (TypeError, KeyError, AttributeError) as e:  # a value of the right type the checks cannot use
+            raise ValueError(f"world-model config is invalid ({type(e).__name__}: {e})") from e
+
+
+def _describe(hint) -> str:
+    """A type annotation in words: ``int``, ``one of ['pndm', 'ddim']``, ``float or None``."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is Literal:
+        return f"one of {list(args)}"
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in args)
+    if hint is type(None):
+        return "None"
+    if origin in (tuple, list):
+        return "a list of " + _describe(args[0]) + "s" if args else "a list"
+    if origin is dict or hint is dict:
+        return "an object"
+    return getattr(hint, "__name__", str(hint))
+
+
+def _fits(value, hint) -> bool:
+    """Whether a JSON value fits a field annotation (containers' items checked for tuples; unknown hints pass)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is Any:
+        return True
+    if origin is Literal:
+        return value in args
+    if origin in (typing.Union, types.UnionType):
+        return any(_fits(value, a) for a in args)
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    if origin is dict or hint is dict:
+        return isinstance(value, dict)
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            return False
+        items = args[:1] if len(args) == 2 and args[1] is Ellipsis or origin is list else args
+        if len(items) == 1:
+            return all(_fits(v, items[0]) for v in value)
+        return len(value) == len(items) and all(_fits(v, a) for v, a in zip(value, items))
+    if dataclasses.is_dataclass(hint):
+        return isinstance(value, (dict, hint))
+    return True
+
+
+def _check_fields(cls, data, prefix: str) -> None:
+    """``data`` must be a dict of ``cls``'s fields, each of its annotated type: else a ``ValueError`` naming it."""
+    if not isinstance(data, dict):
+        raise ValueError(f"world-model config {prefix.rstrip('.') or 'entry'} must be a JSON object, "
+                         f"got {type(data).__name__}")
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - fields)
+    if unknown:
+        raise ValueError(f"world-model config has unknown field(s) {[prefix + k for k in unknown]} (a typo, or a "
+                         f"checkpoint of a newer pcflow); known: {sorted(fields)}")
+    hints = typing.get_type_hints(cls)
+    for name, value in data.items():
+        if not _fits(value, hints[name]):
+            raise ValueError(f"world-model config field {prefix + name!r} must be {_describe(hints[name])}, "
+                             f"got {type(value).__name__} {value!r}")
 
 
 #: model sizes: generator preset, unet2d backbone preset/options
@@ -154,6 +228,15 @@ _SIZES: dict[str, dict[str, Any]] = {
     "small": {"generator": "small", "backbone_preset": "tiny",
               "backbone_options": {"base_channels": 16, "norm_groups": 8, "action_embed_dim": 64}},
     "sd21": {"generator": "sd21", "backbone_preset": None, "backbone_options": {}},
+}
+
+#: Sampler per size. The pixel presets predict the clean target and start at t = 999 ("trailing"), so
+#: DDIM with 2 steps matches 20 steps (measured on push: 11.50 vs 11.47 dB moving-region rollout PSNR,
+#: 4.5x faster; docs/results.md); SD 2.1 keeps the paper's PNDM with 20 steps.
+_SAMPLERS: dict[str, dict[str, Any]] = {
+    "tiny": {"scheduler": "ddim", "num_inference_steps": 2},
+    "small": {"scheduler": "ddim", "num_inference_steps": 2},
+    "sd21": {"scheduler": "pndm", "num_inference_steps": 20},
 }
 
 
@@ -181,6 +264,7 @@ def world_model_config(variant: str = "flowdreamer", size: str = "small", pretra
         "backbone_preset": "tiny" if backbone == "minkunet34b" and size != "sd21" else preset["backbone_preset"],
         "backbone_options": dict(preset["backbone_options"]) if backbone == "unet2d" else {},
         "generator": GeneratorConfig(**generator),
+        **_SAMPLERS[size],
     }
     if backbone is None:
         fields["backbone_preset"] = None
@@ -449,7 +533,6 @@ class WorldModel(nn.Module):
     @classmethod
     def from_pretrained(cls, path: str | Path, map_location: str | torch.device = "cpu") -> WorldModel:
         """Load a folder written by :meth:`save_pretrained` (safetensors only; pickles are refused)."""
-        from safetensors.torch import load_file
 
         path = Path(path)
         if not path.is_dir():
@@ -458,21 +541,40 @@ class WorldModel(nn.Module):
         if not weights.is_file():
             pickles = sorted(p.name for p in path.iterdir() if p.suffix in _PICKLE_SUFFIXES)
             if pickles:
-                raise ValueError(f"{str(path)!r} holds pickled weights {pickles}, which pcflow refuses to load "
-                                 f"(unpickling runs code); convert them to {WEIGHTS_NAME}")
+                raise CheckpointError(f"{str(path)!r} holds pickled weights {pickles}, which pcflow refuses to load "
+                                      f"(unpickling runs code); convert them to {WEIGHTS_NAME}", path)
             raise FileNotFoundError(f"no {WEIGHTS_NAME} in {str(path)!r}")
         if not (path / CONFIG_NAME).is_file():
             raise FileNotFoundError(f"no {CONFIG_NAME} in {str(path)!r}")
-        document = json.loads((path / CONFIG_NAME).read_text())
+        config_path = path / CONFIG_NAME
+        fix = "undo the hand edit, or re-save the checkpoint (WorldModel.save_pretrained)"
+        document = read_json(config_path, fix, error=CheckpointError)
         if document.get("format") != FORMAT:
-            raise ValueError(f"{str(path / CONFIG_NAME)!r} is not a pcflow world-model config "
-                             f"(format {document.get('format')!r})")
-        model = cls(WorldModelConfig.from_dict(document["config"]))
-        model.load_weights(load_file(str(weights), device=str(map_location)), source=str(weights))
+            raise CheckpointError(file_message(config_path, f"is not a pcflow world-model config (format "
+                                                            f"{document.get('format')!r}, expected {FORMAT!r})",
+                                               "pass the model/ folder of a pcflow run"), config_path)
+        if "config" not in document:
+            raise CheckpointError(file_message(config_path, "is invalid: it has no 'config' entry", fix), config_path)
+        try:
+            config = WorldModelConfig.from_dict(document["config"])
+        except ValueError as e:
+            raise CheckpointError(file_message(config_path, f"is invalid: {e}", fix), config_path) from e
+        try:
+            model = cls(config)
+        except (ValueError, TypeError, KeyError, IndexError) as e:
+            raise CheckpointError(file_message(config_path, f"describes a world model that cannot be built "
+                                                            f"({type(e).__name__}: {e})", fix), config_path) from e
+        state = load_safetensors(weights, "re-copy it, or re-save the checkpoint", device=map_location,
+                                 error=CheckpointError)
+        model.load_weights(state, source=str(weights))
         return model.to(map_location)
 
     def load_weights(self, state: dict[str, torch.Tensor], source: str = "state dict") -> None:
-        """Load ``state`` strictly, with an error that names what does not match."""
+        """Load ``state`` strictly; a mismatch raises :class:`~pcflow.errors.CheckpointError` naming ``source``
+        and what does not match."""
+        if not isinstance(state, dict) or not all(torch.is_tensor(v) for v in state.values()):
+            raise CheckpointError(f"{source} must be a dict of tensors, got {type(state).__name__}"
+                                  + (" holding non-tensors" if isinstance(state, dict) else ""))
         own = self.state_dict()
         missing = sorted(set(own) - set(state))
         unexpected = sorted(set(state) - set(own))
@@ -483,7 +585,8 @@ class WorldModel(nn.Module):
                 return ", ".join(items[:5]) + (f" (+{len(items) - 5} more)" if len(items) > 5 else "")
             problems = [f"{name}: {head(items)}" for name, items in
                         (("missing", missing), ("unexpected", unexpected), ("shape mismatch", shapes)) if items]
-            raise ValueError(f"{source} does not match this {self.variant} world model; " + "; ".join(problems))
+            raise CheckpointError(f"{source} does not match this {self.variant} world model; " + "; ".join(problems)
+                                  + ": load it into a model of the variant and size it was saved from (its config.json)")
         self.load_state_dict(state)
 
 

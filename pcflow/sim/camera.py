@@ -1,6 +1,6 @@
 """RGB-D + segmentation rendering of any MuJoCo scene, and ground-truth scene flow.
 
-Conventions (DESIGN.md):
+Conventions (docs/geometry.md):
 
 * MuJoCo cameras are OpenGL cameras (look along -z, y up, x right). pcflow
   cameras are OpenCV (x right, y down, z forward), so ``T_world_camera`` is
