@@ -11,8 +11,8 @@ scene flow::
 
 Actions are in the robot's units: a config with ``action_low`` / ``action_high``
 maps them to ``[-1, 1]`` inside :meth:`FlowBackbone.forward`
-(:mod:`pcflow.data.actions`; a world model normalises once at its own boundary
-and builds its backbone without bounds).
+(:mod:`pcflow.data.actions`; a world model builds its backbone with its own
+bounds, so the backbone takes robot units inside it as well as alone).
 
 Flow scale lives in the config (``flow_scale``; the paper regresses flow x 100,
 i.e. centimetres): networks produce scaled flow internally, the interface

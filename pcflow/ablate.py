@@ -124,6 +124,9 @@ class AblationConfig:
             raise ValueError(f"unknown variant(s) {sorted(unknown)}; variants: {list(ORDER)}")
         if not self.seeds:
             raise ValueError("at least one seed is needed")
+        if self.curve_points < 0 or self.curve_transitions < 1:
+            raise ValueError(f"curve_points must be >= 0 and curve_transitions >= 1, got {self.curve_points} "
+                             f"and {self.curve_transitions}")
 
 
 def _ensure_data(config: AblationConfig) -> None:
@@ -183,7 +186,9 @@ def _learning_curve(config: AblationConfig, seed: int):
     held_out = TransitionDataset(config.data, "val")
     if len(held_out) == 0:
         raise ValueError(f"{config.data} has no val transitions for the learning curves (set curve_points=0)")
-    batch = held_out.collate([held_out[i] for i in range(min(config.curve_transitions, len(held_out)))])
+    # spread over every val episode, not the first one or two
+    picks = np.unique(np.linspace(0, len(held_out) - 1, min(config.curve_transitions, len(held_out))).round())
+    batch = held_out.collate([held_out[int(i)] for i in picks])
     every = max(1, config.steps // config.curve_points)
 
     def on_step(step: int, model, _batch, losses: dict[str, float]) -> None:

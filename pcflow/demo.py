@@ -176,6 +176,8 @@ def run_world_model_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: 
 
     out = Path(out)
     start = time.perf_counter()
+    if threads:
+        torch.set_num_threads(threads)  # the evaluation here, after the training processes
     # MuJoCo's push task when it is installed; the ray-cast tabletop (no simulator) otherwise
     task = "push" if "push" in known_tasks() else "raycast-tabletop"
     data = out / "data"

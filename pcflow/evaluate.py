@@ -99,8 +99,8 @@ class EvalConfig:
         batch_size: windows rolled out together.
         max_windows: evaluate at most this many windows (0: all), taken in order.
         seed: sampling noise (window batch ``i`` uses ``seed + i``).
-        num_inference_steps: sampler steps (None: the model's, 20).
-        scheduler: sampler (None: the model's, PNDM).
+        num_inference_steps: sampler steps (None: the model's; the pixel presets': 2).
+        scheduler: sampler (None: the model's; the pixel presets': DDIM).
         reverse_flow: feed stage 2 the negated flow (the paper's analysis).
         gifs: how many windows get a GIF and a PNG strip.
         gif_scale: nearest-neighbour upscaling of the GIF frames.

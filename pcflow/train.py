@@ -159,6 +159,8 @@ class TrainConfig:
             raise ValueError(f"batch_size ({self.batch_size}) must be divisible by grad_accum ({self.grad_accum})")
         if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip_norm < 0 or self.warmup_steps < 0:
             raise ValueError("lr must be > 0 and weight_decay, grad_clip_norm, warmup_steps >= 0")
+        if self.flow_loss not in ("balanced", "mse"):
+            raise ValueError(f"flow_loss must be 'balanced' or 'mse', got {self.flow_loss!r}")
         if not self.time_budget_s >= 0:
             raise ValueError(f"time_budget_s must be >= 0 (0: no limit), got {self.time_budget_s!r}")
 
@@ -356,10 +358,16 @@ _RESUME_MAY_CHANGE = {"out", "steps", "max_steps_this_run", "time_budget_s", "pr
                       "log_every", "checkpoint_every", "keep_checkpoints", "resume", "device"}
 
 
+#: What runs recorded before these options existed did (they resume with them).
+_OPTIONS_BEFORE_THEY_EXISTED = {"flow_loss": "mse", "action_normalization": "none", "context_noise_max": 0.0,
+                                "context_noise_sample": 0.0}
+
+
 def _check_resumable(saved: dict, config, checkpoint: Path) -> None:
     """Refuse to resume with options that would make the run differ from an uninterrupted one."""
     current = json.loads(json.dumps(config.to_dict(), default=str))
-    recorded = _resolve_paths(saved)  # runs recorded before paths were stored absolute
+    # runs recorded before paths were stored absolute, or before an option existed
+    recorded = {**_OPTIONS_BEFORE_THEY_EXISTED, **_resolve_paths(saved)}
     changed = sorted(k for k in set(recorded) | set(current)
                      if k not in _RESUME_MAY_CHANGE and recorded.get(k) != current.get(k))
     if changed:
@@ -378,6 +386,12 @@ def _load_checkpoint(path: Path, model, optimizer, scheduler) -> int:
     document = read_json(path / STATE_JSON, _CHECKPOINT_FIX, keys=("step", "optimizer", "scheduler", "rng"),
                          error=CheckpointError)
     saved = WorldModel.from_pretrained(path / MODEL_DIR)
+    bounds = (saved.config.action_low, saved.config.action_high)
+    if bounds != (model.config.action_low, model.config.action_high):
+        raise CheckpointError(file_message(
+            path / MODEL_DIR, f"was trained with action bounds {bounds}, but the data now gives "
+            f"{(model.config.action_low, model.config.action_high)} (did the training split change?)",
+            "resume on the data the run started with, or start a new --out"), path / MODEL_DIR)
     model.load_weights(saved.state_dict(), source=str(path / MODEL_DIR))
     tensors = load_safetensors(path / STATE_TENSORS, _CHECKPOINT_FIX, error=CheckpointError)
     try:
@@ -621,7 +635,7 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
                 timed_from = time.perf_counter()  # the first step pays for allocation and worker start-up
             batch = batch.to(device)
             optimizer.zero_grad(set_to_none=True)
-            sums: dict[str, float] = {}
+            parts: list[dict[str, float]] = []
             for j in range(config.grad_accum):
                 part = _slice(batch, j * micro, (j + 1) * micro)
                 generator = torch.Generator(device=device).manual_seed(
@@ -630,18 +644,13 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
                 with (nullcontext() if sync else step_module.no_sync()), _autocast(config.precision, device):
                     losses = step_module(part, generator)
                 (losses["loss"] / config.grad_accum).backward()
-                for key, value in losses.items():
-                    sums[key] = sums.get(key, 0.0) + float(value.detach()) / config.grad_accum
+                parts.append({key: float(value.detach()) for key, value in losses.items()})
             if config.grad_clip_norm > 0:
                 torch.nn.utils.clip_grad_norm_(parameters, config.grad_clip_norm)
             optimizer.step()
             scheduler.step()
             step += 1
-            if world_size > 1:  # report the global mean of the losses
-                keys = sorted(sums)
-                values = torch.tensor([sums[k] for k in keys], dtype=torch.float64, device=device)
-                dist.all_reduce(values)
-                sums = dict(zip(keys, (values / world_size).tolist()))
+            sums = _mean_over_micro_batches(parts, world_size, device)
             history.append(sums)
             bar.update(1)
             bar.set_postfix({k: f"{v:.4f}" for k, v in sums.items()})
@@ -671,6 +680,18 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
     return TrainResult(out=out, model_dir=model_dir, step=step, history=history,
                        samples_per_second=_rate(timed_from, step - start - 1, config.batch_size * world_size),
                        finished=step == config.steps)
+
+
+def _mean_over_micro_batches(parts: list[dict[str, float]], world_size: int, device: torch.device) -> dict[str, float]:
+    """Each logged value's mean over this step's micro-batches of every rank, leaving NaNs out (a batch in
+    which nothing moves has no moving-point error); NaN where every micro-batch had NaN."""
+    keys = sorted(parts[0])
+    values = torch.tensor([[p[k] for k in keys] for p in parts], dtype=torch.float64, device=device)
+    finite = ~torch.isnan(values)
+    totals = torch.stack([torch.where(finite, values, 0.0).sum(0), finite.sum(0).to(values)])
+    if world_size > 1:
+        dist.all_reduce(totals)
+    return dict(zip(keys, (totals[0] / totals[1]).tolist()))  # 0 / 0 = NaN
 
 
 def _out_of_time(budget_s: float, t0: float, world_size: int, device: torch.device) -> bool:

@@ -92,3 +92,19 @@ def test_balanced_loss_averages_moving_and_static_points_separately():
     expected = squared[moving].mean() + squared[~moving].mean()
     torch.testing.assert_close(balanced.loss(prediction, batch), expected)
     torch.testing.assert_close(mse.loss(mse(batch.frame, batch.actions), batch), squared.mean())
+
+
+def test_an_action_axis_that_never_varies_is_centred_not_blown_up(store):
+    class ConstantYaw:  # the third axis is always 0.05 in the data
+        def __getattr__(self, name):
+            return getattr(store, name)
+
+        def actions(self, split, episode_id):
+            actions = store.actions(split, episode_id).copy()
+            actions[:, 2] = 0.05
+            return actions
+
+    low, high = action_bounds(ConstantYaw(), "train", "data")
+    assert (low[2], high[2]) == pytest.approx((-0.95, 1.05))
+    normalised = normalize_actions(torch.tensor([[0.0, 0.0, 0.15]]), low, high)
+    assert float(normalised[0, 2]) == pytest.approx(0.1)  # 0.15 - 0.05, unscaled

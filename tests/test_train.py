@@ -208,3 +208,17 @@ def test_the_model_keeps_the_data_action_bounds_and_logs_moving_point_errors(dat
     raw = train(tiny(data, tmp_path / "raw", steps=1, action_normalization="none", flow_loss="mse"))
     model = WorldModel.from_pretrained(raw.model_dir)
     assert model.config.action_low is None and model.backbone.config.loss == "mse"
+
+
+def test_a_run_recorded_before_the_new_options_resumes_with_their_old_behaviour(data, tmp_path):
+    run = tmp_path / "old"
+    config = tiny(data, run, steps=4, max_steps_this_run=2, flow_loss="mse", action_normalization="none")
+    train(config)
+    state = run / "checkpoints" / "step_00000002" / "trainer_state.json"
+    document = json.loads(state.read_text())
+    for key in ("flow_loss", "action_normalization", "context_noise_max", "context_noise_sample"):
+        del document["config"][key]  # as a run written before these options existed
+    state.write_text(json.dumps(document))
+    with pytest.raises(ValueError, match="flow_loss"):
+        train(tiny(data, run, steps=4))  # today's defaults are not what that run trained with
+    assert train(tiny(data, run, steps=4, flow_loss="mse", action_normalization="none")).step == 4

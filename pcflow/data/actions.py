@@ -35,8 +35,9 @@ __all__ = ["ACTION_NORMALIZATION", "action_bounds", "check_action_bounds", "norm
 
 ACTION_NORMALIZATION = ("bounds", "data", "none")
 
-#: A data dimension whose min equals its max (an action axis that never varies) gets this half-width.
-_MIN_HALF_RANGE = 1e-6
+#: An action axis that never varies in the data (min == max) is centred but not scaled: a half-width
+#: of 1 (a tiny one would blow any other value on that axis, e.g. a planner's sample, up to huge inputs).
+_CONSTANT_AXIS_HALF_RANGE = 1.0
 
 
 def check_action_bounds(low: Sequence[float] | None, high: Sequence[float] | None,
@@ -105,5 +106,6 @@ def action_bounds(source, split: str = "train",
     if actions.size == 0 or not np.isfinite(actions).all():
         raise ValueError(f"the {split} actions are empty or not finite: cannot compute normalisation bounds")
     low, high = actions.min(0), actions.max(0)
-    centre, half = (low + high) / 2, np.maximum((high - low) / 2, _MIN_HALF_RANGE)
+    centre, half = (low + high) / 2, (high - low) / 2
+    half = np.where(half > 0, half, _CONSTANT_AXIS_HALF_RANGE)
     return (centre - half).tolist(), (centre + half).tolist()

@@ -399,7 +399,7 @@ class WorldModel(nn.Module):
             prediction = self._stage1(frame, batch.actions, frame.to_points(with_colors=False))
             flow = prediction.image
             losses["flow"] = self.backbone.loss(prediction, batch)
-            losses.update(_moving_point_errors(prediction, batch))
+            losses.update(_moving_point_errors(prediction, batch, self.backbone.config.moving_threshold_m))
         elif self.variant == "gtflow":
             flow = batch.flow * batch.flow_valid
         else:
@@ -591,9 +591,9 @@ class WorldModel(nn.Module):
 
 
 @torch.no_grad()
-def _moving_point_errors(prediction, batch: TransitionBatch) -> dict[str, torch.Tensor]:
+def _moving_point_errors(prediction, batch: TransitionBatch, moving_threshold_m: float) -> dict[str, torch.Tensor]:
     error, valid = point_errors(prediction, batch)
-    summary = FlowErrors().update(prediction.flow, prediction.flow - error, valid).summary()
+    summary = FlowErrors(moving_threshold_m).update(prediction.flow, prediction.flow - error, valid).summary()
     return {"flow_epe_moving_mm": torch.tensor(1e3 * summary["epe_moving_m"]),
             "zero_flow_epe_moving_mm": torch.tensor(1e3 * summary["zero_flow_epe_moving_m"])}
 
