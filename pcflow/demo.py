@@ -117,7 +117,9 @@ def run_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 128, s
         if t == 0:
             import open3d as o3d
 
-            o3d.t.io.write_point_cloud(str(out / "cloud_t0.ply"), cloud.to_open3d(tensor=True))
+            tmp = out / ".cloud_t0.tmp.ply"  # written beside, then renamed in: readers never see half a file
+            o3d.t.io.write_point_cloud(str(tmp), cloud.to_open3d(tensor=True))
+            tmp.replace(out / "cloud_t0.ply")
         frame, body, poses = next_frame, next_body, next_poses
 
     # One normalisation for every step, so a single legend reads all rows.

@@ -33,7 +33,6 @@ Each run replaces ``rollouts/`` only when it is eval's own store (marked with
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import math
 import shutil
@@ -45,7 +44,7 @@ import numpy as np
 import torch
 
 from pcflow.errors import OutputFolderError
-from pcflow.io import atomic_write_bytes, check_output_dir, read_json, save_png
+from pcflow.io import atomic_write_bytes, check_output_dir, read_json, save_gif, save_png
 from pcflow.metrics import (
     PSNR_CAP_DB,
     FeatureMetricPaths,
@@ -179,17 +178,6 @@ def _strip(gt: torch.Tensor, pred: torch.Tensor, gt_flow: torch.Tensor, pred_flo
     panels = [gt, pred, flow_to_rgb(gt_flow, flow_max)[0], flow_to_rgb(pred_flow, flow_max)[0]]
     frames = torch.cat(panels, dim=3)
     return frames.repeat_interleave(scale, 2).repeat_interleave(scale, 3)
-
-
-def _write_gif(path: Path, frames: torch.Tensor, fps: float = 4.0) -> None:
-    import imageio.v3 as iio
-
-    from pcflow.io import to_uint8_image
-
-    images = np.stack([to_uint8_image(f) for f in frames])
-    buffer = io.BytesIO()
-    iio.imwrite(buffer, images, extension=".gif", duration=1000 / fps, loop=0)
-    atomic_write_bytes(path, buffer.getvalue())
 
 
 def _write_rollout_store(root: Path, windows, rollout, split: str) -> None:
@@ -452,7 +440,7 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     files = {}
     for k, (gt, pred, gt_flow, pred_flow, episode, start) in enumerate(gif_windows):
         strip = _strip(gt, pred, gt_flow, pred_flow, flow_max, config.gif_scale)
-        _write_gif(out / f"rollout_{k:02d}.gif", strip)
+        save_gif(out / f"rollout_{k:02d}.gif", strip)
         save_png(out / f"rollout_{k:02d}.png", torch.cat(list(strip[:: max(1, len(strip) // 5)]), dim=1))
         files[f"rollout_{k:02d}.gif"] = f"episode {episode} steps {start}..{start + config.window}: GT | prediction | " \
                                         "GT flow | predicted flow"

@@ -20,7 +20,8 @@ import torch
 
 from pcflow.errors import OutputFolderError, PcflowError, file_message
 
-__all__ = ["atomic_write_bytes", "save_png", "to_uint8_image", "read_json", "load_safetensors", "check_output_dir"]
+__all__ = ["atomic_write_bytes", "save_png", "save_gif", "to_uint8_image", "read_json", "load_safetensors",
+           "check_output_dir"]
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
@@ -73,6 +74,19 @@ def save_png(path: str | Path, image: torch.Tensor | np.ndarray) -> Path:
 
 
 # ------------------------------------------------------------------ reading pcflow's own files
+def save_gif(path: str | Path, frames, fps: float = 4.0) -> Path:
+    """Write an animated, looping GIF atomically: ``frames`` a sequence of images (each as
+    :func:`to_uint8_image` takes them: ``(3, H, W)`` float tensors in [0, 1], ``(H, W, 3)`` uint8, ...)."""
+    import io
+
+    import imageio.v3 as iio
+
+    images = np.stack([to_uint8_image(frame) for frame in frames])
+    buffer = io.BytesIO()
+    iio.imwrite(buffer, images, extension=".gif", duration=1000 / fps, loop=0)
+    return atomic_write_bytes(path, buffer.getvalue())
+
+
 def read_json(path: str | Path, fix: str, keys: Sequence[str] = (), error: type[PcflowError] = PcflowError
               ) -> dict[str, Any]:
     """The JSON object in ``path``, with the top-level ``keys`` required.

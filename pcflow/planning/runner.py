@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from pcflow._checks import check_int
+from pcflow.io import atomic_write_bytes, save_gif
 from pcflow.planning.costs import Cost, make_cost
 from pcflow.planning.goals import Observation, goal_bodies, render_goal
 from pcflow.planning.models import FlowAdvection, PlanningModel, SimulatorModel, WorldModelPixels
@@ -192,15 +193,11 @@ def _to_uint8(image: torch.Tensor) -> np.ndarray:
 
 def _write_gif(path: Path, executed: list[np.ndarray], imagined: list[np.ndarray | None], goal: np.ndarray) -> None:
     """Frames side by side: executed | imagined next frame (if any) | goal; 2x nearest upscaling."""
-    from PIL import Image
-
     frames = []
     for real, dream in zip(executed, imagined, strict=True):
         panels = [real] + ([dream] if dream is not None else []) + [goal]
-        row = np.concatenate(panels, axis=1).repeat(2, axis=0).repeat(2, axis=1)
-        frames.append(Image.fromarray(row))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    frames[0].save(path, save_all=True, append_images=frames[1:], duration=300, loop=0)
+        frames.append(np.concatenate(panels, axis=1).repeat(2, axis=0).repeat(2, axis=1))
+    save_gif(path, frames, fps=1000 / 300)
 
 
 def run_planning(config: PlanConfig) -> dict:
@@ -271,8 +268,8 @@ def run_planning(config: PlanConfig) -> dict:
         "episodes": episodes,
     }
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(report, indent=2))
-    (out / "results.md").write_text(markdown_table([report]))
+    atomic_write_bytes(out / "results.json", json.dumps(report, indent=2).encode())
+    atomic_write_bytes(out / "results.md", markdown_table([report]).encode())
     return report
 
 
