@@ -25,6 +25,7 @@ from pcflow.camera import CameraIntrinsics, project_points
 from pcflow.flow import flow_to_rgb, rigid_body_flow
 from pcflow.io import atomic_write_bytes, save_png
 from pcflow.points import PointCloud
+from pcflow.progress import progress_bar
 from pcflow.splat import intrinsics_matrices, sample_depth
 from pcflow.synthetic import look_at, tabletop_scene
 
@@ -85,8 +86,6 @@ def run_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 128, s
     Returns:
         the report as a dict (also written to ``out/report.json``).
     """
-    from tqdm import tqdm
-
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     out = Path(out)
@@ -99,7 +98,7 @@ def run_demo(out: Path = Path("outputs/demo"), seed: int = 0, size: int = 128, s
 
     frame, body = scene.render(poses, intrinsics, T_world_camera)
     rows, per_step = [], []
-    for t in tqdm(range(steps), desc="demo: render + flow", unit="step"):
+    for t in progress_bar(range(steps), desc="demo: render + flow", unit="step"):
         next_poses = _apply_motion_about_centres(poses, motion)
         next_frame, next_body = scene.render(next_poses, intrinsics, T_world_camera)
         cloud = frame.to_points()

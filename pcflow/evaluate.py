@@ -56,6 +56,7 @@ from pcflow.metrics import (
     psnr,
     ssim,
 )
+from pcflow.progress import progress_bar
 
 __all__ = ["EvalConfig", "evaluate", "rollout_windows", "markdown_table", "METRIC_COLUMNS", "score_next_frame"]
 
@@ -375,8 +376,6 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
 
     ``model`` (a :class:`~pcflow.models.WorldModel`) is used instead of loading ``config.ckpt``.
     """
-    from tqdm import tqdm
-
     from pcflow.data.datasets import WindowDataset, open_source
     from pcflow.train import load_checkpoint_model
     from viz import save_flow_legend
@@ -400,7 +399,8 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     # every evaluated step, and the first step of each window alone (its input frame is the true context
     # frame: the clean measure of stage 1)
     flow_errors, first_step_errors = FlowErrors(), FlowErrors()
-    for i, begin in enumerate(tqdm(range(0, count, config.batch_size), desc=f"eval {model.variant}", unit="batch")):
+    for i, begin in enumerate(progress_bar(range(0, count, config.batch_size), desc=f"eval {model.variant}",
+                                          unit="batch")):
         windows = dataset.collate([dataset[j] for j in range(begin, min(begin + config.batch_size, count))])
         rollout = rollout_windows(model, windows, config.seed + i, config.num_inference_steps, config.scheduler,
                                   config.reverse_flow)

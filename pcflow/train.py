@@ -47,6 +47,7 @@ from pcflow._checks import check_int
 from pcflow.data.batch import TransitionBatch
 from pcflow.errors import CheckpointError, OutputFolderError, PcflowError, file_message
 from pcflow.io import atomic_write_bytes, check_output_dir, load_safetensors, read_json
+from pcflow.progress import progress_bar
 
 __all__ = ["TrainConfig", "StepBatchSampler", "TrainResult", "train", "micro_batch_seed", "latest_checkpoint",
            "load_checkpoint_model"]
@@ -576,8 +577,6 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
     step number, the model, the step's batch and its losses; it must not touch
     the random state training uses (``viz.TrainingView`` seeds its own).
     """
-    from tqdm import tqdm
-
     from pcflow.data.datasets import TransitionDataset, open_source
 
     if config.threads:
@@ -625,8 +624,8 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
     logger = _Logger(out, start, config.tensorboard) if rank == 0 else None
     micro = config.batch_size // config.grad_accum
     history: list[dict[str, float]] = []
-    bar = tqdm(total=config.steps, initial=start, desc=f"train {config.preset}", unit="step",
-               disable=rank != 0 or not config.progress, dynamic_ncols=True)
+    bar = progress_bar(total=config.steps, initial=start, desc=f"train {config.preset}", unit="step",
+                       disable=rank != 0 or not config.progress)
     model.train()
     step, t0, timed_from = start, time.perf_counter(), None
     try:
@@ -653,7 +652,7 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
             sums = _mean_over_micro_batches(parts, world_size, device)
             history.append(sums)
             bar.update(1)
-            bar.set_postfix({k: f"{v:.4f}" for k, v in sums.items()})
+            bar.set_postfix({k: f"{v:.4f}" for k, v in sums.items()}, refresh=False)
             if logger is not None and (step % config.log_every == 0 or step == end):
                 rate = _rate(timed_from, step - start - 1, config.batch_size * world_size)
                 logger.log({"step": step, **sums, "lr": scheduler.get_last_lr()[0], "samples_per_s": rate,

@@ -29,6 +29,7 @@ from pcflow._checks import check_int
 from pcflow.data.episode import Episode
 from pcflow.data.raycast import RAYCAST_TASK, raycast_episode
 from pcflow.data.store import SPLITS, EpisodeStore, EpisodeStoreError, assign_splits, episode_seed, is_store
+from pcflow.progress import progress_bar
 
 __all__ = ["collect", "CollectReport", "known_tasks", "make_episode", "convert"]
 
@@ -163,8 +164,6 @@ def collect(
     """
     import time
 
-    from tqdm import tqdm
-
     episodes = check_int("episodes", episodes)
     num_steps = check_int("num_steps", num_steps)
     workers = check_int("workers", workers)
@@ -182,7 +181,7 @@ def collect(
             if (job.split, f"{job.index:06d}") not in present or not _finished(store, job, config)]
     skipped = episodes - len(jobs)
     start, transitions = time.perf_counter(), 0
-    bar = tqdm(total=episodes, initial=skipped, desc=f"collect {task}", unit="episode", disable=not progress)
+    bar = progress_bar(total=episodes, initial=skipped, desc=f"collect {task}", unit="episode", disable=not progress)
     try:
         if workers == 1 or len(jobs) <= 1:
             for job in jobs:
@@ -218,8 +217,6 @@ def convert(src: str | Path, dst: str | Path, flow_frame: Literal["world", "came
         flow_frame: the frame of the paper-format flow (read or written).
         video: mp4 encoding when writing the paper format.
     """
-    from tqdm import tqdm
-
     from pcflow.data.paper import PaperFormat, is_paper_format, write_paper_episode
 
     src, dst = Path(src), Path(dst)
@@ -245,7 +242,7 @@ def convert(src: str | Path, dst: str | Path, flow_frame: Literal["world", "came
     else:
         raise EpisodeStoreError(f"{src} is neither a pcflow episode store nor a paper-format data set")
     todo = [(s, e) for s in SPLITS for e in reader.episode_ids(s) if not exists(s, e)]
-    for split, episode_id in tqdm(todo, desc=f"convert {src.name} -> {dst.name}", unit="episode",
+    for split, episode_id in progress_bar(todo, desc=f"convert {src.name} -> {dst.name}", unit="episode",
                                   disable=not progress):
         write(split, episode_id, reader.read_episode(split, episode_id))
     return len(todo)
