@@ -11,7 +11,15 @@ from pcflow._checks import check_int
 from pcflow.data.batch import TransitionBatch, cycle_batches
 from pcflow.metrics import FlowErrors
 
-__all__ = ["evaluate_backbone", "optimise", "train_backbone"]
+__all__ = ["evaluate_backbone", "optimise", "train_backbone", "warmup_schedule"]
+
+
+def warmup_schedule(optimizer: torch.optim.Optimizer, warmup_steps: int) -> torch.optim.lr_scheduler.LambdaLR:
+    """The learning rate rises linearly from ``lr / warmup_steps`` to ``lr`` over ``warmup_steps`` steps,
+    then stays constant (0: constant from the start, as the paper)."""
+    warmup_steps = check_int("warmup_steps", warmup_steps, 0)
+    return torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: min(1.0, (s + 1) / warmup_steps) if warmup_steps else 1.0)
 
 
 def optimise(
@@ -37,12 +45,10 @@ def optimise(
     e.g. to evaluate a learning curve.
     """
     steps = check_int("steps", steps)
-    warmup_steps = check_int("warmup_steps", warmup_steps, 0)
     if not lr > 0:
         raise ValueError(f"lr must be > 0, got {lr!r}")
     optimizer = torch.optim.AdamW(parameters, lr=lr, weight_decay=weight_decay)
-    schedule = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: min(1.0, (s + 1) / warmup_steps) if warmup_steps else 1.0)
+    schedule = warmup_schedule(optimizer, warmup_steps)
     history: list[dict[str, float]] = []
     for batch in cycle_batches(batches):
         if len(history) == steps:

@@ -43,6 +43,7 @@ import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DataLoader, Sampler
 
+from backbones.training import warmup_schedule
 from pcflow._checks import check_int
 from pcflow.data.batch import TransitionBatch
 from pcflow.errors import CheckpointError, OutputFolderError, PcflowError, file_message
@@ -601,9 +602,7 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
     model = _build_model(config, source, action_dim).to(device)
     parameters = model.trainable_parameters()
     optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
-    warmup = config.warmup_steps
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: min(1.0, (s + 1) / warmup) if warmup else 1.0)
+    scheduler = warmup_schedule(optimizer, config.warmup_steps)
     start = _load_checkpoint(checkpoint, model, optimizer, scheduler) if checkpoint is not None else 0
     if world_size > 1:
         dist.barrier()  # every rank has checked the folder before rank 0 writes into it
