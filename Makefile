@@ -1,6 +1,7 @@
 # pcflow set-up and jobs. Every target sets itself up first; set-up is idempotent.
 #   make demo    set up, then run the end-to-end demo (report in outputs/demo)
 #   make test    set up, then run the test suite
+#   make test-mujoco3  the MuJoCo-side tests against MuJoCo 3.x, in a second venv
 SHELL := /bin/bash
 .SHELLFLAGS := -eu -o pipefail -c
 
@@ -13,7 +14,7 @@ WHEEL_CACHE ?= $(HOME)/.cache/pcflow/wheels
 DEB_PACKAGES := libosmesa6 libgl1 libegl1 libusb-1.0-0 libgomp1 libopenblas-dev chromium chromium-driver
 PYTEST_ARGS ?=
 
-.PHONY: setup system-deps python-deps minkowski test demo bench lint clean
+.PHONY: setup system-deps python-deps minkowski test test-mujoco3 demo bench lint clean
 
 setup: system-deps python-deps minkowski
 
@@ -43,6 +44,26 @@ minkowski: python-deps
 # short OpenMP regions otherwise burn the other worker's core).
 test: setup
 	OMP_NUM_THREADS=1 GOMP_SPINCOUNT=0 $(PY) -m pytest -n 2 --timeout=900 $(PYTEST_ARGS)
+
+# The MuJoCo-side tests against MuJoCo 3.x (robosuite 1.5 needs 3.x; .venv has 4.x), in
+# a second venv with the sim extra only (no MinkowskiEngine). The stamp names the
+# version, so changing MUJOCO3 reinstalls. docs/install.md, "MuJoCo versions". (tests/test_planning.py
+# drives MuJoCo too but needs the data extra: its simulator oracle writes an episode store.)
+MUJOCO3 ?= 3.3.7
+VENV_MUJOCO3 ?= .venv-mujoco3
+MUJOCO3_TESTS ?= tests/test_sim.py tests/test_bad_inputs.py::test_bad_input_raises_a_clear_error
+
+$(VENV_MUJOCO3)/.installed-mujoco-$(MUJOCO3): pyproject.toml
+	@test -x $(VENV_MUJOCO3)/bin/python || $(PYTHON) -m venv $(VENV_MUJOCO3)
+	$(VENV_MUJOCO3)/bin/python -m pip install -q --upgrade pip
+	# torch first and pinned, so no other package can pull a CUDA build in
+	$(VENV_MUJOCO3)/bin/python -m pip install -q torch==2.13.0
+	$(VENV_MUJOCO3)/bin/python -m pip install -q -e '.[sim,dev]' mujoco==$(MUJOCO3)
+	@rm -f $(VENV_MUJOCO3)/.installed-mujoco-*
+	@touch $@
+
+test-mujoco3: system-deps $(VENV_MUJOCO3)/.installed-mujoco-$(MUJOCO3)
+	OMP_NUM_THREADS=1 GOMP_SPINCOUNT=0 $(VENV_MUJOCO3)/bin/python -m pytest --timeout=900 $(MUJOCO3_TESTS) $(PYTEST_ARGS)
 
 demo: setup
 	$(VENV)/bin/pcflow demo

@@ -1,5 +1,6 @@
 """MuJoCo RGB-D camera, ground-truth scene flow, built-in tasks and scripted policies."""
 
+import gc
 import json
 import subprocess
 import sys
@@ -156,6 +157,45 @@ def test_bad_camera_name_and_size():
         MujocoRGBDCamera(model, "fixed", width=0)
     with pytest.raises(ValueError, match="offscreen buffer"):
         MujocoRGBDCamera(model, "fixed", width=4096)
+
+
+def assert_same_frame(frame, expected):
+    for name in ("rgb", "depth", "segmentation"):
+        np.testing.assert_array_equal(getattr(frame, name), getattr(expected, name), err_msg=name)
+
+
+def test_cameras_made_one_after_another_or_together_render_like_a_fresh_one():
+    # MuJoCo 3.x's Renderer.close deleted, by GL name, the framebuffer of whichever renderer's
+    # context was current: a camera dropped after another was made broke that one (on 3.3.7:
+    # IndexError in Renderer.render's segmentation). See pcflow.sim._mujoco.close_renderer.
+    model, data = falling_scene()
+    expected = {}
+    for name in ("fixed", "follow"):
+        camera = MujocoRGBDCamera(model, name, width=48)
+        expected[name] = camera.render(data)
+        camera.close()
+        camera.close()  # closing twice is harmless
+        assert expected[name].segmentation.max() > 0  # the scene's bodies are in view
+    # create, render, drop (the old camera goes once the new one exists), create, render
+    camera = MujocoRGBDCamera(model, "fixed", width=48)
+    camera.render(data)
+    for name in ("fixed", "follow", "fixed"):
+        camera = MujocoRGBDCamera(model, name, width=48)
+        assert_same_frame(camera.render(data), expected[name])
+    # a dropped camera garbage-collected late (a reference cycle) while another renders
+    camera._cycle = camera
+    del camera
+    camera = MujocoRGBDCamera(model, "follow", width=48)
+    gc.collect()
+    assert_same_frame(camera.render(data), expected["follow"])
+    # two alive at once, rendering in turn, then one closed
+    other = MujocoRGBDCamera(model, "fixed", width=48)
+    for _ in range(2):
+        assert_same_frame(other.render(data), expected["fixed"])
+        assert_same_frame(camera.render(data), expected["follow"])
+    other.close()
+    assert_same_frame(camera.render(data), expected["follow"])
+    camera.close()
 
 
 # Helper geoms as third-party scenes carry them (gymnasium-robotics Fetch's mocap target: 2 m long

@@ -28,7 +28,7 @@ import torch
 from pcflow._checks import check_finite, check_int
 from pcflow.camera import CameraIntrinsics, unproject_depth
 from pcflow.flow import rigid_body_flow
-from pcflow.sim._mujoco import IMPORTED_BEFORE_BACKEND, import_mujoco
+from pcflow.sim._mujoco import IMPORTED_BEFORE_BACKEND, close_renderer, import_mujoco
 
 __all__ = ["SimFrame", "MujocoRGBDCamera", "body_poses", "scene_flow", "OPENGL_TO_OPENCV"]
 
@@ -172,8 +172,9 @@ class MujocoRGBDCamera:
                      "MUJOCO_GL=osmesa (or egl)" if IMPORTED_BEFORE_BACKEND
                      else f"check the backend MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} is installed")
             raise RuntimeError(f"MuJoCo could not create an OpenGL context; {cause}") from error
-        # Close the GL context before interpreter shutdown tears down OpenGL's modules.
-        weakref.finalize(self, self._renderer.close)
+        # Close the GL context before interpreter shutdown tears down OpenGL's modules,
+        # in an order that leaves other renderers' GL objects alone (close_renderer: MuJoCo 3.x).
+        self._finalizer = weakref.finalize(self, close_renderer, self._renderer)
         # The cleared depth buffer (nothing hit) linearises to the far plane only up
         # to the buffer's quantisation, which is coarse there: treat everything
         # within 2^-20 of the far end of the [0, 1] buffer range as background.
@@ -217,7 +218,7 @@ class MujocoRGBDCamera:
 
     def close(self) -> None:
         """Free the OpenGL context (also done when the camera is garbage collected)."""
-        self._renderer.close()
+        self._finalizer()
 
 
 def _group_mask(name: str, groups, allow_empty: bool) -> list[int]:
