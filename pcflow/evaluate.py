@@ -35,7 +35,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -322,20 +321,9 @@ def copy_frame_baseline(data: str | Path, window: int, split: str = "test") -> d
     return {**_summarise_images(_copy_frame_metrics(windows, _moving_regions(windows))), "windows": len(dataset)}
 
 
-def _is_rollout_store(path: Path) -> bool:
-    """Whether ``path`` is an episode store eval wrote: marked so (:data:`ROLLOUT_STORE_MARK`), or (stores of
-    earlier versions) holding only episodes whose metadata says ``"predicted": True``."""
-    from pcflow.data.store import EpisodeStore, EpisodeStoreError, is_store
-
-    if not is_store(path):
-        return False
-    try:
-        store = EpisodeStore(path)
-        if store.attrs.get("collection") == ROLLOUT_STORE_MARK:
-            return True
-        return all(store.metadata(split, eid).get("predicted") is True for split, eid in store.episodes())
-    except EpisodeStoreError:
-        return False
+def _is_earlier_rollout_store(store) -> bool:
+    """Stores of versions before :data:`ROLLOUT_STORE_MARK`: eval's when every episode says ``"predicted": True``."""
+    return all(store.metadata(split, eid).get("predicted") is True for split, eid in store.episodes())
 
 
 def _prepare_report_folder(out: Path) -> None:
@@ -344,7 +332,7 @@ def _prepare_report_folder(out: Path) -> None:
     ``out`` must not be a file, nor hold report files (metrics.json, ...) that are not an earlier eval report's;
     an existing ``out/rollouts`` is deleted only when it is eval's rollout store (else refused, untouched).
     """
-    from pcflow.data.store import EpisodeStore
+    from pcflow.data.store import replace_job_store
 
     check_output_dir(out)
     if out.is_dir():
@@ -359,16 +347,9 @@ def _prepare_report_folder(out: Path) -> None:
             raise OutputFolderError(f"--out {out} holds {foreign} that are not an earlier pcflow eval report's (no "
                                     "eval metrics.json); eval would overwrite them, so it refuses: pass a new or "
                                     "empty --out folder", out)
-    rollouts = out / "rollouts"
-    if rollouts.exists() or rollouts.is_symlink():
-        empty = rollouts.is_dir() and not rollouts.is_symlink() and not any(rollouts.iterdir())
-        if not empty and (rollouts.is_symlink() or not _is_rollout_store(rollouts)):
-            raise OutputFolderError(f"{rollouts} exists and is not a rollout store written by pcflow eval (eval "
-                                    "replaces its own rollouts/ on every run and deletes nothing else): move it away "
-                                    "or pass another --out", rollouts)
-        shutil.rmtree(rollouts)  # the rollout store is appended to window batch by window batch: start it afresh
     out.mkdir(parents=True, exist_ok=True)
-    EpisodeStore(rollouts, mode="a", collection=ROLLOUT_STORE_MARK)
+    replace_job_store(out / "rollouts", ROLLOUT_STORE_MARK, "pcflow eval", "rollout store",
+                      is_own=_is_earlier_rollout_store)
 
 
 def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:

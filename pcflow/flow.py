@@ -1,4 +1,4 @@
-"""Scene flow from rigid-body poses, and flow <-> colour images for display."""
+"""Scene flow from rigid-body poses, the rigid motion that best explains a flow, and flow <-> colour images."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import torch
 
 from pcflow._checks import check_finite, check_tensor, check_transforms
 
-__all__ = ["rigid_body_flow", "flow_to_rgb", "rgb_to_flow"]
+__all__ = ["fit_segment_motion", "rigid_body_flow", "flow_to_rgb", "rgb_to_flow"]
 
 
 def rigid_body_flow(
@@ -63,6 +63,55 @@ def rigid_body_flow(
     x = points.to(dtype)
     moved = torch.einsum("pij,pj->pi", M[:, :3, :3], x) + M[:, :3, 3]
     return (moved - x).to(points.dtype)
+
+
+def fit_segment_motion(
+    points: torch.Tensor, flow: torch.Tensor, segment: torch.Tensor, num_segments: int, rotation: bool = True,
+) -> torch.Tensor:
+    """The flow of the rigid motion that best fits each segment's flow (least squares, Kabsch).
+
+    A learned flow is noisy point by point; a body moves rigidly. Replacing
+    every segment's flow by its best rigid motion ``x -> R x + t`` (the
+    orthogonal Procrustes solution between ``x`` and ``x + f``, det +1) keeps
+    bodies whole when they are advected step after step, and a static segment
+    stays put to within the fit. Segments of fewer than 4 points, or with
+    ``rotation=False``, get their mean flow (a translation).
+
+    Args:
+        points: ``(P, 3)`` positions.
+        flow: ``(P, 3)`` flow of those points.
+        segment: ``(P,)`` int64 segment of each point in ``[0, num_segments)``
+            (e.g. ``sample * num_bodies + body``).
+        num_segments: ``S``.
+        rotation: fit rotation and translation (else translation only).
+
+    Returns:
+        ``(P, 3)`` the rigid flow ``R_s x + t_s - x`` of each point's segment.
+    """
+    check_tensor("points", points, ("P", 3), floating=True)
+    check_tensor("flow", flow, points.shape, floating=True)
+    check_tensor("segment", segment, (points.shape[0],), dtypes=(torch.int64,))
+    dtype = points.dtype
+    count = torch.zeros(num_segments, dtype=dtype, device=points.device).index_add_(
+        0, segment, torch.ones_like(points[:, 0]))
+    safe = count.clamp_min(1)[:, None]
+    source = torch.zeros(num_segments, 3, dtype=dtype, device=points.device).index_add_(0, segment, points) / safe
+    shift = torch.zeros(num_segments, 3, dtype=dtype, device=points.device).index_add_(0, segment, flow) / safe
+    if not rotation:
+        return shift[segment]
+    target = source + shift
+    centred = points - source[segment]
+    # cross-covariance of each segment: sum (x - c)(x + f - c')^T
+    cross = torch.zeros(num_segments, 9, dtype=dtype, device=points.device).index_add_(
+        0, segment, (centred[:, :, None] * (centred + flow - shift[segment])[:, None, :]).reshape(-1, 9))
+    U, _, Vh = torch.linalg.svd(cross.view(-1, 3, 3).double())
+    d = torch.sign(torch.linalg.det(Vh.transpose(1, 2) @ U.transpose(1, 2)))
+    d = torch.where(d == 0, torch.ones_like(d), d)
+    R = Vh.transpose(1, 2) @ torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], 1)) \
+        @ U.transpose(1, 2)
+    R = torch.where((count >= 4)[:, None, None], R, torch.eye(3, dtype=R.dtype, device=R.device)).to(dtype)
+    moved = torch.einsum("pij,pj->pi", R[segment], centred) + target[segment]
+    return moved - points
 
 
 def flow_to_rgb(flow: torch.Tensor, max_magnitude: float | None = None, channel_dim: int = 1) -> tuple[torch.Tensor, float]:

@@ -19,7 +19,7 @@ from pcflow import _kernels
 from pcflow._checks import check_finite, check_int, check_tensor
 from pcflow.camera import CameraIntrinsics, check_intrinsics
 
-__all__ = ["splat_pixels", "splat_zbuffer", "sample_depth", "intrinsics_matrices"]
+__all__ = ["fill_from_background", "splat_pixels", "splat_zbuffer", "sample_depth", "intrinsics_matrices"]
 
 
 def _check_batch_idx(batch_idx: torch.Tensor, num_points: int, batch_size: int, check_range: bool = True) -> None:
@@ -160,6 +160,47 @@ def splat_zbuffer(
     depth = torch.where(hit, zbuf, torch.zeros_like(zbuf))
     image = image.view(batch_size, H, W, C).permute(0, 3, 1, 2).contiguous()
     return image, hit.view(batch_size, 1, H, W), depth.view(batch_size, 1, H, W)
+
+
+def fill_from_background(
+    image: torch.Tensor, depth: torch.Tensor, hit: torch.Tensor, holes: torch.Tensor, radius: int = 3,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Fill holes of a splatted image from the deepest hit pixel near them.
+
+    When a body moves, the surface it uncovers was never observed, so no point
+    lands there. That surface is behind the body, so its best guess is the
+    *background* around the hole: every hole pixel with a hit pixel within
+    ``radius`` pixels (a ``(2 radius + 1)^2`` window) takes the value and depth
+    of the deepest one (the depth-aware disocclusion fill of view synthesis).
+    The window has to reach past the body that uncovered the hole: the
+    pixels on the body's side have only the body next to them.
+
+    Args:
+        image: ``(B, C, H, W)`` splatted values.
+        depth: ``(B, 1, H, W)`` splatted depth.
+        hit: ``(B, 1, H, W)`` bool, pixels a point landed on.
+        holes: ``(B, 1, H, W)`` bool, pixels to fill (e.g. valid before, not hit now);
+            pixels outside it are left as they are.
+        radius: how far (pixels) to look for background.
+
+    Returns:
+        ``image``, ``depth`` and ``hit`` with the filled pixels counted as hit.
+    """
+    check_tensor("image", image, ("B", "C", "H", "W"), floating=True)
+    B, C, H, W = image.shape
+    for name, mask in (("depth", depth), ("hit", hit), ("holes", holes)):
+        check_tensor(name, mask, (B, 1, H, W))
+    todo = holes & ~hit
+    if not todo.any():
+        return image, depth, hit
+    size = 2 * radius + 1
+    window_depth = torch.nn.functional.unfold(torch.where(hit, depth, -1.0), size, padding=radius)  # (B, size^2, HW)
+    best_depth, best = window_depth.max(1, keepdim=True)
+    window_image = torch.nn.functional.unfold(image, size, padding=radius).view(B, C, size * size, H * W)
+    best_image = window_image.gather(2, best[:, None].expand(B, C, 1, H * W)).view(B, C, H, W)
+    best_depth = best_depth.view(B, 1, H, W)
+    fill = todo & (best_depth > 0)
+    return torch.where(fill, best_image, image), torch.where(fill, best_depth, depth), hit | fill
 
 
 def sample_depth(

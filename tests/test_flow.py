@@ -1,8 +1,10 @@
+import numpy as np
 import pytest
 import torch
 from conftest import random_frame, random_rigid
 
 from pcflow import flow_to_rgb, rgb_to_flow, rigid_body_flow
+from pcflow.flow import fit_segment_motion
 
 
 def test_analytic_rigid_motion(rng):
@@ -78,3 +80,49 @@ def test_flow_colours_round_trip(rng):
         flow_to_rgb(torch.zeros(2, 2, 4, 4))
     with pytest.raises(ValueError, match="finite"):
         flow_to_rgb(torch.full((1, 3), float("nan")), channel_dim=-1)
+
+
+def _kabsch_reference(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The textbook per-set least-squares rigid fit ``y ~ R x + t`` (det R = +1), one set at a time."""
+    cx, cy = x.mean(0), y.mean(0)
+    U, _, Vt = np.linalg.svd((x - cx).T @ (y - cy))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cy - R @ cx
+
+
+def test_segment_motion_recovers_rigid_motions_and_matches_the_reference(rng):
+    """Exact rigid flows come back exactly; noisy ones give the per-segment least-squares fit of a naive loop."""
+    points = torch.from_numpy(rng.normal(size=(300, 3)))
+    segment = torch.from_numpy(rng.integers(0, 4, 300))
+    segment[:3] = 4  # a segment of 3 points: translation only
+    poses = [random_rigid(rng, 0.1) for _ in range(5)]
+    rigid = torch.stack([poses[s][:3, :3] @ p + poses[s][:3, 3] - p for p, s in zip(points, segment.tolist())])
+    exact = fit_segment_motion(points, rigid, segment, 5)
+    assert torch.allclose(exact[segment < 4], rigid[segment < 4], atol=1e-9)
+    noisy = rigid + torch.from_numpy(rng.normal(scale=0.02, size=rigid.shape))
+    fitted = fit_segment_motion(points, noisy, segment, 5)
+    for s in range(4):
+        x, y = points[segment == s].numpy(), (points + noisy)[segment == s].numpy()
+        R, t = _kabsch_reference(x, y)
+        assert np.allclose(fitted[segment == s].numpy(), x @ R.T + t - x, atol=1e-9)
+    small = segment == 4
+    assert torch.allclose(fitted[small], noisy[small].mean(0).expand(3, 3), atol=1e-12)
+    fit = ~small  # the fit averages the noise away
+    assert (fitted - rigid)[fit].norm(dim=1).mean() < (noisy - rigid)[fit].norm(dim=1).mean() / 3
+    translation = fit_segment_motion(points, noisy, segment, 5, rotation=False)
+    for s in range(5):
+        assert torch.allclose(translation[segment == s], noisy[segment == s].mean(0), atol=1e-12)
+
+
+def test_segment_motion_keeps_planar_segments_rigid(rng):
+    """A flat patch (a block's visible face: a rank-2 covariance) moved rigidly keeps every distance."""
+    xy = rng.uniform(-0.02, 0.02, size=(40, 2))
+    points = torch.from_numpy(np.c_[xy, np.full(40, 0.5)])
+    T = random_rigid(rng, 0.05)
+    flow = points @ T[:3, :3].T + T[:3, 3] - points + torch.from_numpy(rng.normal(scale=0.003, size=(40, 3)))
+    moved = points + fit_segment_motion(points, flow, torch.zeros(40, dtype=torch.long), 1)
+    def distances(x):
+        return (x[:, None] - x[None]).norm(dim=-1)
+
+    assert torch.allclose(distances(moved), distances(points), atol=1e-9)

@@ -58,6 +58,34 @@ def test_flow_cost_plans_end_to_end_and_is_seeded(checkpoints, tmp_path):
     assert 0.0 <= first["success_mean"] <= 1.0 and first["seconds_per_step"] > 0
     assert (tmp_path / "a" / "gifs" / "seed0_episode0.gif").is_file()
     assert "flowdreamer (flow cost)" in (tmp_path / "a" / "results.md").read_text()
+    # executed | imagined next frame | imagined end of the plan | goal, at 2x, over a caption strip
+    import imageio.v3 as iio
+
+    gif = iio.imread(tmp_path / "a" / "gifs" / "seed0_episode0.gif", index=None)
+    assert gif.shape[:3] == (2, 2 * SIZE + 14, 4 * 2 * SIZE)
+    # the executed episode, with its ground-truth flow, as a store `pcflow view` opens
+    from pcflow.data.store import EpisodeStore
+    from viz.app import browse_data
+
+    store = EpisodeStore(first["episode_store"])
+    episode = store.read_episode("test", "seed0_episode000")
+    assert np.allclose(episode.actions, first["episodes"][0]["actions"], atol=1e-6)
+    assert episode.metadata["success"] == first["episodes"][0]["success"] and episode.flow.shape[0] == 2
+    assert np.abs(episode.flow[0][episode.segmentation[0] == episode.metadata["body_names"].index("effector")]).max() > 1e-3
+    app = browse_data(first["episode_store"], port=18320, verbose=False)
+    try:
+        assert app.episode_dropdown.options == ("test/seed0_episode000",)
+    finally:
+        app.close()
+    # a second run replaces its own store, and refuses to delete anything else there
+    run_planning(small(checkpoints["flowdreamer"], "flow", tmp_path / "a"))
+    from pcflow.data.collect import collect
+    from pcflow.errors import OutputFolderError
+
+    collect(tmp_path / "c" / "episodes", task="push", episodes=1, num_steps=1, image_size=SIZE, progress=False)
+    with pytest.raises(OutputFolderError, match="not a store of executed episodes written by pcflow plan"):
+        run_planning(small(checkpoints["flowdreamer"], "flow", tmp_path / "c"))
+    assert len(EpisodeStore(tmp_path / "c" / "episodes")) == 1
 
 
 def test_pixel_cost_plans_through_diffusion_rollouts(checkpoints, tmp_path):
@@ -83,8 +111,29 @@ def test_flow_advection_moves_the_tracked_bodies(checkpoints):
     assert out.rgb.shape == (3, 2, 3, SIZE, SIZE) and out.bodies.shape == (3, 2, len(goal.body_ids), 3)
     assert out.body_reference == "points" and out.body_visible.all()
     assert torch.isfinite(out.bodies).all()
+    # every segmented body (the static scene too) moves rigidly: its points keep their distances
+    tracks = model.predict_batch(observation, actions, goal.body_ids, frozenset({"points"}))
+    start = to_world_points(observation)
+    for label in tracks.point_labels.unique():
+        member = tracks.point_labels == label
+        before = torch.cdist(start[member], start[member], compute_mode="donot_use_mm_for_euclid_dist")
+        after = torch.cdist(tracks.points[2, 1, member].double(), tracks.points[2, 1, member].double(),
+                            compute_mode="donot_use_mm_for_euclid_dist")
+        assert torch.allclose(before, after, atol=2e-5), int(label)
+    loose = FlowAdvection(model.backbone, rigid_bodies=False).predict_batch(observation, actions, goal.body_ids,
+                                                                           frozenset({"points"}))
+    pusher = tracks.point_labels == int(goal.body_ids[-1])
+    spread = torch.cdist(loose.points[2, 1, pusher].double(), loose.points[2, 1, pusher].double())
+    assert not torch.allclose(spread, torch.cdist(start[pusher], start[pusher]), atol=2e-5)
     with pytest.raises(ValueError, match="actions must have shape"):
         model.predict_batch(observation, actions[..., :1], goal.body_ids, frozenset({"bodies"}))
+
+
+def to_world_points(observation) -> torch.Tensor:
+    """``(P, 3)`` float64 world points of an observation's valid pixels, in FlowAdvection's order."""
+    from pcflow.planning.goals import to_rgbd
+
+    return to_rgbd(observation.frame).to_points(with_colors=False).to_world().positions.double()
 
 
 def test_model_errors(checkpoints, tmp_path):

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pcflow import CameraIntrinsics, PointCloud, RGBDFrame, splat_pixels, splat_zbuffer
-from pcflow.splat import sample_depth
+from pcflow.splat import fill_from_background, sample_depth
 
 
 @settings(max_examples=30, deadline=None)
@@ -162,3 +162,33 @@ def test_bad_batch_indices_are_rejected():
         splat_zbuffer(points, points[:, 2:], torch.zeros(2, dtype=torch.long), 1, ())
     with pytest.raises(ValueError, match="height and width must be > 0"):
         splat_pixels(points, torch.zeros(2, dtype=torch.long), torch.zeros(2, dtype=torch.long), 1, 0, 4)
+
+
+def test_fill_from_background_fills_uncovered_pixels_from_the_far_side():
+    """A near square moved right over a far wall: the strip it uncovers takes the wall, not the square."""
+    K = CameraIntrinsics(fx=20.0, fy=20.0, cx=7.5, cy=7.5, width=16, height=16)
+    depth = torch.full((1, 1, 16, 16), 2.0)
+    depth[..., 5:10, 5:10] = 1.0
+    rgb = torch.zeros(1, 3, 16, 16)
+    rgb[:, 0] = 1.0  # a red wall
+    rgb[:, :, 5:10, 5:10] = torch.tensor([0.0, 0.0, 1.0])[:, None, None]  # a blue square
+    cloud = RGBDFrame(rgb, depth, K).to_points()
+    positions = cloud.positions.clone()
+    square = cloud.positions[:, 2] < 1.5
+    positions[square, 0] += 3 * 1.0 / 20.0  # 3 pixels right at depth 1
+    image, hit, z = splat_zbuffer(positions, cloud.attributes["colors"], cloud.batch_idx, 1, K)
+    uncovered = ~hit
+    assert uncovered[0, 0, 5:10, 5:8].all() and uncovered.sum() == 15
+    holes = depth > 0
+    filled, filled_depth, filled_hit = fill_from_background(image, z, hit, holes, radius=3)
+    assert filled_hit.all()
+    assert torch.equal(filled_depth[uncovered[:, :1]], torch.full((15,), 2.0))
+    assert torch.equal(filled[:, :, 5:10, 5:8], rgb[:, :, :5, :3])  # the wall's red everywhere
+    assert torch.equal(filled[hit.expand_as(filled)], image[hit.expand_as(image)])  # hit pixels untouched
+    # a window that does not reach past the square fills its side of the strip with the square (the reason
+    # for the default radius), and leaves pixels with no hit pixel in reach open
+    near, near_depth, reach = fill_from_background(image, z, hit, holes, radius=1)
+    assert torch.equal(near_depth[0, 0, 6:9, 7], torch.ones(3)) and not reach[0, 0, 6:9, 6].any()
+    # pixels outside ``holes`` are not filled
+    _, _, kept = fill_from_background(image, z, hit, torch.zeros_like(holes))
+    assert torch.equal(kept, hit)

@@ -54,12 +54,12 @@ import numpy as np
 from pcflow.camera import CameraIntrinsics
 from pcflow.data.episode import FIELDS, Episode, field_layouts, layout_mismatch, trajectory_problem
 from pcflow.data.window import Window, check_window_range
-from pcflow.errors import PcflowError
+from pcflow.errors import OutputFolderError, PcflowError
 from pcflow.io import check_output_dir, read_json
 
 __all__ = [
     "EpisodeStore", "EpisodeStoreError", "STORE_FORMAT", "STORE_VERSION", "SPLITS",
-    "assign_splits", "episode_seed", "is_store",
+    "assign_splits", "episode_seed", "is_store", "replace_job_store",
 ]
 
 STORE_FORMAT = "pcflow-episodes"
@@ -148,11 +148,45 @@ def is_store(path: str | Path) -> bool:
         return False
 
 
+def replace_job_store(path: str | Path, mark: dict, job: str, what: str = "store", is_own=None) -> EpisodeStore:
+    """A new, empty store at ``path`` for a job's output, replacing only a store that job wrote.
+
+    A job that writes its results as an episode store (``pcflow eval``'s
+    rollouts, ``pcflow plan``'s executed episodes) starts it afresh on every
+    run. Whatever else is at ``path`` (data, a foreign store, a file) is
+    refused, untouched.
+
+    Args:
+        path: the store's folder.
+        mark: the ``collection`` record that marks the job's stores.
+        job: the job's name, and ``what`` it calls the store, for the message.
+        is_own: optional ``(EpisodeStore) -> bool`` that also recognises the job's older, unmarked stores.
+    """
+    path = Path(path)
+    if path.exists() or path.is_symlink():
+        empty = path.is_dir() and not path.is_symlink() and not any(path.iterdir())
+        if not empty:
+            own = False
+            if not path.is_symlink() and is_store(path):
+                try:
+                    store = EpisodeStore(path)
+                    own = store.attrs.get("collection") == mark or bool(is_own and is_own(store))
+                except EpisodeStoreError:
+                    own = False
+            if not own:
+                raise OutputFolderError(f"{path} exists and is not a {what} written by {job} ({job} replaces its "
+                                        f"own {what} on every run and deletes nothing else): move it away or pass "
+                                        "another --out", path)
+        shutil.rmtree(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return EpisodeStore(path, mode="a", collection=mark)
+
+
 def _zarr():
     try:
         import zarr
     except ImportError as e:  # pragma: no cover - depends on the install
-        raise ImportError("the episode store needs zarr: pip install 'pcflow[sim]'") from e
+        raise ImportError("the episode store needs zarr: pip install 'pcflow[data]'") from e
     return zarr
 
 

@@ -25,10 +25,11 @@ import numpy as np
 import torch
 
 from pcflow._checks import check_int
+from pcflow.flow import fit_segment_motion
 from pcflow.frames import RGBDFrame
 from pcflow.planning.goals import Observation, to_rgbd
 from pcflow.points import PointCloud
-from pcflow.splat import splat_zbuffer
+from pcflow.splat import fill_from_background, splat_zbuffer
 
 __all__ = ["FlowAdvection", "Imagination", "PlanningModel", "SimulatorModel", "WorldModelPixels"]
 
@@ -44,12 +45,16 @@ class Imagination:
             (compare with ``Goal.body_centroids``).
         body_visible: ``(K,)`` bool, the bodies the model could track (a body no
             point of the current frame shows cannot be followed).
+        points: ``(N, T, P, 3)`` world positions of the tracked points of the current frame, or None.
+        point_labels: ``(P,)`` the segmentation label (body id, -1 none) of each tracked point, or None.
     """
 
     rgb: torch.Tensor | None = None
     bodies: torch.Tensor | None = None
     body_reference: Literal["pose", "points"] = "pose"
     body_visible: np.ndarray | None = None
+    points: torch.Tensor | None = None
+    point_labels: torch.Tensor | None = None
 
 
 class PlanningModel:
@@ -176,24 +181,38 @@ class FlowAdvection(PlanningModel):
 
     Each step, the backbone predicts flow for the *tracked* points (those of the
     current frame, moved by all flow so far) on a frame re-rendered from them
-    with a z-buffer (pixels nothing lands on keep the previous frame's colour
-    and depth). The tracked points of each body (by the current frame's
+    with a z-buffer. The tracked points of each body (by the current frame's
     segmentation) give the body centroids.
+
+    Two corrections keep a learned flow from falling apart over a horizon
+    (measured in docs/results.md, "Visual planning"): each body's predicted
+    flow is replaced by the rigid motion that fits it best
+    (:func:`~pcflow.flow.fit_segment_motion`), so bodies stay whole and the
+    static scene stays put; and the surface a moved body uncovers is filled
+    from the background side (:func:`~pcflow.splat.fill_from_background`)
+    instead of keeping the body's old colour there, which the next step would
+    read as a second body. Without either, pixels nothing lands on keep the
+    previous frame's colour and depth.
 
     Args:
         backbone: a :class:`~backbones.FlowBackbone` (e.g. a world model's ``.backbone``).
         batch_size: sequences per backbone call.
+        rigid_bodies: fit each segmented body's flow with one rigid motion per step.
+        fill_uncovered: fill uncovered pixels from the background side.
     """
 
-    outputs = frozenset({"rgb", "bodies"})
+    outputs = frozenset({"rgb", "bodies", "points"})
 
-    def __init__(self, backbone, batch_size: int = 64, name: str = "flow") -> None:
+    def __init__(self, backbone, batch_size: int = 64, name: str = "flow", rigid_bodies: bool = True,
+                 fill_uncovered: bool = True) -> None:
         if backbone is None:
             raise ValueError("FlowAdvection needs a flow backbone (the vanilla world model has no stage 1)")
         batch_size = check_int("batch_size", batch_size)
         self.backbone = backbone.eval()
         self.batch_size = batch_size
         self.name = name
+        self.rigid_bodies = bool(rigid_bodies)
+        self.fill_uncovered = bool(fill_uncovered)
 
     @torch.no_grad()
     def predict_batch(self, observation, actions, body_ids, outputs) -> Imagination:
@@ -203,12 +222,14 @@ class FlowAdvection(PlanningModel):
         cloud0 = frame0.to_points()
         labels = torch.from_numpy(observation.frame.segmentation.reshape(-1)).to(device)[cloud0.pixel_idx]
         members = [labels == int(body) for body in body_ids]
+        body_labels, body_index = torch.unique(labels, return_inverse=True)
+        valid0 = frame0.depth > 0
         visible = np.array([bool(m.any()) for m in members])
         T_wc = frame0.T_world_camera[0]
         K = frame0.K[0]
         H, W, P = frame0.height, frame0.width, cloud0.num_points
         actions_t = torch.from_numpy(actions).to(device)
-        rgb_out, body_out = [], []
+        rgb_out, body_out, points_out = [], [], []
         for part in _chunks(len(actions), self.batch_size):
             n = part.stop - part.start
             frame = _expand(frame0, n)
@@ -216,12 +237,18 @@ class FlowAdvection(PlanningModel):
             colors = cloud0.attributes["colors"].repeat(n, 1)
             batch_idx = torch.arange(n, device=device).repeat_interleave(P)
             pixel_idx = cloud0.pixel_idx.repeat(n)
-            frames, bodies = [], []
+            frames, bodies, tracks = [], [], []
             for t in range(actions.shape[1]):
                 points = PointCloud(positions, batch_idx, n, pixel_idx=pixel_idx, image_size=(H, W),
                                     intrinsics=frame.intrinsics, T_world_camera=frame.T_world_camera)
-                positions = positions + self.backbone(frame, actions_t[part, t], points).flow
+                flow = self.backbone(frame, actions_t[part, t], points).flow
+                if self.rigid_bodies:
+                    segment = batch_idx * len(body_labels) + body_index.repeat(n)
+                    flow = fit_segment_motion(positions, flow, segment, n * len(body_labels))
+                positions = positions + flow
                 image, hit, depth = splat_zbuffer(positions, colors, batch_idx, n, frame.intrinsics)
+                if self.fill_uncovered:
+                    image, depth, hit = fill_from_background(image, depth, hit, valid0.expand(n, -1, -1, -1))
                 frame = RGBDFrame(torch.where(hit, image, frame.rgb), torch.where(hit, depth, frame.depth),
                                   frame.intrinsics, frame.T_world_camera)
                 pixel_idx = _pixels(positions, K, H, W)
@@ -229,8 +256,14 @@ class FlowAdvection(PlanningModel):
                 bodies.append(torch.stack([world[:, m].mean(1) if m.any() else torch.zeros(n, 3, device=device)
                                            for m in members], 1))
                 frames.append(frame.rgb)
+                if "points" in outputs:
+                    tracks.append(world.cpu())
             rgb_out.append(torch.stack(frames, 1).cpu())
             body_out.append(torch.stack(bodies, 1).cpu())
+            if "points" in outputs:
+                points_out.append(torch.stack(tracks, 1))
         return Imagination(rgb=torch.cat(rgb_out) if "rgb" in outputs else None,
                            bodies=torch.cat(body_out) if "bodies" in outputs else None,
-                           body_reference="points", body_visible=visible)
+                           body_reference="points", body_visible=visible,
+                           points=torch.cat(points_out) if "points" in outputs else None,
+                           point_labels=labels.cpu() if "points" in outputs else None)

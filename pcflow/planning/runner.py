@@ -6,8 +6,12 @@ controller plans from the rendered observation, executes the first action and
 replans. Success (every object within the task's tolerance) is read at the end
 of the episode. Reports the success rate per seed and its mean, min and max
 over seeds (VP2's summary), the final goal distance and the planning seconds
-per environment step; writes ``results.json``, ``results.md`` and GIFs of
-executed episodes beside the imagined next frames.
+per environment step; writes ``results.json``, ``results.md``, and for the
+first ``gif_episodes`` episodes of the first seed a GIF (executed frame |
+the imagined next frame and end of the executed plan | goal, with the plan's
+cost) and the executed episode with its ground-truth flow in an episode store
+(``OUT/episodes``: ``pcflow view OUT/episodes --ckpt MODEL`` shows the model's
+predicted flow beside the real one).
 """
 
 from __future__ import annotations
@@ -23,13 +27,17 @@ import numpy as np
 import torch
 
 from pcflow._checks import check_int
-from pcflow.io import atomic_write_bytes, save_gif
+from pcflow.io import atomic_write_bytes, check_output_dir, save_gif, to_uint8_image
 from pcflow.planning.costs import Cost, make_cost
 from pcflow.planning.goals import Observation, goal_bodies, render_goal
 from pcflow.planning.models import FlowAdvection, PlanningModel, SimulatorModel, WorldModelPixels
 from pcflow.planning.planners import Planner, make_planner, planner_config
+from pcflow.progress import progress_bar
 
-__all__ = ["PlanConfig", "PlanningController", "RandomController", "load_planning_model", "run_planning"]
+__all__ = [
+    "EPISODE_STORE_MARK", "Imagined", "PlanConfig", "PlanningController", "RandomController", "load_planning_model",
+    "run_planning",
+]
 
 #: DDIM steps per predicted frame by preset (VP2 plans with each model's own sampler; 20 is the paper's)
 INFERENCE_STEPS = {"cpu": 4, "vp2": 20}
@@ -114,6 +122,19 @@ class PlanConfig:
         return f"{Path(self.model).name} ({self.cost} cost)"
 
 
+@dataclass(frozen=True)
+class Imagined:
+    """What a controller's model imagines for the plan it executes the first action of.
+
+    Attributes:
+        rgb: ``(H, 3, h, w)`` imagined frames over the plan's horizon in ``[0, 1]``, or None.
+        cost: the plan's cost under the controller's cost.
+    """
+
+    rgb: torch.Tensor | None
+    cost: float
+
+
 class RandomController:
     """The floor: uniform random actions inside the bounds, seeded."""
 
@@ -124,7 +145,7 @@ class RandomController:
     def reset(self, seed: int) -> None:
         self.rng = np.random.default_rng(seed)
 
-    def act(self, observation: Observation, imagine: bool = False) -> tuple[np.ndarray, torch.Tensor | None]:
+    def act(self, observation: Observation, imagine: bool = False) -> tuple[np.ndarray, Imagined | None]:
         """A uniform action; nothing is imagined."""
         return self.rng.uniform(self.low, self.high), None
 
@@ -149,12 +170,15 @@ class PlanningController:
             return self.cost(self.model.predict_batch(observation, actions, self.body_ids, self.cost.requires))
         return evaluate
 
-    def act(self, observation: Observation, imagine: bool = False) -> tuple[np.ndarray, torch.Tensor | None]:
-        """The first planned action and (if ``imagine``) the imagined next frame ``(3, H, W)`` for it."""
+    def act(self, observation: Observation, imagine: bool = False) -> tuple[np.ndarray, Imagined | None]:
+        """The first planned action and (if ``imagine``) what the model imagines for the whole plan."""
         plan = self.planner.plan(self.cost_fn(observation))
         imagined = None
-        if imagine and self.imagines:
-            imagined = self.model.predict_batch(observation, plan[None, :1], self.body_ids, frozenset({"rgb"})).rgb[0, 0]
+        if imagine:
+            outputs = self.cost.requires | (self.model.outputs & {"rgb"})
+            imagination = self.model.predict_batch(observation, plan[None], self.body_ids, outputs)
+            rgb = None if imagination.rgb is None else imagination.rgb[0]
+            imagined = Imagined(rgb=rgb, cost=float(self.cost(imagination)[0]))
         return plan[0], imagined
 
 
@@ -187,17 +211,56 @@ def _seed(*parts: int) -> int:
     return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0])
 
 
-def _to_uint8(image: torch.Tensor) -> np.ndarray:
-    return (image.clamp(0, 1).permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+def _caption(image: np.ndarray, text: str) -> np.ndarray:
+    """``image`` with a strip of ``text`` under it."""
+    from PIL import Image, ImageDraw
+
+    strip = Image.new("RGB", (image.shape[1], 14), (255, 255, 255))
+    ImageDraw.Draw(strip).text((2, 1), text, fill=(0, 0, 0))
+    return np.concatenate([image, np.asarray(strip)], axis=0)
 
 
-def _write_gif(path: Path, executed: list[np.ndarray], imagined: list[np.ndarray | None], goal: np.ndarray) -> None:
-    """Frames side by side: executed | imagined next frame (if any) | goal; 2x nearest upscaling."""
-    frames = []
-    for real, dream in zip(executed, imagined, strict=True):
-        panels = [real] + ([dream] if dream is not None else []) + [goal]
-        frames.append(np.concatenate(panels, axis=1).repeat(2, axis=0).repeat(2, axis=1))
-    save_gif(path, frames, fps=1000 / 300)
+def _gif_frame(executed: np.ndarray, imagined: Imagined | None, goal: np.ndarray, step: int, distance: float) -> np.ndarray:
+    """One GIF frame: executed frame | imagined next frame | imagined end of the plan | goal, 2x, with a caption."""
+    panels = [executed]
+    if imagined is not None and imagined.rgb is not None:
+        panels += [to_uint8_image(imagined.rgb[0]), to_uint8_image(imagined.rgb[-1])]
+    panels.append(goal)
+    image = np.concatenate(panels, axis=1).repeat(2, axis=0).repeat(2, axis=1)
+    text = f"step {step + 1}  goal distance {distance:.3f} m"
+    if imagined is not None:
+        text += f"  plan cost {imagined.cost:.3f}"
+    return _caption(image, text)
+
+
+#: the collection record of the executed-episode store ``pcflow plan`` writes (only such a store is replaced)
+EPISODE_STORE_MARK = {"written_by": "pcflow plan"}
+
+
+def _run_episode(env, controller, config: PlanConfig, seed: int, e: int, record: bool, goal, bar) -> tuple[dict, dict]:
+    """One closed-loop episode; returns its report entry and (if ``record``) its frames, states, actions and GIF."""
+    executed, frames, states, actions, seconds = [], [], [], [], []
+    frame = env.render()
+    frames.append(frame)
+    states.append(env.get_state())
+    goal_image = to_uint8_image(goal.rgb)
+    for step in range(config.steps):
+        observation = Observation(frame, states[-1])
+        start = time.perf_counter()
+        action, imagined = controller.act(observation, imagine=record)
+        seconds.append(time.perf_counter() - start)
+        env.step(action)
+        actions.append(np.asarray(action, dtype=np.float64))
+        frame = env.render()
+        frames.append(frame)
+        states.append(env.get_state())
+        if record:
+            executed.append(_gif_frame(frame.rgb, imagined, goal_image, step, float(np.max(env.goal_distance()))))
+        bar.update(1)
+    entry = {"seed": seed, "episode": e, "layout_seed": config.task_seed + e, "success": env.success(),
+             "final_goal_distance": env.goal_distance().tolist(), "seconds_per_step": float(np.mean(seconds)),
+             "actions": [a.tolist() for a in actions]}
+    return entry, {"frames": frames, "states": states, "actions": actions, "gif": executed} if record else {}
 
 
 def run_planning(config: PlanConfig) -> dict:
@@ -206,16 +269,19 @@ def run_planning(config: PlanConfig) -> dict:
     Returns the report dict (also ``results.json``): per-seed success rates,
     their mean/min/max, mean final goal distance (m) and planning s/step.
     """
-    from pcflow.planning.goals import to_rgbd
-    from pcflow.sim import make_env
+    from pcflow.data.store import replace_job_store
+    from pcflow.sim import make_env, record_episode
 
     env = make_env(config.task, seed=config.task_seed, image_size=config.image_size, **config.task_options())
-    out = Path(config.out)
+    out = check_output_dir(config.out)
+    store = None
     try:
         model = load_planning_model(config.model, config.cost, env, config)
         planner_cfg = planner_config(config.planner, config.preset, **config.planner_options())
         body_ids, _ = goal_bodies(env)
         per_seed, episodes = [], []
+        bar = progress_bar(total=len(config.seeds) * config.episodes * config.steps,
+                           desc=f"plan {config.row_label()}", unit="step")
         for seed in config.seeds:
             successes = []
             for e in range(config.episodes):
@@ -228,29 +294,23 @@ def run_planning(config: PlanConfig) -> dict:
                                                     make_planner(planner_cfg, env.action_low, env.action_high),
                                                     body_ids)
                 controller.reset(_seed(seed, e))
-                gif = seed == config.seeds[0] and e < config.gif_episodes
-                executed, imagined, seconds, actions = [], [], [], []
-                frame = env.render()
-                for _ in range(config.steps):
-                    observation = Observation(frame, env.get_state())
-                    start = time.perf_counter()
-                    action, dream = controller.act(observation, imagine=gif)
-                    seconds.append(time.perf_counter() - start)
-                    env.step(action)
-                    actions.append(np.asarray(action).tolist())
-                    frame = env.render()
-                    if gif:
-                        executed.append(frame.rgb)
-                        imagined.append(None if dream is None else _to_uint8(dream))
-                success = env.success()
-                successes.append(success)
-                episodes.append({"seed": seed, "episode": e, "layout_seed": config.task_seed + e, "success": success,
-                                 "final_goal_distance": env.goal_distance().tolist(),
-                                 "seconds_per_step": float(np.mean(seconds)), "actions": actions})
-                if gif:
-                    _write_gif(out / "gifs" / f"seed{seed}_episode{e}.gif", executed, imagined,
-                               _to_uint8(to_rgbd(goal.frame).rgb[0]))
+                record = seed == config.seeds[0] and e < config.gif_episodes
+                entry, recording = _run_episode(env, controller, config, seed, e, record, goal, bar)
+                successes.append(entry["success"])
+                episodes.append(entry)
+                bar.set_postfix(success=f"{np.mean([x['success'] for x in episodes]):.2f}", refresh=False)
+                if record:
+                    save_gif(out / "gifs" / f"seed{seed}_episode{e}.gif", recording["gif"], fps=1000 / 300)
+                    if store is None:
+                        store = replace_job_store(out / "episodes", EPISODE_STORE_MARK, "pcflow plan",
+                                                  "store of executed episodes")
+                    metadata = {"task": config.task, "seed": config.task_seed + e, "policy": config.row_label(),
+                                "planner_seed": seed}
+                    store.write_episode("test", f"seed{seed}_episode{e:03d}",
+                                        record_episode(env, recording["frames"], recording["states"],
+                                                       recording["actions"], metadata))
             per_seed.append(float(np.mean(successes)))
+        bar.close()
     finally:
         env.close()
     report = {
@@ -265,6 +325,7 @@ def run_planning(config: PlanConfig) -> dict:
         "success_max": float(np.max(per_seed)),
         "final_goal_distance_m": float(np.mean([np.mean(e["final_goal_distance"]) for e in episodes])),
         "seconds_per_step": float(np.mean([e["seconds_per_step"] for e in episodes])),
+        "episode_store": None if store is None else str(out / "episodes"),
         "episodes": episodes,
     }
     out.mkdir(parents=True, exist_ok=True)

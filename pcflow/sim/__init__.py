@@ -30,7 +30,7 @@ from pcflow.sim.push import PushConfig, PushEnv
 __all__ = [
     "SIM_VERSION", "TASKS", "DrawerConfig", "DrawerEnv", "ExpertPolicy", "MixedPolicy", "MujocoRGBDCamera",
     "MujocoTaskEnv", "POLICIES", "PushConfig", "PushEnv", "RandomPolicy", "SimFrame", "TaskConfig",
-    "body_poses", "collect_episode", "make_config", "make_env", "make_policy", "scene_flow",
+    "body_poses", "collect_episode", "make_config", "record_episode", "make_env", "make_policy", "scene_flow",
 ]
 
 #: Version of the task definitions (scenes, randomisation, policies). Bump it
@@ -110,36 +110,52 @@ def collect_episode(task: str, seed: int, num_steps: int, image_size: int = 128,
             actions.append(action)
             frames.append(env.render())
             states.append(env.get_state())
-        flows = [scene_flow(a, b) for a, b in zip(frames[:-1], frames[1:], strict=True)]
-        return Episode(
-            rgb=np.stack([f.rgb for f in frames]),
-            depth=np.stack([f.depth for f in frames]),
-            segmentation=np.stack([f.segmentation for f in frames]),
-            flow=np.stack([flow for flow, _ in flows]),
-            flow_valid=np.stack([valid for _, valid in flows]),
-            actions=np.stack(actions).astype(np.float32),
-            intrinsics=env.camera.intrinsics,
-            T_world_camera=np.stack([f.T_world_camera for f in frames]),
-            body_poses=np.stack([f.body_poses for f in frames]),
-            states=np.stack(states),
-            metadata={
-                "task": task,
-                "seed": int(seed),
-                "version": SIM_VERSION,
-                "policy": policy,
-                "config": dataclasses.asdict(env.config),
-                "image_size": int(image_size),
-                "body_names": list(env.body_names),
-                "camera": env.config.camera,
-                "goal": env.goal().tolist(),
-                "success": env.success(),
-                "final_goal_distance": env.goal_distance().tolist(),
-                "action_low": env.action_low.tolist(),
-                "action_high": env.action_high.tolist(),
-                "control_dt": env.config.control_dt,
-                "pcflow_version": _package_version("pcflow"),
-                "mujoco_version": _package_version("mujoco"),
-            },
-        )
+        return record_episode(env, frames, states, actions, {"task": task, "seed": int(seed), "policy": policy})
     finally:
         env.close()
+
+
+def record_episode(env: MujocoTaskEnv, frames: list[SimFrame], states: list[np.ndarray], actions: list[np.ndarray],
+                   metadata: dict) -> Episode:
+    """The :class:`~pcflow.data.Episode` of ``T`` executed ``actions`` in ``env`` (a policy's or a planner's).
+
+    Args:
+        env: the environment, as it is after the last action (success and goal distance are read from it).
+        frames: the ``T + 1`` rendered frames, the first before any action.
+        states: the ``T + 1`` simulator states beside them.
+        actions: the ``T`` actions.
+        metadata: what produced the episode (at least ``task`` and ``seed``); the task's config, goal,
+            success, body names, bounds and versions are added.
+    """
+    if not (len(frames) == len(states) == len(actions) + 1):
+        raise ValueError(f"an episode of {len(actions)} actions needs {len(actions) + 1} frames and states, "
+                         f"got {len(frames)} and {len(states)}")
+    flows = [scene_flow(a, b) for a, b in zip(frames[:-1], frames[1:], strict=True)]
+    return Episode(
+        rgb=np.stack([f.rgb for f in frames]),
+        depth=np.stack([f.depth for f in frames]),
+        segmentation=np.stack([f.segmentation for f in frames]),
+        flow=np.stack([flow for flow, _ in flows]),
+        flow_valid=np.stack([valid for _, valid in flows]),
+        actions=np.stack(actions).astype(np.float32),
+        intrinsics=env.camera.intrinsics,
+        T_world_camera=np.stack([f.T_world_camera for f in frames]),
+        body_poses=np.stack([f.body_poses for f in frames]),
+        states=np.stack(states),
+        metadata={
+            **metadata,
+            "version": SIM_VERSION,
+            "config": dataclasses.asdict(env.config),
+            "image_size": int(frames[0].rgb.shape[0]),
+            "body_names": list(env.body_names),
+            "camera": env.config.camera,
+            "goal": env.goal().tolist(),
+            "success": env.success(),
+            "final_goal_distance": env.goal_distance().tolist(),
+            "action_low": env.action_low.tolist(),
+            "action_high": env.action_high.tolist(),
+            "control_dt": env.config.control_dt,
+            "pcflow_version": _package_version("pcflow"),
+            "mujoco_version": _package_version("mujoco"),
+        },
+    )
