@@ -8,12 +8,14 @@ is built). :func:`train_backbone` trains any of them on flow alone.
 """
 
 from backbones.base import (
+    BACKBONE_FORMAT,
     BackboneConfig,
     FlowBackbone,
     FlowPrediction,
     available_backbones,
     backbone_config,
     end_point_error,
+    load_backbone,
     make_backbone,
     point_errors,
     register_backbone,
@@ -23,6 +25,7 @@ from backbones.training import evaluate_backbone, train_backbone
 from backbones.unet2d import UNet2DFlow, UNet2DFlowConfig
 
 __all__ = [
+    "BACKBONE_FORMAT",
     "BackboneConfig",
     "FlowBackbone",
     "FlowPrediction",
@@ -34,6 +37,7 @@ __all__ = [
     "backbone_config",
     "end_point_error",
     "evaluate_backbone",
+    "load_backbone",
     "make_backbone",
     "point_errors",
     "register_backbone",

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, ClassVar
 
 import torch
@@ -36,10 +37,13 @@ from torch import nn
 from pcflow._checks import check_int, check_tensor
 from pcflow.data.actions import check_action_bounds, normalize_actions
 from pcflow.data.batch import TransitionBatch
+from pcflow.errors import CheckpointError, file_message
 from pcflow.frames import RGBDFrame
+from pcflow.io import PRETRAINED_CONFIG, load_safetensors, read_pretrained, write_pretrained
 from pcflow.points import PointCloud
 
 __all__ = [
+    "BACKBONE_FORMAT",
     "BackboneConfig",
     "FlowBackbone",
     "FLOW_LOSSES",
@@ -47,12 +51,15 @@ __all__ = [
     "available_backbones",
     "backbone_config",
     "end_point_error",
+    "load_backbone",
     "make_backbone",
     "point_errors",
     "register_backbone",
 ]
 
 
+#: the ``format`` of a backbone's ``save_pretrained`` folder
+BACKBONE_FORMAT = "pcflow.backbone"
 #: stage-1 losses: the paper's MSE over all points, or moving and static points averaged separately
 FLOW_LOSSES = ("mse", "balanced")
 
@@ -199,6 +206,14 @@ class FlowBackbone(nn.Module):
         static = squared[~moving].mean() if bool((~moving).any()) else squared.new_zeros(())
         return static + (squared[moving].mean() if bool(moving.any()) else 0.0)
 
+    def save_pretrained(self, path: str | Path) -> Path:
+        """Write ``config.json`` (the registered name and every option) and ``model.safetensors``.
+
+        A stage 1 trained alone (:func:`~backbones.train_backbone`) reloads with
+        :func:`load_backbone`, e.g. for 3-D flow planning (``pcflow plan --model FOLDER --cost flow``).
+        """
+        return write_pretrained(path, BACKBONE_FORMAT, self.config.to_dict(), self)
+
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
@@ -269,3 +284,25 @@ def backbone_config(name: str, preset: str | None = None, **overrides: Any) -> B
 def make_backbone(name: str, preset: str | None = None, **overrides: Any) -> FlowBackbone:
     """Build backbone ``name`` (see :func:`backbone_config`)."""
     return backbone_config(name, preset, **overrides).build()
+
+
+def load_backbone(path: str | Path, map_location: str | torch.device = "cpu") -> FlowBackbone:
+    """Load a folder written by :meth:`FlowBackbone.save_pretrained` (safetensors only; pickles are refused)."""
+    fix = "undo the hand edit, or re-save the backbone (FlowBackbone.save_pretrained)"
+    config, weights = read_pretrained(path, BACKBONE_FORMAT, "backbone", "pass a folder FlowBackbone.save_pretrained "
+                                      "wrote (a world model's folder loads with WorldModel.from_pretrained)", fix,
+                                      error=CheckpointError)
+    config_path = Path(path) / PRETRAINED_CONFIG
+    try:
+        options = dict(config)
+        backbone = backbone_config(options.pop("name"), **options).build()
+    except (ValueError, TypeError, KeyError) as e:
+        raise CheckpointError(file_message(config_path, f"describes a backbone that cannot be built "
+                                                        f"({type(e).__name__}: {e})", fix), config_path) from e
+    state = load_safetensors(weights, "re-copy it, or re-save the backbone", device=map_location,
+                             error=CheckpointError)
+    try:
+        backbone.load_state_dict(state)
+    except RuntimeError as e:
+        raise CheckpointError(file_message(weights, f"does not match its config.json ({e})", fix), weights) from e
+    return backbone.to(map_location)

@@ -92,12 +92,17 @@ def main(options: Options) -> None:
           f"{INFERENCE_STEPS[options.preset]} DDIM steps, push {options.image_size}x{options.image_size}, "
           f"torch threads {torch.get_num_threads()}")
     print("| model | cost | planning s/step |\n|---|---|---|")
+    seconds = {}
     try:
         for row in options.rows:
             model_name, cost_name = row.rsplit("-", 1)
-            print(f"| {model_name} | {cost_name} | {time_row(row, env, options):.3f} |", flush=True)
+            seconds[row] = time_row(row, env, options)
+            print(f"| {model_name} | {cost_name} | {seconds[row]:.3f} |", flush=True)
     finally:
         env.close()
+    if {"flowdreamer-flow", "flowdreamer-pixel"} <= set(seconds):
+        # the same world model, the same samples x horizon: its stage 1 alone against its diffusion rollouts
+        print(f"flow cost / pixel cost speed-up: {seconds['flowdreamer-pixel'] / seconds['flowdreamer-flow']:.1f}")
 
 
 if __name__ == "__main__":

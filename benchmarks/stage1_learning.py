@@ -98,6 +98,7 @@ def main(
     seed: int = 0,
     threads: int = 1,
     out: Path | None = None,
+    save: Path | None = None,
 ) -> dict:
     """Train and score stage 1 (see the module docstring).
 
@@ -114,6 +115,8 @@ def main(
         seed: model initialisation and data order.
         threads: torch CPU threads.
         out: also write the curve as JSON here.
+        save: also save the trained stage 1 here (``FlowBackbone.save_pretrained``; it plans with
+            ``pcflow plan --model SAVE --cost flow``).
     """
     torch.set_num_threads(threads)
     from pcflow.data.store import is_store
@@ -167,6 +170,8 @@ def main(
     if out is not None:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(result, indent=2))
+    if save is not None:
+        backbone.save_pretrained(save)
     print(f"pusher moving-point EPE / zero flow: {final['pusher_moving_ratio']:.3f}; "
           f"blocks: {final['blocks_moving_ratio']:.3f}")
     print(f"moving-point EPE / zero flow: {final['all_moving_ratio']:.3f}")

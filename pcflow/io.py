@@ -21,7 +21,14 @@ import torch
 from pcflow.errors import OutputFolderError, PcflowError, file_message
 
 __all__ = ["atomic_write_bytes", "save_png", "save_gif", "to_uint8_image", "read_json", "load_safetensors",
-           "check_output_dir"]
+           "check_output_dir", "write_pretrained", "read_pretrained", "pretrained_format", "PRETRAINED_CONFIG",
+           "PRETRAINED_WEIGHTS"]
+
+#: the two files of a ``save_pretrained`` folder (diffusers' layout)
+PRETRAINED_CONFIG = "config.json"
+PRETRAINED_WEIGHTS = "model.safetensors"
+#: weight files that would need unpickling: refused, never loaded
+_PICKLE_SUFFIXES = (".bin", ".pt", ".pth", ".ckpt", ".pkl", ".pickle")
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
@@ -155,3 +162,63 @@ def check_output_dir(path: str | Path, option: str = "--out") -> Path:
             raise OutputFolderError(f"{option} {path} {where}, not a folder: pass a folder path "
                                     "(a new or empty folder for a new job)", candidate)
     return path
+
+
+def write_pretrained(path: str | Path, format: str, config: dict, module: torch.nn.Module) -> Path:
+    """Write a ``save_pretrained`` folder: ``config.json`` (``{"format", "version", "config"}``) and
+    ``model.safetensors`` (the module's state, CPU, no pickles), each atomically."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    document = {"format": format, "version": 1, "config": config}
+    atomic_write_bytes(path / PRETRAINED_CONFIG, json.dumps(document, indent=2).encode())
+    state = {k: v.detach().contiguous().cpu().clone() for k, v in module.state_dict().items()}
+    tmp = path / (PRETRAINED_WEIGHTS + ".tmp")
+    save_file(state, str(tmp), metadata={"format": format})
+    tmp.replace(path / PRETRAINED_WEIGHTS)
+    return path
+
+
+def read_pretrained(path: str | Path, format: str, what: str, hint: str, fix: str,
+                    error: type[PcflowError] = PcflowError) -> tuple[dict, Path]:
+    """The ``config`` entry and the weights path of a folder :func:`write_pretrained` wrote as ``format``.
+
+    Args:
+        path: the folder.
+        format: the format it must be (``config.json``'s ``"format"``).
+        what: what the folder holds, for messages (``"world-model"``).
+        hint: what to pass instead when it is another format (``"pass the model/ folder of a pcflow run"``).
+        fix: the fix of a damaged ``config.json``.
+        error: the :class:`~pcflow.errors.PcflowError` subclass raised for a damaged file.
+
+    A missing folder or file raises ``FileNotFoundError``; pickled weights are refused, never loaded.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"no {what} checkpoint folder at {str(path)!r}")
+    weights = path / PRETRAINED_WEIGHTS
+    if not weights.is_file():
+        pickles = sorted(p.name for p in path.iterdir() if p.suffix in _PICKLE_SUFFIXES)
+        if pickles:
+            raise error(f"{str(path)!r} holds pickled weights {pickles}, which pcflow refuses to load "
+                        f"(unpickling runs code); convert them to {PRETRAINED_WEIGHTS}", path)
+        raise FileNotFoundError(f"no {PRETRAINED_WEIGHTS} in {str(path)!r}")
+    config_path = path / PRETRAINED_CONFIG
+    if not config_path.is_file():
+        raise FileNotFoundError(f"no {PRETRAINED_CONFIG} in {str(path)!r}")
+    document = read_json(config_path, fix, error=error)
+    if document.get("format") != format:
+        raise error(file_message(config_path, f"is not a pcflow {what} config (format {document.get('format')!r}, "
+                                              f"expected {format!r})", hint), config_path)
+    if "config" not in document:
+        raise error(file_message(config_path, "is invalid: it has no 'config' entry", fix), config_path)
+    return document["config"], weights
+
+
+def pretrained_format(path: str | Path) -> str | None:
+    """The ``"format"`` of a ``save_pretrained`` folder's ``config.json``, or None (no such folder, damaged file)."""
+    try:
+        return json.loads((Path(path) / PRETRAINED_CONFIG).read_text()).get("format")
+    except (OSError, ValueError, AttributeError):
+        return None

@@ -191,16 +191,24 @@ def fill_from_background(
     for name, mask in (("depth", depth), ("hit", hit), ("holes", holes)):
         check_tensor(name, mask, (B, 1, H, W))
     todo = holes & ~hit
-    if not todo.any():
+    b, _, y, x = torch.nonzero(todo, as_tuple=True)  # the few hole pixels only: a dense window pass costs more
+    if len(b) == 0:
         return image, depth, hit
-    size = 2 * radius + 1
-    window_depth = torch.nn.functional.unfold(torch.where(hit, depth, -1.0), size, padding=radius)  # (B, size^2, HW)
-    best_depth, best = window_depth.max(1, keepdim=True)
-    window_image = torch.nn.functional.unfold(image, size, padding=radius).view(B, C, size * size, H * W)
-    best_image = window_image.gather(2, best[:, None].expand(B, C, 1, H * W)).view(B, C, H, W)
-    best_depth = best_depth.view(B, 1, H, W)
-    fill = todo & (best_depth > 0)
-    return torch.where(fill, best_image, image), torch.where(fill, best_depth, depth), hit | fill
+    offsets = torch.arange(-radius, radius + 1, device=image.device)
+    wy = (y[:, None, None] + offsets[None, :, None]).expand(-1, -1, len(offsets)).reshape(len(b), -1)
+    wx = (x[:, None, None] + offsets[None, None, :]).expand(-1, len(offsets), -1).reshape(len(b), -1)
+    inside = (wy >= 0) & (wy < H) & (wx >= 0) & (wx < W)
+    wy, wx = wy.clamp(0, H - 1), wx.clamp(0, W - 1)
+    window_depth = torch.where(inside & hit[b[:, None], 0, wy, wx], depth[b[:, None], 0, wy, wx], -1.0)
+    best_depth, best = window_depth.max(1)
+    found = best_depth > 0
+    b, y, x, best_depth = b[found], y[found], x[found], best_depth[found]
+    by, bx = wy[found, best[found]], wx[found, best[found]]
+    image, depth, hit = image.clone(), depth.clone(), hit.clone()
+    image[b, :, y, x] = image[b, :, by, bx]
+    depth[b, 0, y, x] = best_depth.to(depth.dtype)
+    hit[b, 0, y, x] = True
+    return image, depth, hit
 
 
 def sample_depth(

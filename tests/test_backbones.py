@@ -15,11 +15,13 @@ from backbones import (
     available_backbones,
     backbone_config,
     evaluate_backbone,
+    load_backbone,
     make_backbone,
     train_backbone,
 )
 from backbones.pushes import push_batches
 from pcflow import PointCloud
+from pcflow.errors import CheckpointError
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*should not be instantiated:DeprecationWarning",
                                         "ignore:torch.sparse.SparseTensor:UserWarning")
@@ -178,6 +180,23 @@ def test_state_dict_round_trips(name, options, pushes):
     b.load_state_dict(a.state_dict())
     with torch.no_grad():
         assert torch.equal(a(batch.frame, batch.actions).flow, b(batch.frame, batch.actions).flow)
+
+
+@pytest.mark.parametrize("name,options", CASES)
+def test_save_pretrained_round_trips(name, options, pushes, tmp_path):
+    """A saved backbone reloads with its config (bounds included) and gives the same flow; bad folders are named."""
+    batch = pushes[0]
+    a = build(name, seed=0, action_low=(-0.03, -0.03), action_high=(0.03, 0.03), loss="balanced", **options)
+    train_backbone(a, pushes[:1], steps=1, lr=1e-2)
+    b = load_backbone(a.save_pretrained(tmp_path / "stage1"))
+    assert b.config == a.config and type(b) is type(a)
+    with torch.no_grad():
+        assert torch.equal(a(batch.frame, batch.actions).flow, b(batch.frame, batch.actions).flow)
+    with pytest.raises(FileNotFoundError, match="no backbone checkpoint folder"):
+        load_backbone(tmp_path / "missing")
+    (tmp_path / "stage1" / "config.json").write_text('{"format": "pcflow.world_model", "version": 1, "config": {}}')
+    with pytest.raises(CheckpointError, match="is not a pcflow backbone config"):
+        load_backbone(tmp_path / "stage1")
 
 
 @pytest.mark.parametrize("name,steps", [("unet2d", 200), pytest.param("minkunet34b", 120, marks=pytest.mark.minkowski)])

@@ -88,6 +88,24 @@ def test_flow_cost_plans_end_to_end_and_is_seeded(checkpoints, tmp_path):
     assert len(EpisodeStore(tmp_path / "c" / "episodes")) == 1
 
 
+def test_a_saved_stage_1_plans_like_its_world_model(checkpoints, tmp_path):
+    """`pcflow plan --model BACKBONE_FOLDER --cost flow` (stage 1 trained alone) plans as the world model's stage 1."""
+    from pcflow.models import WorldModel
+    from pcflow.sim import make_env
+
+    folder = WorldModel.from_pretrained(checkpoints["flowdreamer"]).backbone.save_pretrained(tmp_path / "stage1")
+    through_backbone = run_planning(small(folder, "flow", tmp_path / "b"))
+    through_world_model = run_planning(small(checkpoints["flowdreamer"], "flow", tmp_path / "w"))
+    assert through_backbone["episodes"][0]["actions"] == through_world_model["episodes"][0]["actions"]
+    assert through_backbone["label"] == "stage1 (flow cost)"
+    env = make_env("push", seed=0, image_size=SIZE)
+    try:
+        with pytest.raises(ValueError, match="plans with --cost flow only"):
+            load_planning_model(str(folder), "pixel", env, PlanConfig())
+    finally:
+        env.close()
+
+
 def test_pixel_cost_plans_through_diffusion_rollouts(checkpoints, tmp_path):
     report = run_planning(small(checkpoints["vanilla"], "pixel", tmp_path, planner="cem"))
     assert report["num_inference_steps"] == 1

@@ -37,7 +37,6 @@ Next depth in rollouts: geometric by default (:mod:`pcflow.models.depth`);
 from __future__ import annotations
 
 import dataclasses
-import json
 import types
 import typing
 from collections.abc import Callable, Iterable
@@ -54,7 +53,7 @@ from pcflow.data.actions import check_action_bounds, normalize_actions
 from pcflow.data.batch import TransitionBatch
 from pcflow.errors import CheckpointError, file_message
 from pcflow.frames import RGBDFrame
-from pcflow.io import atomic_write_bytes, load_safetensors, read_json
+from pcflow.io import PRETRAINED_CONFIG, PRETRAINED_WEIGHTS, load_safetensors, read_pretrained, write_pretrained
 from pcflow.metrics import FlowErrors
 from pcflow.models.depth import geometric_next_depth
 from pcflow.models.generator import SCHEDULERS, GeneratorConfig
@@ -76,11 +75,8 @@ _WITH_BACKBONE = ("flowdreamer", "septrain", "minknet")
 #: variants that train stage 1 jointly through L_diff + alpha L_flow
 _JOINT = ("flowdreamer", "minknet")
 
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
+CONFIG_NAME, WEIGHTS_NAME = PRETRAINED_CONFIG, PRETRAINED_WEIGHTS
 FORMAT = "pcflow.world_model"
-#: files that would need unpickling: refused, never loaded
-_PICKLE_SUFFIXES = (".bin", ".pt", ".pth", ".ckpt", ".pkl", ".pickle")
 
 
 @dataclass
@@ -517,46 +513,18 @@ class WorldModel(nn.Module):
     # ----------------------------------------------------------- checkpoints
     def save_pretrained(self, path: str | Path) -> Path:
         """Write ``config.json`` (architecture, no pretrained path needed to reload) and ``model.safetensors``."""
-        from safetensors.torch import save_file
-
-        path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
         config = dataclasses.replace(self.config, generator=self.generator.export_config())
-        document = {"format": FORMAT, "version": 1, "config": config.to_dict()}
-        atomic_write_bytes(path / CONFIG_NAME, json.dumps(document, indent=2).encode())
-        state = {k: v.detach().contiguous().cpu().clone() for k, v in self.state_dict().items()}
-        tmp = path / (WEIGHTS_NAME + ".tmp")
-        save_file(state, str(tmp), metadata={"format": FORMAT})
-        tmp.replace(path / WEIGHTS_NAME)
-        return path
+        return write_pretrained(path, FORMAT, config.to_dict(), self)
 
     @classmethod
     def from_pretrained(cls, path: str | Path, map_location: str | torch.device = "cpu") -> WorldModel:
         """Load a folder written by :meth:`save_pretrained` (safetensors only; pickles are refused)."""
-
-        path = Path(path)
-        if not path.is_dir():
-            raise FileNotFoundError(f"no world-model checkpoint folder at {str(path)!r}")
-        weights = path / WEIGHTS_NAME
-        if not weights.is_file():
-            pickles = sorted(p.name for p in path.iterdir() if p.suffix in _PICKLE_SUFFIXES)
-            if pickles:
-                raise CheckpointError(f"{str(path)!r} holds pickled weights {pickles}, which pcflow refuses to load "
-                                      f"(unpickling runs code); convert them to {WEIGHTS_NAME}", path)
-            raise FileNotFoundError(f"no {WEIGHTS_NAME} in {str(path)!r}")
-        if not (path / CONFIG_NAME).is_file():
-            raise FileNotFoundError(f"no {CONFIG_NAME} in {str(path)!r}")
-        config_path = path / CONFIG_NAME
         fix = "undo the hand edit, or re-save the checkpoint (WorldModel.save_pretrained)"
-        document = read_json(config_path, fix, error=CheckpointError)
-        if document.get("format") != FORMAT:
-            raise CheckpointError(file_message(config_path, f"is not a pcflow world-model config (format "
-                                                            f"{document.get('format')!r}, expected {FORMAT!r})",
-                                               "pass the model/ folder of a pcflow run"), config_path)
-        if "config" not in document:
-            raise CheckpointError(file_message(config_path, "is invalid: it has no 'config' entry", fix), config_path)
+        document, weights = read_pretrained(path, FORMAT, "world-model", "pass the model/ folder of a pcflow run", fix,
+                                            error=CheckpointError)
+        config_path = Path(path) / CONFIG_NAME
         try:
-            config = WorldModelConfig.from_dict(document["config"])
+            config = WorldModelConfig.from_dict(document)
         except ValueError as e:
             raise CheckpointError(file_message(config_path, f"is invalid: {e}", fix), config_path) from e
         try:

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from pcflow._checks import check_int
-from pcflow.io import atomic_write_bytes, check_output_dir, save_gif, to_uint8_image
+from pcflow.io import atomic_write_bytes, check_output_dir, pretrained_format, save_gif, to_uint8_image
 from pcflow.planning.costs import Cost, make_cost
 from pcflow.planning.goals import Observation, goal_bodies, render_goal
 from pcflow.planning.models import FlowAdvection, PlanningModel, SimulatorModel, WorldModelPixels
@@ -119,7 +119,9 @@ class PlanConfig:
             return self.label
         if self.model == "random":
             return "random"
-        return f"{Path(self.model).name} ({self.cost} cost)"
+        path = Path(self.model)
+        name = path.parent.name if path.name == "model" and path.parent.name else path.name  # a run's model/
+        return f"{name} ({self.cost} cost)"
 
 
 @dataclass(frozen=True)
@@ -190,8 +192,18 @@ def load_planning_model(name: str, cost: str, env, config: PlanConfig) -> Planni
         return SimulatorModel(env)
     path = Path(name)
     if not path.is_dir():
-        raise ValueError(f"--model must be 'simulator', 'random' or a world-model checkpoint folder; "
-                         f"{name!r} is none of these")
+        raise ValueError(f"--model must be 'simulator', 'random', a world-model checkpoint folder or a saved "
+                         f"backbone; {name!r} is none of these")
+    from backbones import BACKBONE_FORMAT, load_backbone
+
+    if pretrained_format(path) == BACKBONE_FORMAT:  # a stage 1 trained alone
+        backbone = load_backbone(path, map_location=config.device)
+        if cost != "flow":
+            raise ValueError(f"{name!r} is a flow backbone (stage 1 alone): it plans with --cost flow only")
+        if backbone.config.action_dim != env.action_dim:
+            raise ValueError(f"{name!r} takes {backbone.config.action_dim}-D actions but task {config.task!r} "
+                             f"has {env.action_dim}-D actions")
+        return FlowAdvection(backbone, batch_size=config.batch_size, name=f"{backbone.config.name} stage 1")
     from pcflow.train import load_checkpoint_model
 
     model = load_checkpoint_model(path, map_location=config.device)  # a run folder or a model folder
