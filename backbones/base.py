@@ -5,7 +5,7 @@ scene flow::
 
     backbone = make_backbone("unet2d", action_dim=2)
     prediction = backbone(frame, actions)          # points default to frame.to_points()
-    prediction.points["flow"]                      # (P, 3) metres, camera frame of t
+    prediction.points.attribute("flow")           # (P, 3) metres, camera frame of t
     prediction.image, prediction.mask              # (B, 3, H, W) splat + (B, 1, H, W) bool
     loss = backbone.loss(prediction, batch)        # MSE in the config's flow units
 

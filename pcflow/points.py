@@ -84,7 +84,7 @@ class PointCloud:
 
     ``T_world_camera`` must be rigid (see :func:`pcflow._checks.check_rigid`)
     unless the keyword-only ``check_rigid=False``, which the cloud keeps (in
-    :meth:`replace`, :meth:`cloud`, :meth:`to_world`).
+    :meth:`replace`, indexing, :meth:`to_world`).
     """
 
     positions: torch.Tensor
@@ -221,16 +221,49 @@ class PointCloud:
         return self.batch_size
 
     # ------------------------------------------------------------ accessors
-    def __getitem__(self, name: str) -> torch.Tensor:
-        """The per-point attribute ``name`` (``positions`` too)."""
+    def attribute(self, name: str) -> torch.Tensor:
+        """The ``(P, C)`` per-point attribute ``name`` (``"positions"`` too)."""
         if name == "positions":
             return self.positions
         if name not in self.attributes:
             raise KeyError(f"no attribute {name!r}; this cloud has {sorted(self.attributes)}")
         return self.attributes[name]
 
+    def __getitem__(self, index) -> PointCloud:
+        """Clouds by int, slice, index sequence/tensor or bool mask, as a batch (an int gives a batch of one).
+
+        The selected clouds keep their order of selection; every per-point
+        tensor, ``intrinsics`` and ``T_world_camera`` follow.
+        """
+        if isinstance(index, (int, np.integer)) and not isinstance(index, bool):
+            if not -self.batch_size <= index < self.batch_size:
+                raise IndexError(f"cloud index {index} out of range for batch size {self.batch_size}")
+            chosen = [int(index) % self.batch_size]
+        else:
+            chosen = torch.arange(self.batch_size)[index].reshape(-1).tolist()
+        new_id = torch.full((self.batch_size,), -1, dtype=torch.int64)
+        new_id[torch.tensor(chosen, dtype=torch.int64)] = torch.arange(len(chosen))
+        if len(set(chosen)) != len(chosen):
+            raise IndexError(f"each cloud can be selected once, got {chosen}")
+        point_id = new_id.to(self.device)[self.batch_idx]
+        order = torch.nonzero(point_id >= 0).squeeze(1)
+        order = order[torch.argsort(point_id[order], stable=True)]
+        intrinsics = self.intrinsics
+        if isinstance(intrinsics, tuple):
+            intrinsics = intrinsics[chosen[0]] if len(chosen) == 1 else tuple(intrinsics[i] for i in chosen)
+        T = self.T_world_camera
+        if T is not None and T.ndim == 3:
+            T = T[[i % T.shape[0] for i in chosen]]
+            T = T[0] if len(chosen) == 1 else T
+        return PointCloud(
+            positions=self.positions[order], batch_idx=point_id[order], batch_size=len(chosen),
+            pixel_idx=None if self.pixel_idx is None else self.pixel_idx[order], image_size=self.image_size,
+            attributes={k: v[order] for k, v in self.attributes.items()}, intrinsics=intrinsics, T_world_camera=T,
+            check_invariants=False, check_rigid=self.check_rigid,
+        )
+
     def _values(self, values: torch.Tensor | str) -> torch.Tensor:
-        values = self[values] if isinstance(values, str) else values
+        values = self.attribute(values) if isinstance(values, str) else values
         if values.shape[0] != self.num_points:
             raise ValueError(f"values must have {self.num_points} rows (one per point), got {values.shape[0]}")
         return values
@@ -260,26 +293,6 @@ class PointCloud:
         return self.replace(
             positions=move(self.positions), batch_idx=move(self.batch_idx), pixel_idx=move(self.pixel_idx),
             attributes={k: move(v) for k, v in self.attributes.items()}, T_world_camera=move(self.T_world_camera),
-        )
-
-    def cloud(self, index: int) -> PointCloud:
-        """Cloud ``index`` as a batch of one."""
-        if not -self.batch_size <= index < self.batch_size:
-            raise IndexError(f"cloud index {index} out of range for batch size {self.batch_size}")
-        index %= self.batch_size
-        offsets = self.cloud_offsets().tolist()
-        sl = slice(offsets[index], offsets[index + 1])
-        intrinsics = self.intrinsics
-        if isinstance(intrinsics, tuple):
-            intrinsics = intrinsics[index]
-        T = self.T_world_camera
-        if T is not None and T.ndim == 3:
-            T = T[index % T.shape[0]]
-        return PointCloud(
-            positions=self.positions[sl], batch_idx=torch.zeros_like(self.batch_idx[sl]), batch_size=1,
-            pixel_idx=None if self.pixel_idx is None else self.pixel_idx[sl], image_size=self.image_size,
-            attributes={k: v[sl] for k, v in self.attributes.items()}, intrinsics=intrinsics, T_world_camera=T,
-            check_invariants=False, check_rigid=self.check_rigid,
         )
 
     def split(self, values: torch.Tensor | str = "positions") -> list[torch.Tensor]:
@@ -405,7 +418,7 @@ class PointCloud:
         other attribute, e.g. ``flow``)."""
         import open3d as o3d
 
-        one = self.cloud(index)
+        one = self[index]
         xyz = one.positions.detach().cpu().numpy()
         if tensor:
             pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(xyz.astype(np.float32)))
@@ -423,7 +436,7 @@ class PointCloud:
         """Cloud ``index`` as a ``trimesh.PointCloud`` (colours as uint8 RGBA)."""
         import trimesh
 
-        one = self.cloud(index)
+        one = self[index]
         colors = None
         if "colors" in one.attributes:
             rgb = (one.attributes["colors"].detach().cpu().clamp(0, 1).numpy() * 255).round().astype(np.uint8)

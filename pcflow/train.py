@@ -635,7 +635,7 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
             optimizer.zero_grad(set_to_none=True)
             parts: list[dict[str, float]] = []
             for j in range(config.grad_accum):
-                part = _slice(batch, j * micro, (j + 1) * micro)
+                part = batch if micro == batch.batch_size else batch[j * micro:(j + 1) * micro]
                 generator = torch.Generator(device=device).manual_seed(
                     micro_batch_seed(config.seed, step, rank * config.grad_accum + j))
                 sync = world_size == 1 or j == config.grad_accum - 1
@@ -706,12 +706,3 @@ def _rate(timed_from: float | None, steps: int, global_batch: int) -> float:
     if timed_from is None or steps <= 0:
         return math.nan
     return steps * global_batch / (time.perf_counter() - timed_from)
-
-
-def _slice(batch: TransitionBatch, start: int, stop: int) -> TransitionBatch:
-    """Samples ``start:stop`` of a batch (a micro-batch)."""
-    if start == 0 and stop == batch.batch_size:
-        return batch
-    window = slice(start, stop)
-    return TransitionBatch(batch.frame[window], batch.actions[window], batch.flow[window],
-                           batch.flow_valid[window], batch.next_frame[window])

@@ -115,7 +115,7 @@ def test_batch_size_one_and_samples_are_independent(name, options, pushes):
     together = backbone(batch.frame, batch.actions)
     alone = backbone(batch.frame[2], batch.actions[2:3])
     assert alone.image.shape == (1, 3, 32, 32)
-    torch.testing.assert_close(alone.flow, together.points.cloud(2)["flow"], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(alone.flow, together.points[2].attribute("flow"), atol=1e-4, rtol=1e-4)
 
 
 @pytest.mark.parametrize("name,options", CASES)

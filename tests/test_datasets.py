@@ -5,6 +5,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
+from pcflow import CameraIntrinsics, RGBDFrame
 from pcflow.data import TransitionBatch
 from pcflow.data.datasets import TransitionDataset, WindowBatch, WindowDataset, open_source
 from pcflow.data.paper import write_paper_episode
@@ -86,3 +87,18 @@ def test_open_source_errors(tmp_path):
         open_source(tmp_path)
     with pytest.raises(ValueError, match="split"):
         TransitionDataset(tmp_path, "dev")
+
+
+def test_transition_batch_indexing_selects_samples():
+    """``batch[index]`` keeps every field of the chosen samples together (micro-batches slice this way)."""
+    frames = RGBDFrame(torch.rand(4, 3, 5, 6), torch.rand(4, 1, 5, 6) + 0.5,
+                       CameraIntrinsics(fx=5.0, fy=5.0, cx=3.0, cy=2.5, width=6, height=5))
+    batch = TransitionBatch(frames, torch.arange(8.0).view(4, 2), torch.rand(4, 3, 5, 6),
+                            torch.rand(4, 1, 5, 6) > 0.5, frames[[1, 2, 3, 0]])
+    for index, chosen in ((1, [1]), (slice(2, 4), [2, 3]), (torch.tensor([3, 0]), [3, 0])):
+        part = batch[index]
+        assert part.batch_size == len(chosen)
+        assert torch.equal(part.actions, batch.actions[chosen]) and torch.equal(part.flow, batch.flow[chosen])
+        assert torch.equal(part.flow_valid, batch.flow_valid[chosen])
+        assert torch.equal(part.frame.rgb, batch.frame.rgb[chosen])
+        assert torch.equal(part.next_frame.depth, batch.next_frame.depth[chosen])

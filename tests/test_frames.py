@@ -146,4 +146,4 @@ def test_numpy_index_and_colour_dtype(rng):
     frame = random_frame(rng, batch=2)
     assert frame[np.int64(1)].batch_size == 1 and torch.equal(frame[np.int64(1)].depth, frame.depth[1:])
     wide = RGBDFrame(frame.rgb.double(), frame.depth, frame.intrinsics)
-    assert wide.to_points()["colors"].dtype == torch.float64  # same on the fused and the torch path
+    assert wide.to_points().attribute("colors").dtype == torch.float64  # same on the fused and the torch path

@@ -23,9 +23,9 @@ def test_padded_matches_naive(rng):
         assert (padded_f[b, n:] == -7.0).all() and mask[b].tolist() == [True] * n + [False] * (9 - n)
     back = PointCloud.from_padded(padded, mask, features=padded_f)
     assert torch.equal(back.positions, pc.positions) and torch.equal(back.batch_idx, pc.batch_idx)
-    assert torch.equal(back["features"], pc["features"])
+    assert torch.equal(back.attribute("features"), pc.attribute("features"))
     assert [c.shape[0] for c in back.split()] == lengths
-    assert torch.equal(pc.cloud(2).positions, clouds[2]) and pc.cloud(-1).num_points == 1
+    assert torch.equal(pc[2].positions, clouds[2]) and pc[-1].num_points == 1
 
 
 def test_transform_matches_naive(rng):
@@ -37,8 +37,8 @@ def test_transform_matches_naive(rng):
     for i in range(0, pc.num_points, 97):  # naive per-point reference
         Ti = T[pc.batch_idx[i]]
         assert torch.allclose(moved.positions[i], Ti[:3, :3] @ pc.positions[i] + Ti[:3, 3], atol=1e-5)
-        assert torch.allclose(moved["flow"][i], Ti[:3, :3] @ flow[i], atol=1e-5)  # rotated, not translated
-    assert torch.equal(moved["colors"], pc["colors"]) and moved.pixel_idx is None
+        assert torch.allclose(moved.attribute("flow")[i], Ti[:3, :3] @ flow[i], atol=1e-5)  # rotated, not translated
+    assert torch.equal(moved.attribute("colors"), pc.attribute("colors")) and moved.pixel_idx is None
     # the inverse undoes it; a single (4, 4) applies to every cloud
     back = moved.transform(torch.linalg.inv(T))
     assert torch.allclose(back.positions, pc.positions, atol=1e-5)
@@ -89,7 +89,7 @@ def test_open3d_and_trimesh_round_trip(rng):
     tensor = pc.to_open3d(1, tensor=True)
     assert np.allclose(tensor.point["flow"].numpy(), pc.split("flow")[1].numpy())
     back = PointCloud.from_open3d([pc.to_open3d(0), tensor])
-    assert torch.allclose(back.positions, pc.positions) and torch.allclose(back["colors"], pc["colors"])
+    assert torch.allclose(back.positions, pc.positions) and torch.allclose(back.attribute("colors"), pc.attribute("colors"))
     tm = pc.to_trimesh(0)
     assert isinstance(tm, trimesh.PointCloud) and np.allclose(tm.vertices, pc.split()[0].numpy())
     assert np.array_equal(tm.colors[:, :3], (pc.split("colors")[0].numpy() * 255).round().astype(np.uint8))
@@ -116,7 +116,7 @@ def test_bad_point_clouds():
     with pytest.raises(ValueError, match="splat needs pixel_idx"):
         pc.splat("positions")
     with pytest.raises(KeyError, match="no attribute 'flow'"):
-        pc["flow"]
+        pc.attribute("flow")
     with pytest.raises(ValueError, match="last row"):
         pc.transform(torch.ones(4, 4))
 
@@ -127,3 +127,21 @@ def test_review_edge_cases():
     far = PointCloud(torch.tensor([[0.0, 0.0, 0.0], [1e4, 1e4, 1e4]]), torch.zeros(2, dtype=torch.long), 1)
     with pytest.raises(ValueError, match="voxel grid too large"):  # int64 would overflow silently
         far.voxelize(1e-3)
+
+
+def test_indexing_selects_clouds_like_a_naive_loop(rng):
+    """``cloud[index]`` for ints, slices, index lists, tensors and masks equals the selected clouds, in order."""
+    clouds = [torch.from_numpy(rng.normal(size=(n, 3))).float() for n in (3, 0, 5, 2)]
+    colors = [torch.rand(len(c), 3) for c in clouds]
+    T = torch.stack([random_rigid(rng).float() for _ in clouds])
+    pc = PointCloud.from_list(clouds, colors=colors).replace(T_world_camera=T)
+    for index in (2, -1, slice(1, None), [3, 0], torch.tensor([2, 1]), torch.tensor([True, False, True, False])):
+        chosen = torch.arange(4)[index].reshape(-1).tolist()
+        picked = pc[index]
+        assert picked.batch_size == len(chosen)
+        for j, b in enumerate(chosen):
+            one = picked.split("positions")[j]
+            assert torch.equal(one, clouds[b]) and torch.equal(picked.split("colors")[j], colors[b])
+        assert torch.equal(picked.T_world_camera.reshape(-1, 4, 4), T[chosen])
+    with pytest.raises(IndexError, match="selected once"):
+        pc[[1, 1]]

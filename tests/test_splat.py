@@ -94,7 +94,7 @@ def test_fused_splat_matches_torch(rng, threads):
     from pcflow.splat import splat_pixels_torch
 
     cloud = random_frame(rng, batch=3, invalid=0.4).to_points()
-    for values in (cloud["colors"], cloud.positions[:, 2:], torch.zeros(cloud.num_points, 5, dtype=torch.float64)):
+    for values in (cloud.attribute("colors"), cloud.positions[:, 2:], torch.zeros(cloud.num_points, 5, dtype=torch.float64)):
         args = (values, cloud.batch_idx, cloud.pixel_idx, 3, *cloud.image_size, -2.0)
         fused, reference = _kernels.splat_pixels(*args, threads=threads), splat_pixels_torch(*args)
         assert all(torch.equal(a, b) for a, b in zip(fused, reference))
@@ -143,7 +143,7 @@ def test_kernel_buffers_are_recycled_but_never_shared():
 
 def test_splat_is_differentiable_and_checks_indices(rng):
     cloud = random_frame(rng, batch=2).to_points()
-    values = cloud["colors"].clone().requires_grad_(True)
+    values = cloud.attribute("colors").clone().requires_grad_(True)
     image, mask = cloud.splat(values)
     (image * 2).sum().backward()
     assert torch.equal(values.grad, torch.full_like(values, 2.0))

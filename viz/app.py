@@ -123,7 +123,7 @@ def show_flow(points, flow=None, colors=None, pred_flow=None, host: str = "127.0
 
     Example::
 
-        viewer = viz.show_flow(cloud.positions, cloud["flow"], colors=cloud["colors"])
+        viewer = viz.show_flow(cloud.positions, cloud.attribute("flow"), colors=cloud.attribute("colors"))
         print(viewer.url)   # open it; viewer.update(...) to change what is shown
     """
     viewer = FlowViewer(host=host, port=port)

@@ -100,10 +100,10 @@ def flow_frame_from_rgbd(
     world = cloud.to_world()
     out = {}
     for name, value in flows.items():
-        out[name] = cloud.with_attributes(flow=value).to_world()["flow"].numpy()
+        out[name] = cloud.with_attributes(flow=value).to_world().attribute("flow").numpy()
     rgb = (one.rgb[0].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().numpy()
     return FlowFrame(
-        positions=world.positions.numpy(), colors=world["colors"].numpy(), image=rgb,
+        positions=world.positions.numpy(), colors=world.attribute("colors").numpy(), image=rgb,
         intrinsics=one.camera(0), T_world_camera=one.T_world_camera[0].double().numpy(), **out,
     )
 

@@ -44,6 +44,13 @@ class TransitionBatch:
     def batch_size(self) -> int:
         return self.frame.batch_size
 
+    def __getitem__(self, index) -> TransitionBatch:
+        """Transitions by int, slice or index tensor (stays batched, as :meth:`RGBDFrame.__getitem__`)."""
+        if isinstance(index, int):
+            index = slice(index, index + 1 if index != -1 else None)
+        return TransitionBatch(self.frame[index], self.actions[index], self.flow[index], self.flow_valid[index],
+                               self.next_frame[index])
+
     def to(self, device) -> TransitionBatch:
         return TransitionBatch(self.frame.to(device), self.actions.to(device), self.flow.to(device),
                                self.flow_valid.to(device), self.next_frame.to(device))
