@@ -50,6 +50,7 @@ class Options:
         image_size: render size.
         steps: timed planning steps per row (after one warm-up step).
         rows: which rows to time.
+        num_inference_steps: sampler steps of the diffusion rows (None: the preset's).
     """
 
     preset: Literal["cpu", "vp2"] = "cpu"
@@ -57,6 +58,10 @@ class Options:
     steps: int = 2
     rows: tuple[str, ...] = ("simulator-flow", "simulator-pixel", "flowdreamer-flow", "vanilla-pixel",
                              "flowdreamer-pixel")
+    num_inference_steps: int | None = None
+
+    def sampler_steps(self) -> int:
+        return self.num_inference_steps or INFERENCE_STEPS[self.preset]
 
 
 def time_row(row: str, env, options: Options) -> float:
@@ -69,7 +74,7 @@ def time_row(row: str, env, options: Options) -> float:
     else:
         world_model = WorldModel(world_model_config(model_name, size="small", action_dim=env.action_dim))
         model = (FlowAdvection(world_model.backbone) if cost_name == "flow"
-                 else WorldModelPixels(world_model, num_inference_steps=INFERENCE_STEPS[options.preset]))
+                 else WorldModelPixels(world_model, num_inference_steps=options.sampler_steps()))
     goal = render_goal(env)
     controller = PlanningController(model, make_cost(cost_name, goal),
                                     make_planner(planner_config("mppi", options.preset), env.action_low,
@@ -89,7 +94,7 @@ def main(options: Options) -> None:
     env = make_env("push", seed=1000, image_size=options.image_size, num_blocks=1)
     config = planner_config("mppi", options.preset)
     print(f"MPPI {options.preset}: {config.num_samples} samples x horizon {config.horizon}, "
-          f"{INFERENCE_STEPS[options.preset]} DDIM steps, push {options.image_size}x{options.image_size}, "
+          f"{options.sampler_steps()} DDIM steps, push {options.image_size}x{options.image_size}, "
           f"torch threads {torch.get_num_threads()}")
     print("| model | cost | planning s/step |\n|---|---|---|")
     seconds = {}

@@ -35,7 +35,7 @@ from pcflow.evaluate import (
     EvalConfig,
     copy_frame_baseline,
     evaluate,
-    markdown_table,
+    metrics_table,
     score_next_frame,
 )
 from pcflow.io import atomic_write_bytes
@@ -354,14 +354,14 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
              "ground-truth step; EPE moving: on the points whose ground-truth flow exceeds "
              f"{MOVING_THRESHOLD_M * 1e3:g} mm; EPE / zero flow: that EPE over predicting no motion on the same "
              "points (1 = no better).\n",
-             markdown_table(table_rows, spreads),
+             metrics_table(table_rows, spreads),
              f"\nFlow error vs image quality over {correlation['windows']} windows (FlowDreamer, SepTrain, MinkNet): "
              f"r(EPE, PSNR) = {correlation['psnr']:.2f}, r(EPE, SSIM) = {correlation['ssim']:.2f} "
              f"(paper: -0.67, -0.82); on what moves, over {correlation['windows_moving']} windows: "
              f"r(moving-point EPE, moving-region PSNR) = {correlation['psnr_moving']:.2f}. Scatter: flow_vs_image.png; "
              "learning curves: learning_curves.png\n"]
     if reversed_rows:
-        lines += ["\nReversed-flow experiment (stage 2 fed -flow):\n", markdown_table(reversed_rows)]
+        lines += ["\nReversed-flow experiment (stage 2 fed -flow):\n", metrics_table(reversed_rows)]
     lines.append(f"\nWall time of this invocation: {wall / 60:.1f} min.\n")
     text = "\n".join(lines)
     results = {"config": {k: str(v) if isinstance(v, Path) else v for k, v in vars(config).items() if k != "metrics"},

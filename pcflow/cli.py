@@ -264,10 +264,10 @@ def plan(config: Annotated[PlanConfig, tyro.conf.arg(name="")]) -> None:
     folder; --cost pixel (VP2) or flow (3-D, stage 1 only). Writes results.json,
     results.md and GIFs (executed | imagined | goal) to --out. See docs/planning.md.
     """
-    from pcflow.planning import markdown_table, run_planning
+    from pcflow.planning import planning_table, run_planning
 
     report = run_planning(config)
-    print(markdown_table([report]), end="")
+    print(planning_table([report]), end="")
     print(f"written to {Path(config.out).resolve()}")
 
 

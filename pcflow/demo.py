@@ -23,7 +23,7 @@ import torch
 
 from pcflow.camera import CameraIntrinsics, project_points
 from pcflow.flow import flow_to_rgb, rigid_body_flow
-from pcflow.io import atomic_write_bytes, save_png
+from pcflow.io import atomic_write_bytes, markdown_table, save_png
 from pcflow.points import PointCloud
 from pcflow.progress import progress_bar
 from pcflow.splat import intrinsics_matrices, sample_depth
@@ -240,10 +240,12 @@ def _demo_readme(report: dict, metrics_md: str, results: dict, window: int, wall
     def dB(value) -> str:
         return "–" if value is None else f"{value:.2f} dB"
 
-    rows = [f"| {name} | {dB(t1['psnr_moving'].get(key))} | {dB(t1['psnr'].get(key))} | "
-            f"{dB(report['window_mean'][key]['psnr_moving'])} | {dB(report['window_mean'][key]['psnr'])} |"
+    rows = [[name, dB(t1["psnr_moving"].get(key)), dB(t1["psnr"].get(key)),
+             dB(report["window_mean"][key]["psnr_moving"]), dB(report["window_mean"][key]["psnr"])]
             for key, name in (("flowdreamer", "FlowDreamer"), ("vanilla", "Vanilla"), ("copy_frame", "Copy frame t"))
             if key in t1["psnr"]]
+    table = markdown_table(["", "t+1 moving region", "t+1 full frame", "window, moving region", "window, full frame"],
+                           rows)
     ratio = stage1["flow_moving_ratio_first_step"]
     lines = [
         "# pcflow demo report\n",
@@ -261,8 +263,7 @@ def _demo_readme(report: dict, metrics_md: str, results: dict, window: int, wall
         "## Next frames\n",
         "PSNR on the moving region (the pixels that change or move in each ground-truth step) and on the full "
         "frame, at t+1 and over the whole window:\n",
-        "| | t+1 moving region | t+1 full frame | window, moving region | window, full frame |",
-        "|---|---|---|---|---|", *rows, "",
+        table,
         "FlowDreamer's full table (`eval/metrics.md`):\n", metrics_md,
         "\nFiles:\n", *[f"- `{k}`: {v}" for k, v in report["files"].items()],
         "\nA demo budget: the models are far from converged; docs/results.md has the ablation.\n",

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 from pcflow.errors import OutputFolderError
-from pcflow.io import atomic_write_bytes, check_output_dir, read_json, save_gif, save_png
+from pcflow.io import atomic_write_bytes, check_output_dir, markdown_table, read_json, save_gif, save_png
 from pcflow.metrics import (
     PSNR_CAP_DB,
     FeatureMetricPaths,
@@ -57,7 +57,7 @@ from pcflow.metrics import (
 )
 from pcflow.progress import progress_bar
 
-__all__ = ["EvalConfig", "evaluate", "rollout_windows", "markdown_table", "METRIC_COLUMNS", "score_next_frame"]
+__all__ = ["EvalConfig", "evaluate", "rollout_windows", "metrics_table", "METRIC_COLUMNS", "score_next_frame"]
 
 #: the paper's columns: (key in metrics.json, header, format)
 METRIC_COLUMNS = (
@@ -156,18 +156,15 @@ def _format(value: float | None, fmt: str, spread: float | None = None) -> str:
     return text + (" ± " + fmt.format(spread) if spread is not None and not math.isnan(spread) else "")
 
 
-def markdown_table(rows: list[tuple[str, dict[str, Any]]], spreads: dict[str, dict[str, float]] | None = None) -> str:
+def metrics_table(rows: list[tuple[str, dict[str, Any]]], spreads: dict[str, dict[str, float]] | None = None) -> str:
     """The paper's table: one row per method; ``spreads[name][metric]`` adds ``± spread``.
 
     Columns without a value in any row are left out.
     """
     columns = [c for c in METRIC_COLUMNS if any(r.get(c[0]) is not None for _, r in rows)]
-    lines = ["| Method | " + " | ".join(h for _, h, _ in columns) + " |",
-             "|---|" + "---|" * len(columns)]
-    for name, row in rows:
-        spread = (spreads or {}).get(name, {})
-        lines.append(f"| {name} | " + " | ".join(_format(row.get(k), f, spread.get(k)) for k, _, f in columns) + " |")
-    return "\n".join(lines) + "\n"
+    return markdown_table(["Method", *(h for _, h, _ in columns)],
+                          [[name, *(_format(row.get(k), f, (spreads or {}).get(name, {}).get(k)) for k, _, f in columns)]
+                           for name, row in rows])
 
 
 def _strip(gt: torch.Tensor, pred: torch.Tensor, gt_flow: torch.Tensor, pred_flow: torch.Tensor,
@@ -273,13 +270,9 @@ def _per_step_table(name: str, metrics: dict[str, Any], copy_frame: dict[str, An
     """Full-frame and moving-region PSNR of a model vs copying the context frame at steps t+1, t+5, t+L."""
     length = len(metrics["psnr_per_step"])
     steps = sorted({1, 5, length} & set(range(1, length + 1)))
-    lines = [f"| Step | {name} PSNR ↑ | Copy PSNR ↑ | {name} PSNR moving ↑ | Copy PSNR moving ↑ |",
-             "|---|---|---|---|---|"]
-    for k in steps:
-        cells = [source[key][k - 1] for key in ("psnr_per_step", "psnr_moving_per_step")
-                 for source in (metrics, copy_frame)]
-        lines.append(f"| t+{k} | " + " | ".join(_format(c, "{:.2f}") for c in cells) + " |")
-    return "\n".join(lines) + "\n"
+    rows = [[f"t+{k}", *(_format(source[key][k - 1], "{:.2f}") for key in ("psnr_per_step", "psnr_moving_per_step")
+                         for source in (metrics, copy_frame))] for k in steps]
+    return markdown_table(["Step", f"{name} PSNR ↑", "Copy PSNR ↑", f"{name} PSNR moving ↑", "Copy PSNR moving ↑"], rows)
 
 
 @torch.no_grad()
@@ -448,7 +441,7 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
                   "rollouts/": "episode store of the predictions: pcflow view " + str(out / "rollouts")},
     }
     atomic_write_bytes(out / "metrics.json", json.dumps(metrics, indent=2, default=str).encode())
-    report = [markdown_table([(metrics["name"], metrics), (COPY_FRAME_NAME, copy_frame)]),
+    report = [metrics_table([(metrics["name"], metrics), (COPY_FRAME_NAME, copy_frame)]),
               "PSNR per predicted step, full frame and on the moving region (the pixels that change or move in the "
               "ground-truth step; docs/training.md, 'Metrics on what moves'):\n",
               _per_step_table(metrics["name"], metrics, copy_frame)]

@@ -21,7 +21,7 @@ import torch
 from pcflow.errors import OutputFolderError, PcflowError, file_message
 
 __all__ = ["atomic_write_bytes", "save_png", "save_gif", "to_uint8_image", "read_json", "load_safetensors",
-           "check_output_dir", "write_pretrained", "read_pretrained", "pretrained_format", "PRETRAINED_CONFIG",
+           "check_output_dir", "markdown_table", "write_pretrained", "read_pretrained", "pretrained_format", "PRETRAINED_CONFIG",
            "PRETRAINED_WEIGHTS"]
 
 #: the two files of a ``save_pretrained`` folder (diffusers' layout)
@@ -222,3 +222,13 @@ def pretrained_format(path: str | Path) -> str | None:
         return json.loads((Path(path) / PRETRAINED_CONFIG).read_text()).get("format")
     except (OSError, ValueError, AttributeError):
         return None
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    """A Markdown table: ``header`` cells, then one line per row of cells (``str()`` of each), newline-terminated."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for row in rows:
+        if len(row) != len(header):
+            raise ValueError(f"a table row must have {len(header)} cells, got {len(row)}: {row!r}")
+        lines.append("| " + " | ".join(str(cell) for cell in row) + " |")
+    return "\n".join(lines) + "\n"

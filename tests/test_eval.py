@@ -8,7 +8,7 @@ import torch
 
 from pcflow.data.collect import collect
 from pcflow.data.datasets import WindowDataset, open_source
-from pcflow.evaluate import EvalConfig, copy_frame_baseline, evaluate, markdown_table, rollout_windows
+from pcflow.evaluate import EvalConfig, copy_frame_baseline, evaluate, metrics_table, rollout_windows
 from pcflow.train import TrainConfig, load_checkpoint_model, train
 
 
@@ -111,8 +111,8 @@ def test_training_split_is_refused():
         EvalConfig(split="train")
 
 
-def test_markdown_table_layout():
-    text = markdown_table([("A", {"psnr": 20.0, "ssim": 0.8, "flow_epe_cm": None}), ("B", {"psnr": 21.5, "ssim": 0.9})],
+def test_metrics_table_layout():
+    text = metrics_table([("A", {"psnr": 20.0, "ssim": 0.8, "flow_epe_cm": None}), ("B", {"psnr": 21.5, "ssim": 0.9})],
                           {"A": {"psnr": 0.25}})
     assert text.splitlines()[0] == "| Method | PSNR ↑ | SSIM ↑ |"
     assert "| A | 20.00 ± 0.25 | 0.800 |" in text

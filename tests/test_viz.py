@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from pcflow.data.raycast import raycast_episode
-from viz.app import EpisodeBrowser, FlowViewer, Prediction, show_flow
+from viz.app import EpisodeBrowser, FlowViewer, StepPrediction, show_flow
 from viz.scene import NODE_NAMES, nice_scale
 
 
@@ -18,7 +18,7 @@ def episode():
 
 
 def half_flow_predictor(episode, t):
-    return Prediction(flow=0.5 * episode.flow[t], next_rgb=episode.rgb[t])
+    return StepPrediction(flow=0.5 * episode.flow[t], next_rgb=episode.rgb[t])
 
 
 @pytest.fixture

@@ -9,7 +9,7 @@ Example::
 viser, matplotlib and selenium are imported when used (``pip install 'pcflow[viz]'``).
 """
 
-from viz.app import EpisodeBrowser, FlowViewer, Prediction, TrainingView, browse_data, show_flow
+from viz.app import EpisodeBrowser, FlowViewer, StepPrediction, TrainingView, browse_data, show_flow
 from viz.flow_colors import flow_legend_image, save_flow_legend
 from viz.scene import FlowFrame, FlowScene, flow_frame_from_rgbd
 
@@ -18,7 +18,7 @@ __all__ = [
     "FlowFrame",
     "FlowScene",
     "FlowViewer",
-    "Prediction",
+    "StepPrediction",
     "TrainingView",
     "browse_data",
     "flow_frame_from_rgbd",

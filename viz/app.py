@@ -36,7 +36,7 @@ from pcflow.io import to_uint8_image
 from pcflow.metrics import MOVING_THRESHOLD_M, FlowErrors
 from viz.scene import FlowFrame, FlowScene, flow_frame_from_rgbd
 
-__all__ = ["EpisodeBrowser", "FlowViewer", "Prediction", "TrainingView", "browse_data", "flow_error_text",
+__all__ = ["EpisodeBrowser", "FlowViewer", "StepPrediction", "TrainingView", "browse_data", "flow_error_text",
            "show_flow", "world_model_predictor"]
 
 
@@ -149,7 +149,7 @@ def flow_error_text(frame: FlowFrame) -> str:
 
 
 @dataclass
-class Prediction:
+class StepPrediction:
     """A model's view of transition t: ``(H, W, 3)`` flow (metres, camera frame of t)
     and the ``(H, W, 3)`` uint8 predicted next frame (or ``None``)."""
 
@@ -157,8 +157,8 @@ class Prediction:
     next_rgb: np.ndarray | None = None
 
 
-#: ``predictor(episode, t) -> Prediction``: what a trained model says about step t.
-Predictor = Callable[[Episode, int], Prediction]
+#: ``predictor(episode, t) -> StepPrediction``: what a trained model says about step t.
+Predictor = Callable[[Episode, int], StepPrediction]
 
 
 class _ImagePanel:
@@ -321,9 +321,9 @@ class TrainingView(FlowViewer):
 def world_model_predictor(model, seed: int = 0, num_inference_steps: int | None = None) -> Predictor:
     """A :data:`Predictor` from a trained ``pcflow.models.WorldModel``: one-step
     predictions from the ground-truth frame t (teacher forcing), seeded per step."""
-    cache: dict[tuple[int, int], Prediction] = {}
+    cache: dict[tuple[int, int], StepPrediction] = {}
 
-    def predict(episode: Episode, t: int) -> Prediction:
+    def predict(episode: Episode, t: int) -> StepPrediction:
         key = (id(episode), t)
         if key not in cache:
             frame = RGBDFrame.from_numpy(episode.rgb[t], episode.depth[t], episode.intrinsics,
@@ -332,7 +332,7 @@ def world_model_predictor(model, seed: int = 0, num_inference_steps: int | None 
             next_rgb, flow, _ = model.predict(frame, actions, seed=seed + t, num_inference_steps=num_inference_steps)
             if len(cache) > 256:  # bound the memory of a long browsing session
                 cache.clear()
-            cache[key] = Prediction(
+            cache[key] = StepPrediction(
                 flow=flow[0].permute(1, 2, 0).numpy(),
                 next_rgb=(next_rgb[0].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().numpy(),
             )

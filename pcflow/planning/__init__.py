@@ -24,7 +24,7 @@ from pcflow.planning.runner import (
     PlanningController,
     RandomController,
     load_planning_model,
-    markdown_table,
+    planning_table,
     run_planning,
 )
 
@@ -32,6 +32,6 @@ __all__ = [
     "BodyCost", "CEM", "CEMConfig", "COSTS", "Cost", "FlowAdvection", "Goal", "Imagination", "MPPI", "MPPIConfig",
     "Observation", "PixelCost", "PlanConfig", "PlanningController", "PlanningModel", "Planner", "PlannerConfig",
     "RandomController", "SimulatorModel", "WorldModelPixels", "body_centroids", "goal_bodies", "goal_state",
-    "load_planning_model", "make_cost", "make_planner", "markdown_table", "planner_config", "render_goal",
+    "load_planning_model", "make_cost", "make_planner", "planner_config", "planning_table", "render_goal",
     "run_planning",
 ]

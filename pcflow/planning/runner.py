@@ -27,7 +27,14 @@ import numpy as np
 import torch
 
 from pcflow._checks import check_int
-from pcflow.io import atomic_write_bytes, check_output_dir, pretrained_format, save_gif, to_uint8_image
+from pcflow.io import (
+    atomic_write_bytes,
+    check_output_dir,
+    markdown_table,
+    pretrained_format,
+    save_gif,
+    to_uint8_image,
+)
 from pcflow.planning.costs import Cost, make_cost
 from pcflow.planning.goals import Observation, goal_bodies, render_goal
 from pcflow.planning.models import FlowAdvection, PlanningModel, SimulatorModel, WorldModelPixels
@@ -36,7 +43,7 @@ from pcflow.progress import progress_bar
 
 __all__ = [
     "EPISODE_STORE_MARK", "Imagined", "PlanConfig", "PlanningController", "RandomController", "load_planning_model",
-    "run_planning",
+    "planning_table", "run_planning",
 ]
 
 #: DDIM steps per predicted frame by preset (VP2 plans with each model's own sampler; 20 is the paper's)
@@ -342,21 +349,21 @@ def run_planning(config: PlanConfig) -> dict:
     }
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out / "results.json", json.dumps(report, indent=2).encode())
-    atomic_write_bytes(out / "results.md", markdown_table([report]).encode())
+    atomic_write_bytes(out / "results.md", planning_table([report]).encode())
     return report
 
 
-def markdown_table(reports: list[dict]) -> str:
+def planning_table(reports: list[dict]) -> str:
     """A VP2-style table: success mean [min, max] over seeds, final distance, planning s/step."""
-    lines = ["| model | planner | success mean [min, max] | final goal distance (m) | planning s/step | runs |",
-             "|---|---|---|---|---|---|"]
+    rows = []
     for r in reports:
         c, p = r["config"], r["planner"]
         planner = f"{c['planner']} {c['preset']} ({p['num_samples']} x H{p['horizon']}"
         planner += f", {r['num_inference_steps']} DDIM)" if r.get("num_inference_steps") else ")"
         if c["model"] == "random":
             planner = "-"
-        lines.append(f"| {r['label']} | {planner} | {r['success_mean']:.2f} [{r['success_min']:.2f}, "
-                     f"{r['success_max']:.2f}] | {r['final_goal_distance_m']:.3f} | {r['seconds_per_step']:.3f} | "
-                     f"{c['episodes']} ep x {len(c['seeds'])} seeds |")
-    return "\n".join(lines) + "\n"
+        rows.append([r["label"], planner, f"{r['success_mean']:.2f} [{r['success_min']:.2f}, {r['success_max']:.2f}]",
+                     f"{r['final_goal_distance_m']:.3f}", f"{r['seconds_per_step']:.3f}",
+                     f"{c['episodes']} ep x {len(c['seeds'])} seeds"])
+    return markdown_table(["model", "planner", "success mean [min, max]", "final goal distance (m)", "planning s/step",
+                           "runs"], rows)
