@@ -36,6 +36,7 @@ from torch import nn
 
 from backbones.base import BackboneConfig, FlowBackbone, register_backbone
 from pcflow._checks import check_int
+from pcflow._optional import require
 from pcflow.frames import RGBDFrame
 from pcflow.points import PointCloud
 
@@ -50,15 +51,7 @@ IN_CHANNELS = 6
 
 def import_minkowski():
     """``import MinkowskiEngine`` with an error that says how to get it."""
-    try:
-        import MinkowskiEngine as ME
-    except ImportError as error:
-        raise ImportError(
-            "the minkunet34b backbone needs MinkowskiEngine 0.5.4, which has no usable wheel on PyPI: "
-            "run `make setup` (it builds and caches the wheel with scripts/build_minkowski.sh; see docs/install.md "
-            f"and docs/backbones.md). The import failed with: {error}"
-        ) from error
-    return ME
+    return require("MinkowskiEngine")
 
 
 @register_backbone("minkunet34b")

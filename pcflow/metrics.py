@@ -32,6 +32,8 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
+from pcflow._optional import require
+
 __all__ = ["psnr", "ssim", "masked_psnr", "masked_ssim", "flow_epe", "FlowErrors", "MOVING_THRESHOLD_M",
            "MOVING_COLOR_THRESHOLD", "moving_region", "frechet_distance", "pearson_r", "FeatureMetrics",
            "FeatureMetricPaths"]
@@ -340,10 +342,7 @@ def _torchscript(path: Path) -> torch.jit.ScriptModule:
 
 
 def _transformers_model(path: Path, kind: str):
-    try:
-        import transformers
-    except ImportError as e:
-        raise ImportError("DINOv2 / CLIP metrics need transformers: pip install 'pcflow[diffusion]'") from e
+    transformers = require("transformers")
     if not Path(path).is_dir():
         raise FileNotFoundError(f"no transformers model folder at {str(path)!r}; pcflow never downloads weights")
     cls = transformers.CLIPModel if kind == "clip" else transformers.AutoModel

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from pcflow._checks import check_int
+from pcflow._optional import require
 from pcflow.data.episode import Episode
 from pcflow.frames import RGBDFrame
 from pcflow.io import to_uint8_image
@@ -41,11 +42,7 @@ __all__ = ["EpisodeBrowser", "FlowViewer", "StepPrediction", "TrainingView", "br
 
 
 def _viser():
-    try:
-        import viser
-    except ImportError as error:  # pragma: no cover - depends on the environment
-        raise ImportError("the viewer needs viser: pip install 'pcflow[viz]'") from error
-    return viser
+    return require("viser")
 
 
 class FlowViewer:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import torch
 
+from pcflow._optional import require
 from pcflow.flow import flow_to_rgb
 
 __all__ = ["flow_legend_image", "save_flow_legend"]
@@ -40,13 +41,9 @@ def flow_legend_image(size: int = 129) -> tuple[torch.Tensor, torch.Tensor]:
 
 def save_flow_legend(path: str | Path, max_magnitude: float, units: str = "m") -> Path:
     """Write a labelled legend PNG for flow images normalised by ``max_magnitude``."""
-    try:
-        import matplotlib
+    require("matplotlib").use("Agg")
+    import matplotlib.pyplot as plt
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as error:  # pragma: no cover - depends on the environment
-        raise ImportError("save_flow_legend needs matplotlib: pip install 'pcflow[viz]'") from error
     from pcflow.io import atomic_write_bytes
 
     disc, bar = flow_legend_image()

@@ -51,6 +51,7 @@ from typing import Literal
 
 import numpy as np
 
+from pcflow._optional import require
 from pcflow.camera import CameraIntrinsics
 from pcflow.data.episode import FIELDS, Episode, field_layouts, layout_mismatch, trajectory_problem
 from pcflow.data.window import Window, check_window_range
@@ -183,11 +184,7 @@ def replace_job_store(path: str | Path, mark: dict, job: str, what: str = "store
 
 
 def _zarr():
-    try:
-        import zarr
-    except ImportError as e:  # pragma: no cover - depends on the install
-        raise ImportError("the episode store needs zarr: pip install 'pcflow[data]'") from e
-    return zarr
+    return require("zarr")
 
 
 @dataclass

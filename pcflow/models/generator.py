@@ -42,6 +42,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from pcflow._checks import check_int
+from pcflow._optional import require
 from pcflow.models.latents import PixelLatent, VAELatent
 
 __all__ = [
@@ -65,13 +66,7 @@ _DERIVED_UNET_KEYS = ("in_channels", "out_channels")
 
 
 def _import_diffusers():
-    try:
-        import diffusers
-    except ImportError as error:
-        raise ImportError(
-            "pcflow.models needs diffusers: pip install 'pcflow[diffusion]' (diffusers, transformers, accelerate)"
-        ) from error
-    return diffusers
+    return require("diffusers")
 
 
 def _plain_config(config) -> dict[str, Any]:

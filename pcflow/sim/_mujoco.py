@@ -13,6 +13,8 @@ import os
 import sys
 from types import ModuleType
 
+from pcflow._optional import require
+
 #: whether MuJoCo was imported before pcflow.sim could choose its GL backend
 IMPORTED_BEFORE_BACKEND = "mujoco" in sys.modules and "MUJOCO_GL" not in os.environ
 os.environ.setdefault("MUJOCO_GL", "osmesa")
@@ -20,14 +22,7 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 def import_mujoco() -> ModuleType:
     """Import MuJoCo with ``MUJOCO_GL=osmesa`` unless the user chose a backend."""
-    try:
-        import mujoco
-    except ImportError as error:  # pragma: no cover - depends on the install
-        raise ImportError(
-            "pcflow.sim needs MuJoCo: pip install 'pcflow[sim]' (and, for headless rendering, "
-            "an OSMesa library such as Debian's libosmesa6)"
-        ) from error
-    return mujoco
+    return require("mujoco")
 
 
 @functools.cache
