@@ -193,3 +193,69 @@ def test_bad_inputs_give_clear_errors(tmp_path, push_env):
         make_cost("lpips", render_goal(push_env))
     config = dataclasses.replace(PlanConfig(), samples=2)
     assert config.planner_options() == {"num_samples": 2}
+
+
+# ------------------------------------------------------------------- drawer
+@pytest.fixture(scope="module")
+def drawer_env():
+    from pcflow.sim import make_env
+
+    env = make_env("drawer", seed=1000, image_size=32)
+    yield env
+    env.close()
+
+
+def drawer_origin(env) -> np.ndarray:
+    return env.data.xpos[env.body_names.index("drawer")].copy()
+
+
+@pytest.mark.parametrize("layout", [1000, 1001])  # 1000 opens the drawer, 1001 closes it
+def test_drawer_goal_puts_the_effector_in_the_handle_gap_either_way(drawer_env, layout):
+    from pcflow.sim.drawer import DRAWER_HALF, HANDLE_OFFSET
+
+    drawer_env.reset(layout)
+    goal = render_goal(drawer_env)
+    # from the gap the effector pulls the bar (open) and pushes the face (close), and can stop a coasting drawer
+    np.testing.assert_allclose(goal.body_positions[1] - goal.body_positions[0],
+                               [0.0, -DRAWER_HALF[1] - HANDLE_OFFSET / 2, 0.0], atol=1e-9)
+    assert goal.push_offset is None
+
+
+def test_drawer_cost_draws_the_effector_to_the_handle_gap_of_the_drawer_as_it_is(drawer_env):
+    drawer_env.reset(1000)  # to be opened 5 cm
+    goal = render_goal(drawer_env)
+    cost = BodyCost(goal)
+    drawer = torch.from_numpy(drawer_origin(drawer_env))
+    gap = drawer + torch.from_numpy(goal.body_positions[1] - goal.body_positions[0])  # the gap centre, now
+    goal_place = torch.from_numpy(goal.body_positions[1])  # the effector's place at the goal: in front of the handle now
+    opening = torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64)  # the drawer opens toward -y
+    to_go = float(np.linalg.norm(goal.body_positions[0] - drawer.numpy()))
+
+    def costs(*futures):  # (drawer, effector) positions per step -> (N,) costs
+        bodies = torch.stack([torch.stack([torch.stack(step) for step in future]) for future in futures])
+        return cost(Imagination(bodies=bodies, body_reference="pose"))
+
+    # hooked in the gap beats waiting on the wrong side of the handle, where the goal image shows the effector
+    hooked, in_front = costs([(drawer, gap)], [(drawer, goal_place)])
+    assert hooked < in_front
+    assert hooked == pytest.approx(to_go)  # only the drawer term: the effector is where it engages the drawer
+    # from the wrong side, the goal's place in front of the handle: a way over the bar into the gap beats staying
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    over_the_bar = gap + 0.0275 * opening + 0.03 * up  # above the bar's axis, clear of it
+    via_gap, stay = costs([(drawer, over_the_bar), (drawer, gap + 0.01 * up), (drawer, gap)], [(drawer, goal_place)] * 3)
+    assert via_gap < stay
+    # pulling the drawer open from the gap: the effector term stays zero, the cost falls with the drawer
+    pull = [[(drawer + d * opening, gap + d * opening)] for d in (0.0, 0.02, 0.04, to_go)]
+    along = costs(*pull)
+    assert (np.diff(along) < 0).all() and along[-1] == pytest.approx(0.0, abs=1e-12), along
+
+
+def test_simulator_oracle_opens_and_closes_the_drawer(tmp_path):
+    # layouts 1000, 1002, 1003 open the drawer by 5-7 cm, 1001 closes it; with the effector drawn to its
+    # place at the goal (in front of the handle) the oracle failed every opening layout (and closed 1001)
+    config = PlanConfig(model="simulator", task="drawer", cost="flow", episodes=4, seeds=(0,), steps=30,
+                        image_size=32, samples=16, horizon=3, out=tmp_path, gif_episodes=0)
+    episodes = run_planning(config)["episodes"]
+    opening = [e["success"] for e in episodes if e["layout_seed"] != 1001]
+    closing = [e["success"] for e in episodes if e["layout_seed"] == 1001]
+    assert sum(opening) >= 2 and all(closing), episodes

@@ -54,11 +54,17 @@ class BodyCost(Cost):
 
     Effector term (weight ``w_e``), needed because no short sampled sequence
     moves an object while the effector is far from it, so the object term is
-    flat there: for pushing (``Goal.push_offset`` set) the planar distance of the
-    effector to the pre-push point ``b_j - push_offset * unit(g_j - b_j)`` behind
-    the object ``j`` furthest from its goal; otherwise its distance to its place
-    in the goal configuration. Costs are averaged over the imagined steps;
-    bodies the model could not track, or the goal does not show, are left out.
+    flat there. It draws the effector to where it engages the tracked object
+    ``j`` furthest from its goal, where that object is now (per sample and
+    step): for pushing (``Goal.push_offset`` set), the planar distance to the
+    pre-push point ``b_j - push_offset * unit(g_j - b_j)`` behind it; otherwise
+    the distance to its place beside the object in the goal configuration,
+    carried along with the object: ``b_j + (g_e - g_j)`` (drawer: the gap
+    behind the handle bar of the drawer as it is). The place itself, ``g_e``,
+    would not do: for a drawer still to be opened it lies in front of the
+    handle, and an effector parked there never hooks it. Costs are averaged
+    over the imagined steps; bodies the model could not track, or the goal
+    does not show, are left out.
     """
 
     requires = frozenset({"bodies"})
@@ -82,15 +88,20 @@ class BodyCost(Cost):
         gap = target[:-1] - objects  # (N, T, K-1, 3)
         distance = gap.norm(dim=-1)
         cost = (distance * weights[:-1]).sum(-1)
+        # the effector engages the tracked object furthest from its goal, per sample and step
+        j = torch.where(torch.from_numpy(use[:-1]), distance, -1.0).argmax(-1)
+        pick = j[..., None, None].expand(-1, -1, 1, 3)
+        obj = objects.gather(2, pick)[:, :, 0]
         if self.goal.push_offset is not None:
-            # the tracked object furthest from its goal, per sample and step
-            j = torch.where(torch.from_numpy(use[:-1]), distance, -1.0).argmax(-1)
-            pick = j[..., None, None].expand(-1, -1, 1, 3)
-            obj, direction = objects.gather(2, pick)[:, :, 0, :2], gap.gather(2, pick)[:, :, 0, :2]
-            pre_push = obj - self.goal.push_offset * direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+            direction = gap.gather(2, pick)[:, :, 0, :2]
+            pre_push = obj[..., :2] - self.goal.push_offset * direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-9)
             reach = (effector[..., :2] - pre_push).norm(dim=-1)
         else:
-            reach = (effector - target[-1]).norm(dim=-1)
+            # the effector's goal place beside object j, carried along with the object: where it
+            # engages the object now (drawer: in the handle gap of the drawer as it is, not as it
+            # will be at its goal, which is in front of the handle while the drawer is still to open)
+            place = obj + (target[-1] - target[:-1][j])
+            reach = (effector - place).norm(dim=-1)
         return (cost + weights[-1] * reach).mean(-1).numpy()
 
 

@@ -50,7 +50,8 @@ class Goal:
         cloud: ``(P, 3)`` the goal point cloud in the world frame.
         push_offset: for pushing tasks, how far behind an object (away from its goal, in
             the table plane) the effector should be to push it there, metres; None
-            (drawer): the effector is drawn toward its place in the goal configuration.
+            (drawer): the effector is drawn toward its place beside the object in the goal
+            configuration, carried along with the object (see :class:`~pcflow.planning.costs.BodyCost`).
     """
 
     rgb: torch.Tensor

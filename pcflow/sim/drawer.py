@@ -136,15 +136,17 @@ class DrawerEnv(MujocoTaskEnv):
         return ("drawer",)
 
     def goal_state(self) -> np.ndarray:
-        """The drawer at its goal opening; the effector at the handle, at drawer height: pulled
-        open, in the gap behind the bar; pushed closed, just in front of the bar."""
+        """The drawer at its goal opening; the effector at drawer height in the gap behind the
+        handle bar, whether the drawer was pulled open or pushed closed.
+
+        From the gap the effector both pulls the bar (opening) and pushes the face (closing),
+        so it can stop a drawer that coasts past its goal (~4 cm after a full-speed stroke)
+        and bring it back. Pushed closed from in front of the bar, the drawer could not be
+        pulled back: planning toward that place overshot intermediate closing goals by
+        2-3 cm (``docs/planning.md``).
+        """
         goal = float(self.goal()[0])
-        face = FRONT_Y - goal
-        if goal >= self.opening():  # pulled open: in the gap behind the handle bar
-            y = face - HANDLE_OFFSET / 2
-        else:  # pushed closed: in front of the bar
-            y = face - HANDLE_OFFSET - HANDLE_RADIUS - EFFECTOR_RADIUS - 0.003
-        effector = np.clip([0.0, y, DRAWER_Z], self.effector_low, self.effector_high)
+        effector = np.clip([0.0, FRONT_Y - goal - HANDLE_OFFSET / 2, DRAWER_Z], self.effector_low, self.effector_high)
         return self._state_with({self._slide_qpos: goal}, effector)
 
     def success(self) -> bool:
