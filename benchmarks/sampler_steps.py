@@ -32,7 +32,7 @@ import torch  # noqa: E402
 
 from pcflow.data.datasets import TransitionDataset  # noqa: E402
 from pcflow.evaluate import EvalConfig, evaluate, score_next_frame  # noqa: E402
-from pcflow.train import load_checkpoint_model  # noqa: E402
+from pcflow.models.checkpoints import load_checkpoint_model  # noqa: E402
 
 
 def main(ckpt: Path, data: Path, steps: tuple[int, ...] = (1, 2, 4, 8, 20), scheduler: str = "ddim",

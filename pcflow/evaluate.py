@@ -351,7 +351,7 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     ``model`` (a :class:`~pcflow.models.WorldModel`) is used instead of loading ``config.ckpt``.
     """
     from pcflow.data.datasets import WindowDataset, open_source
-    from pcflow.train import load_checkpoint_model
+    from pcflow.models.checkpoints import load_checkpoint_model
     from viz import save_flow_legend
 
     device = torch.device(config.device if config.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))

@@ -48,20 +48,21 @@ from pcflow._checks import check_int
 from pcflow.data.batch import TransitionBatch
 from pcflow.errors import CheckpointError, OutputFolderError, PcflowError, file_message
 from pcflow.io import atomic_write_bytes, check_output_dir, load_safetensors, read_json
+from pcflow.models.checkpoints import (
+    CHECKPOINT_FILES,
+    CHECKPOINTS,
+    LATEST,
+    MODEL_DIR,
+    STATE_JSON,
+    STATE_TENSORS,
+    latest_checkpoint,
+)
 from pcflow.progress import progress_bar
 
-__all__ = ["TrainConfig", "StepBatchSampler", "TrainResult", "train", "micro_batch_seed", "latest_checkpoint",
-           "load_checkpoint_model"]
+__all__ = ["TrainConfig", "StepBatchSampler", "TrainResult", "train", "micro_batch_seed"]
 
-CHECKPOINTS = "checkpoints"
-LATEST = "latest"
-STATE_JSON = "trainer_state.json"
-STATE_TENSORS = "trainer_state.safetensors"
-MODEL_DIR = "model"
 LOG_CSV = "log.csv"
 RUN_CONFIG = "config.json"
-#: what makes a checkpoint folder complete: resume trusts nothing less
-_CHECKPOINT_FILES = (STATE_JSON, STATE_TENSORS, f"{MODEL_DIR}/config.json", f"{MODEL_DIR}/model.safetensors")
 #: entries of a run's config.json that mark a folder as a pcflow training run
 _RUN_KEYS = frozenset({"data", "out", "preset", "size", "steps", "batch_size", "seed"})
 #: the fix for a damaged checkpoint
@@ -277,34 +278,6 @@ class _StepModule(nn.Module):
 
 
 # ------------------------------------------------------------------ checkpoints
-def _complete_checkpoint(path: Path) -> bool:
-    return all((path / name).is_file() for name in _CHECKPOINT_FILES)
-
-
-def latest_checkpoint(out: Path) -> Path | None:
-    """The checkpoint to resume ``out`` from: the folder ``out/checkpoints/latest`` names when it is complete,
-    else (the pointer lost, unreadable or naming an incomplete folder) the newest complete ``step_*`` folder;
-    None when there is no complete checkpoint.
-
-    Complete means every file a checkpoint has is there (trainer state JSON and
-    tensors, the model's config.json and weights); their contents are checked
-    when they are loaded (:func:`_load_checkpoint` names a damaged file).
-    """
-    root = Path(out) / CHECKPOINTS
-    pointer = root / LATEST
-    if pointer.is_file():
-        try:
-            name = pointer.read_bytes().decode("utf-8").strip()
-        except (OSError, UnicodeDecodeError):
-            name = ""
-        if name.startswith("step_") and "/" not in name and _complete_checkpoint(root / name):
-            return root / name
-    if not root.is_dir():
-        return None
-    complete = sorted(p for p in root.glob("step_*") if p.is_dir() and _complete_checkpoint(p))
-    return complete[-1] if complete else None
-
-
 def _optimizer_to_tensors(state: dict) -> tuple[dict[str, torch.Tensor], dict]:
     """Split an optimiser ``state_dict`` into safetensors-able tensors and a JSON-able rest."""
     tensors, plain = {}, {"param_groups": state["param_groups"], "state": {}}
@@ -415,27 +388,6 @@ def _load_checkpoint(path: Path, model, optimizer, scheduler) -> int:
                                                  f"({type(e).__name__}: {e})", _CHECKPOINT_FIX), path) from e
 
 
-def load_checkpoint_model(path: str | Path, map_location: str | torch.device = "cpu"):
-    """A :class:`~pcflow.models.WorldModel` from a run folder (its final ``model/`` or latest checkpoint),
-    a checkpoint folder, or a ``save_pretrained`` folder.
-
-    A damaged checkpoint raises :class:`~pcflow.errors.CheckpointError` naming the file; a folder without
-    a model ``FileNotFoundError``.
-    """
-    from pcflow.models import WorldModel
-
-    path = Path(path)
-    if path.is_file():
-        raise CheckpointError(f"--ckpt {path} is a file: pass the run folder of pcflow train (or its model/ folder)",
-                              path)
-    latest = latest_checkpoint(path)
-    for candidate in (path / MODEL_DIR, path, None if latest is None else latest / MODEL_DIR):
-        if candidate is not None and (candidate / "model.safetensors").is_file():
-            return WorldModel.from_pretrained(candidate, map_location)
-    raise FileNotFoundError(f"{str(path)!r} holds no world model: expected a run folder (model/ or checkpoints/), "
-                            "a checkpoint folder or a save_pretrained folder")
-
-
 def _check_run_folder(out: Path) -> None:
     """``out`` must be new, empty, or a pcflow training run (its config.json says so): train writes config.json,
     log.csv, checkpoints/ and model/ there and must not overwrite anyone else's files."""
@@ -473,7 +425,7 @@ def _check_resume_state(out: Path, config: TrainConfig) -> Path | None:
     if checkpoint is None:
         if has_steps:
             raise CheckpointError(f"{out / CHECKPOINTS} holds no complete checkpoint (each needs "
-                                  f"{list(_CHECKPOINT_FILES)}), so the run cannot be resumed: re-copy the run, or move "
+                                  f"{list(CHECKPOINT_FILES)}), so the run cannot be resumed: re-copy the run, or move "
                                   f"{out / CHECKPOINTS} away to start it afresh", out / CHECKPOINTS)
         if (out / MODEL_DIR).exists():
             raise OutputFolderError(f"{out} holds a trained {MODEL_DIR}/ but no checkpoint to resume from, so training "

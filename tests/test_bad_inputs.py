@@ -51,9 +51,10 @@ from pcflow.data.store import EpisodeStore, EpisodeStoreError
 from pcflow.errors import CheckpointError, OutputFolderError, PcflowError
 from pcflow.evaluate import EvalConfig, evaluate
 from pcflow.models import WorldModel, world_model_config
+from pcflow.models.checkpoints import latest_checkpoint, load_checkpoint_model
 from pcflow.splat import sample_depth
 from pcflow.synthetic import tabletop_scene
-from pcflow.train import TrainConfig, latest_checkpoint, load_checkpoint_model, train
+from pcflow.train import TrainConfig, train
 
 H, W = 6, 8
 CAM = CameraIntrinsics.from_fov(60.0, W, H)

@@ -9,7 +9,8 @@ import torch
 from pcflow.data.collect import collect
 from pcflow.data.datasets import WindowDataset, open_source
 from pcflow.evaluate import EvalConfig, copy_frame_baseline, evaluate, metrics_table, rollout_windows
-from pcflow.train import TrainConfig, load_checkpoint_model, train
+from pcflow.models.checkpoints import load_checkpoint_model
+from pcflow.train import TrainConfig, train
 
 
 @pytest.fixture(scope="module")

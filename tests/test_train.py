@@ -14,7 +14,8 @@ from safetensors.torch import load_file, save_file
 
 from pcflow.data.collect import collect
 from pcflow.data.datasets import TransitionDataset, open_source
-from pcflow.train import StepBatchSampler, TrainConfig, _build_model, latest_checkpoint, train
+from pcflow.models.checkpoints import latest_checkpoint
+from pcflow.train import StepBatchSampler, TrainConfig, _build_model, train
 
 REPO = Path(__file__).resolve().parents[1]
 

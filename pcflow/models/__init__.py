@@ -1,48 +1,38 @@
 """World models: the flow-conditioned latent diffusion generator, FlowDreamer and its variants.
 
-Imports diffusers (``pip install 'pcflow[diffusion]'``), so ``import pcflow``
-does not import this package; import it explicitly::
+The models import diffusers (``pip install 'pcflow[diffusion]'``), so ``import pcflow``
+does not import this package, and this package loads each model module on first
+use (PEP 562): ``pcflow.models.checkpoints`` (where a trained model lives) needs
+no diffusers. Import what you use::
 
     from pcflow.models import WorldModel, world_model_config
 """
 
-from pcflow.models.depth import DepthAnythingEstimator, fill_depth_holes, geometric_next_depth
-from pcflow.models.generator import (
-    SCHEDULERS,
-    ActionTokens,
-    ConditioningEmbedding,
-    FlowConditionedGenerator,
-    GeneratorConfig,
-    widen_conv_in,
-)
-from pcflow.models.latents import PixelLatent, VAELatent
-from pcflow.models.world_model import (
-    VARIANTS,
-    Prediction,
-    Rollout,
-    WorldModel,
-    WorldModelConfig,
-    train_world_model,
-    world_model_config,
-)
+from __future__ import annotations
 
-__all__ = [
-    "ActionTokens",
-    "ConditioningEmbedding",
-    "DepthAnythingEstimator",
-    "FlowConditionedGenerator",
-    "GeneratorConfig",
-    "PixelLatent",
-    "Prediction",
-    "Rollout",
-    "SCHEDULERS",
-    "VAELatent",
-    "VARIANTS",
-    "WorldModel",
-    "WorldModelConfig",
-    "fill_depth_holes",
-    "geometric_next_depth",
-    "train_world_model",
-    "widen_conv_in",
-    "world_model_config",
-]
+import importlib
+
+#: public name -> the module that defines it
+_EXPORTS = {
+    **dict.fromkeys(["DepthAnythingEstimator", "fill_depth_holes", "geometric_next_depth"], "pcflow.models.depth"),
+    **dict.fromkeys(["SCHEDULERS", "ActionTokens", "ConditioningEmbedding", "FlowConditionedGenerator",
+                     "GeneratorConfig", "widen_conv_in"], "pcflow.models.generator"),
+    **dict.fromkeys(["PixelLatent", "VAELatent"], "pcflow.models.latents"),
+    **dict.fromkeys(["VARIANTS", "Prediction", "Rollout", "WorldModel", "WorldModelConfig", "train_world_model",
+                     "world_model_config"], "pcflow.models.world_model"),
+    **dict.fromkeys(["latest_checkpoint", "load_checkpoint_model"], "pcflow.models.checkpoints"),
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'pcflow.models' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

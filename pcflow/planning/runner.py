@@ -211,7 +211,7 @@ def load_planning_model(name: str, cost: str, env, config: PlanConfig) -> Planni
             raise ValueError(f"{name!r} takes {backbone.config.action_dim}-D actions but task {config.task!r} "
                              f"has {env.action_dim}-D actions")
         return FlowAdvection(backbone, batch_size=config.batch_size, name=f"{backbone.config.name} stage 1")
-    from pcflow.train import load_checkpoint_model
+    from pcflow.models.checkpoints import load_checkpoint_model
 
     model = load_checkpoint_model(path, map_location=config.device)  # a run folder or a model folder
     if model.config.action_dim != env.action_dim:
