@@ -102,6 +102,8 @@ def test_a_saved_stage_1_plans_like_its_world_model(checkpoints, tmp_path):
     try:
         with pytest.raises(ValueError, match="plans with --cost flow only"):
             load_planning_model(str(folder), "pixel", env, PlanConfig())
+        plain = load_planning_model(str(folder), "flow", env, PlanConfig(rigid_bodies=False, fill_uncovered=False))
+        assert not plain.rigid_bodies and not plain.fill_uncovered
     finally:
         env.close()
 

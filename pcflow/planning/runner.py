@@ -71,6 +71,9 @@ class PlanConfig:
         samples, horizon: override the preset's ``num_samples`` / ``horizon``.
         num_inference_steps: override the preset's sampler steps (diffusion models).
         batch_size: sequences per model call.
+        rigid_bodies: the 3-D flow cost's model fits each body's predicted flow with one rigid motion per step.
+        fill_uncovered: ... and fills the pixels a moved body uncovers from the background
+            (see :class:`~pcflow.planning.models.FlowAdvection`).
         gif_episodes: GIFs for this many episodes of the first seed.
         label: the row name in the table (default: from the model and cost).
         out: output folder.
@@ -92,6 +95,8 @@ class PlanConfig:
     horizon: int | None = None
     num_inference_steps: int | None = None
     batch_size: int = 64
+    rigid_bodies: bool = True
+    fill_uncovered: bool = True
     gif_episodes: int = 1
     label: str | None = None
     out: Path = Path("outputs/plan")
@@ -210,7 +215,8 @@ def load_planning_model(name: str, cost: str, env, config: PlanConfig) -> Planni
         if backbone.config.action_dim != env.action_dim:
             raise ValueError(f"{name!r} takes {backbone.config.action_dim}-D actions but task {config.task!r} "
                              f"has {env.action_dim}-D actions")
-        return FlowAdvection(backbone, batch_size=config.batch_size, name=f"{backbone.config.name} stage 1")
+        return FlowAdvection(backbone, batch_size=config.batch_size, name=f"{backbone.config.name} stage 1",
+                             rigid_bodies=config.rigid_bodies, fill_uncovered=config.fill_uncovered)
     from pcflow.models.checkpoints import load_checkpoint_model
 
     model = load_checkpoint_model(path, map_location=config.device)  # a run folder or a model folder
@@ -221,7 +227,8 @@ def load_planning_model(name: str, cost: str, env, config: PlanConfig) -> Planni
         if model.backbone is None:
             raise ValueError(f"the flow cost advects points by stage 1's flow; the {model.variant} world model "
                              "has no stage 1 (use --cost pixel)")
-        return FlowAdvection(model.backbone, batch_size=config.batch_size, name=f"{model.variant} stage 1")
+        return FlowAdvection(model.backbone, batch_size=config.batch_size, name=f"{model.variant} stage 1",
+                             rigid_bodies=config.rigid_bodies, fill_uncovered=config.fill_uncovered)
     steps = config.num_inference_steps or INFERENCE_STEPS[config.preset]
     return WorldModelPixels(model, num_inference_steps=steps, scheduler="ddim", batch_size=config.batch_size)
 
