@@ -11,25 +11,13 @@ from typing import Annotated, Literal
 
 import tyro
 
+from pcflow._optional import OPTIONAL_PACKAGES
 from pcflow.ablate import AblationConfig
 from pcflow.evaluate import EvalConfig
 from pcflow.planning.runner import PlanConfig
 from pcflow.train import TrainConfig
 
 __all__ = ["main"]
-
-#: Optional parts: (import name, what it enables, how to install it).
-OPTIONAL_PACKAGES = {
-    "open3d": ("3D interop and the reference geometry", "pip install open3d"),
-    "trimesh": ("mesh / point-cloud interop", "pip install trimesh"),
-    "MinkowskiEngine": ("the minkunet34b sparse-conv backbone", "make setup (builds it; see docs/install.md)"),
-    "diffusers": ("the diffusion stage", "pip install 'pcflow[diffusion]'"),
-    "mujoco": ("simulated data collection", "pip install 'pcflow[sim]'"),
-    "zarr": ("the episode store", "pip install 'pcflow[data]'"),
-    "cv2": ("estimated scene flow, paper-format videos", "pip install 'pcflow[data]'"),
-    "viser": ("the 3D inspection app", "pip install 'pcflow[viz]'"),
-}
-
 
 def info() -> None:
     """Print versions, the compute device and which optional parts are installed."""
@@ -195,19 +183,35 @@ def convert(
     dst: tyro.conf.Positional[Path],
     flow_frame: Literal["world", "camera"] = "world",
     video: Literal["h264", "lossless"] = "h264",
+    estimate_flow: bool = False,
+    flow_method: Literal["dis", "farneback"] = "dis",
+    depth_model: Path | None = None,
+    split_fractions: tuple[float, float, float] = (0.8, 0.1, 0.1),
 ) -> None:
-    """Convert between the zarr episode store and the paper's (IRASim) folder format; the direction follows SRC.
+    """Convert between data layouts; the direction follows SRC: an episode store becomes the paper's (IRASim)
+    folder format, the paper format or your own robot's recording (docs/data.md, "Your own data") an episode store.
+
+    Episodes without flow (a recording, a paper-format set without flow.tiff) get no valid flow unless
+    --estimate-flow estimates it from the RGB-D frames (optical flow lifted by depth, with an occlusion mask;
+    marked "flow_source": "estimated" in the metadata). Finished episodes are skipped (re-run to resume).
 
     Args:
-        src: an episode store or a paper-format root (train/val/test/<episode>/).
-        dst: the folder to write (the other format); finished episodes are skipped.
+        src: an episode store, a paper-format root (train/val/test/<episode>/) or a recording
+            (<episode>/episode.json, optionally under train/val/test/).
+        dst: the folder to write (a store, or the paper format for a store SRC); finished episodes are skipped.
         flow_frame: frame of the paper-format flow (the official data is world-frame).
         video: rgb.mp4 encoding when writing the paper format (lossless is bit-exact).
+        estimate_flow: estimate every episode's scene flow from its RGB-D frames (writing a store only).
+        flow_method: the optical flow of the estimate (dis: more accurate; farneback: a little faster).
+        depth_model: a local Depth Anything V2 metric model folder (transformers, safetensors) that predicts depth
+            for recording episodes without depth/; never downloaded.
+        split_fractions: train, val, test shares of a recording without split folders.
     """
     from pcflow.data.collect import convert as run_convert
 
-    count = run_convert(src, dst, flow_frame=flow_frame, video=video)
-    print(f"converted {count} episodes: {src} -> {dst}")
+    count = run_convert(src, dst, flow_frame=flow_frame, video=video, estimate_flow=estimate_flow,
+                        flow_method=flow_method, depth_model=depth_model, split_fractions=split_fractions)
+    print(f"converted {count} episodes: {src} -> {dst}" + (" (flow estimated)" if estimate_flow else ""))
 
 
 def view(
@@ -240,10 +244,9 @@ def view(
 
     predictor = None
     if ckpt is not None:
-        from pcflow.models.world_model import WorldModel
+        from pcflow.models.checkpoints import load_checkpoint_model
 
-        folder = Path(ckpt) / "model" if (Path(ckpt) / "model" / "config.json").is_file() else Path(ckpt)
-        predictor = world_model_predictor(WorldModel.from_pretrained(folder), num_inference_steps=num_inference_steps)
+        predictor = world_model_predictor(load_checkpoint_model(ckpt), num_inference_steps=num_inference_steps)
     browser = browse_data(path, predictor=predictor, host=host, port=port, fps=fps, max_arrows=max_arrows)
     if screenshot is not None:
         from viz.browser import screenshot as take_screenshot

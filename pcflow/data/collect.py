@@ -1,4 +1,4 @@
-"""Collecting episodes into a store with worker processes, resumably; converting formats.
+"""Collecting episodes into a store with worker processes, resumably; converting layouts (your own data too).
 
 Episode ``i`` of a run with ``seed`` is generated from
 :func:`~pcflow.data.store.episode_seed` ``(seed, i)``, goes to split
@@ -207,20 +207,56 @@ def collect(
 
 
 def convert(src: str | Path, dst: str | Path, flow_frame: Literal["world", "camera"] = "world",
-            video: Literal["h264", "lossless"] = "h264", progress: bool = True) -> int:
-    """Convert an episode store to the paper format, or the paper format to a store.
+            video: Literal["h264", "lossless"] = "h264", estimate_flow: bool = False, flow_method: str = "dis",
+            depth_model: str | Path | None = None, split_fractions: Sequence[float] = (0.8, 0.1, 0.1),
+            progress: bool = True) -> int:
+    """Convert between data layouts: a store to the paper format; the paper format or a recording to a store.
 
-    The direction follows ``src``. Episodes already in ``dst`` are skipped,
-    so an interrupted conversion resumes. Returns the number converted.
+    The direction follows ``src``, detected from its files: an episode store
+    (written as the paper format), the paper format (``flow.tiff`` optional) or
+    a recording of your own robot (:mod:`pcflow.data.recording`), both written
+    as a store. Episodes without flow get ``flow_valid`` all False unless
+    ``estimate_flow``. Episodes already in ``dst`` are skipped, so an
+    interrupted conversion resumes; a store records the conversion's options
+    and resuming with other ones is refused. Nothing is written on bad options.
+    Returns the number converted.
 
     Args:
         flow_frame: the frame of the paper-format flow (read or written).
         video: mp4 encoding when writing the paper format.
+        estimate_flow: replace every episode's flow by one estimated from its
+            RGB-D frames (:func:`~pcflow.data.estimate.estimate_episode_flow`;
+            ``metadata["flow_source"] = "estimated"``). Only when writing a
+            store: the paper format has no flow mask to keep the invalid pixels out.
+        flow_method: the estimate's optical flow (``dis`` or ``farneback``).
+        depth_model: a local Depth Anything V2 *metric* model folder (transformers
+            format, safetensors) predicting depth for recording episodes without
+            ``depth/``. Never downloaded.
+        split_fractions: train, val, test shares of a recording without split folders.
     """
+    from pcflow.data.estimate import estimate_episode_flow, flow_estimation_options
     from pcflow.data.paper import PaperFormat, is_paper_format, write_paper_episode
+    from pcflow.data.recording import RecordingFormat, check_depth_model, is_recording
 
     src, dst = Path(src), Path(dst)
-    if is_store(src):
+    options = flow_estimation_options(method=flow_method) if estimate_flow else None
+    layout = ("store" if is_store(src) else "paper" if is_paper_format(src) else "recording" if is_recording(src)
+              else None)
+    if layout is None:
+        what = "does not exist" if not src.exists() else "holds none of them"
+        raise EpisodeStoreError(f"{src} {what}: pcflow convert reads a pcflow episode store (zarr.json), a paper-"
+                                "format data set ({train,val,test}/<episode>/annotation.json) or a recording "
+                                "(<episode>/episode.json, see docs/data.md, \"Your own data\")", src)
+    if depth_model is not None:
+        if layout != "recording":
+            raise ValueError(f"--depth-model predicts depth for recordings without depth/; {src} is a {layout} "
+                             "format data set, which has depth")
+        depth_model = check_depth_model(depth_model).resolve()
+    if layout == "store":
+        if estimate_flow:
+            raise ValueError(f"--estimate-flow writes an episode store, but {src} is a store (converted to the paper "
+                             "format, which has no flow mask for the pixels the estimate leaves out); estimate "
+                             "flow when converting a recording or paper-format data into a store")
         reader = EpisodeStore(src)
 
         def write(split: str, episode_id: str, episode: Episode) -> None:
@@ -228,22 +264,36 @@ def convert(src: str | Path, dst: str | Path, flow_frame: Literal["world", "came
 
         def exists(split: str, episode_id: str) -> bool:
             return (dst / split / episode_id).is_dir()
-    elif is_paper_format(src):
-        reader = PaperFormat(src, flow_frame=flow_frame, cache_size=1)
-        writer = EpisodeStore(dst, mode="a")
+    else:
+        if layout == "paper":
+            reader = PaperFormat(src, flow_frame=flow_frame, cache_size=1, require_flow=False)
+        else:
+            reader = RecordingFormat(src, depth_model=depth_model, split_fractions=tuple(split_fractions))
+        # what resuming must repeat (each estimated episode's metadata records every estimation option)
+        record = {"converted_from": layout, "estimate_flow": estimate_flow,
+                  "flow_method": options["method"] if estimate_flow else None,
+                  "flow_frame": flow_frame if layout == "paper" else None,
+                  "depth_model": None if depth_model is None else str(depth_model),
+                  "split_fractions": list(reader.split_fractions) if layout == "recording" else None}
+        writer = EpisodeStore(dst, mode="a", collection=record)
         writer.clean_partial()
 
         def write(split: str, episode_id: str, episode: Episode) -> None:
+            if estimate_flow:
+                episode = estimate_episode_flow(episode, **options)
             # an incomplete episode folder left there (has_episode is False for it) is replaced
             writer.write_episode(split, episode_id, episode, overwrite=(writer.root / split / episode_id).exists())
 
         def exists(split: str, episode_id: str) -> bool:
+            elsewhere = [s for s in SPLITS if s != split and writer.has_episode(s, episode_id)]
+            if elsewhere:
+                raise EpisodeStoreError(f"{writer.root} holds episode {episode_id!r} in {elsewhere[0]}/, but this "
+                                        f"conversion puts it in {split}/ (episodes were added to {src} under names "
+                                        "that sort before earlier ones, which moves splits): convert into a new "
+                                        "folder, or put the episodes in train/, val/, test/ folders", writer.root)
             return writer.has_episode(split, episode_id)
-    else:
-        raise EpisodeStoreError(f"{src} is neither a pcflow episode store nor a paper-format data set")
     todo = [(s, e) for s in SPLITS for e in reader.episode_ids(s) if not exists(s, e)]
     for split, episode_id in progress_bar(todo, desc=f"convert {src.name} -> {dst.name}", unit="episode",
-                                  disable=not progress):
+                                          disable=not progress):
         write(split, episode_id, reader.read_episode(split, episode_id))
     return len(todo)
-

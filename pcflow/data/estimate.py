@@ -1,19 +1,53 @@
-"""Estimated 3D scene flow for real RGB-D (no ground truth), and metric depth alignment.
+"""Estimated 3D scene flow for RGB-D recordings without ground truth, and metric depth alignment.
 
-Scene flow from dense optical flow plus the two depth maps: pixel ``p`` of
-frame t with depth ``D_t(p)`` is the point ``X = D_t(p) K^-1 p``; optical flow
-sends it to ``p' = p + o(p)`` in frame t+1, where it is the point
-``Y = D_{t+1}(p') K^-1 p'`` (bilinear depth, never across a depth edge),
-brought into the camera frame of t with the camera poses. The flow is
-``Y - X`` in the camera frame of t (pcflow's convention: the points' own
-motion, not the camera's). A pixel is valid when both depths are, ``p'`` is
-inside frame t+1 and the forward-backward check passes:
-``|o(p) + o_back(p')| <= fb_max_px`` (occluded or disoccluded pixels fail it).
+Scene flow from dense optical flow and the two depth maps (:func:`estimate_scene_flow`):
+
+1. **Optical flow** both ways, ``o_f`` (t -> t+1) and ``o_b`` (t+1 -> t)
+   (:func:`optical_flow`; OpenCV's DIS at full resolution by default).
+2. **Forward-backward check**: pixel ``p`` goes to ``p' = p + o_f(p)``; it is
+   kept when ``|o_f(p) + o_b(p')| <= fb_max_px`` (occluded and disoccluded
+   pixels, which have no match, fail it). The two estimates of the same
+   displacement are then averaged, ``o = (o_f(p) - o_b(p')) / 2``, which halves
+   their independent errors.
+3. **Lifting**: ``X = D_t(p) K^-1 p`` and ``Y = D_{t+1}(p') K^-1 p'``, brought
+   into the camera frame of t with the poses; the flow is ``Y - X`` in the
+   camera frame of t (pcflow's convention: the points' own motion, not the
+   camera's). ``D_{t+1}(p')`` is read from the surface the point is on: of the
+   four pixels around ``p'``, those within ``max_depth_gap`` of the one whose
+   depth is closest to ``X``'s depth seen from camera t+1, interpolated
+   bilinearly; when they carry less than half of the bilinear weight ``p'``
+   lies on another surface and the pixel is invalid (a lookup never blends an
+   object with what is behind it).
+4. **Plausibility**: a flow longer than ``max_flow_m`` (metres per step) is
+   invalid: it is a match on another surface (a small object whose optical
+   flow was smoothed into the background), not a motion.
+5. **Static points**: a pixel whose whole ``(2 r + 1)^2`` neighbourhood
+   (``r = static_radius_px``) looks the same in frame t+1 where the static
+   world would put it (colour within ``static_max_rgb`` levels, depth within
+   ``static_max_depth_m``) gets flow exactly 0 and is valid. Optical flow is
+   ambiguous on textureless surfaces and bleeds the motion of an object into
+   the still background around it; this removes most of that (static-point
+   error 5.2 -> 1.0 mm on the ray-cast tabletop, whose table has no texture).
+
+6. **Local consistency**: rigid objects move smoothly, so a valid pixel whose
+   flow differs by more than ``max_deviation_m`` from the median flow of the
+   valid pixels around it on the same surface (5x5, depth within
+   ``max_depth_gap``; at least 3 of them) is invalid: a mismatch, most often
+   a point hidden in frame t+1 whose match is the occluder.
+
+Valid: ``D_t(p) > 0``, ``p'`` inside frame t+1, the checks of 2-4 pass or the
+pixel is static by 5, and 6 passes; invalid pixels have flow 0. Where it fails (measured by
+``benchmarks/flow_estimation.py``, table in ``docs/data.md``): small objects
+that move more than their own size per step (the drawer task's effector: many
+of its pixels end up invalid), and surfaces moving mostly along the line of
+sight with little texture (the drawer's front: sub-pixel image motion, so the
+optical flow's ~0.4 px error is most of it).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from typing import Literal
 
 import numpy as np
@@ -21,41 +55,88 @@ import torch
 
 from pcflow.camera import CameraIntrinsics, unproject_depth
 from pcflow.data.episode import Episode
-from pcflow.splat import sample_depth
 
-__all__ = ["optical_flow", "estimate_scene_flow", "estimate_episode_flow", "align_depth",
-           "flow_epe", "evaluate_estimated_flow"]
+__all__ = ["optical_flow", "estimate_scene_flow", "estimate_episode_flow", "flow_estimation_options", "align_depth",
+           "flow_epe", "evaluate_estimated_flow", "METHODS"]
 
 Method = Literal["dis", "farneback"]
+METHODS = ("dis", "farneback")
 
 
-def optical_flow(rgb_a: np.ndarray, rgb_b: np.ndarray, method: Method = "farneback") -> np.ndarray:
+def optical_flow(rgb_a: np.ndarray, rgb_b: np.ndarray, method: Method = "dis") -> np.ndarray:
     """Dense optical flow ``(H, W, 2)`` float32 (du, dv) pixels from ``(H, W, 3)`` uint8 ``a`` to ``b``.
 
-    ``"dis"`` is OpenCV's DIS (preset MEDIUM, variational refinement), fast and
-    accurate on small images; ``"farneback"`` is the classic polynomial method.
+    ``"dis"``: OpenCV's DIS at full resolution (finest scale 0, 8-px patches
+    with a 2-px stride, 20 variational-refinement iterations, smoothness 5):
+    the most accurate of the settings measured on the simulator, and about
+    4x more precise on static points than Farneback. ``"farneback"``: the
+    classic polynomial-expansion method (window 9, 3 levels). Images must be
+    at least 12 pixels on a side for ``"dis"``.
     """
     import cv2
 
     for name, image in (("rgb_a", rgb_a), ("rgb_b", rgb_b)):
-        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-            raise ValueError(f"{name} must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
+        if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+            raise ValueError(f"{name} must be an (H, W, 3) uint8 array, got "
+                             f"{getattr(image, 'shape', type(image).__name__)} {getattr(image, 'dtype', '')}")
     if rgb_a.shape != rgb_b.shape:
         raise ValueError(f"rgb_a and rgb_b must have one shape, got {rgb_a.shape} and {rgb_b.shape}")
     a = cv2.cvtColor(rgb_a, cv2.COLOR_RGB2GRAY)
     b = cv2.cvtColor(rgb_b, cv2.COLOR_RGB2GRAY)
     if method == "dis":
+        if max(a.shape) < 12:
+            raise ValueError(f"method='dis' needs images at least 12 pixels wide or high, got {a.shape[1]}x{a.shape[0]}: "
+                             "use method='farneback'")
         dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-        if min(a.shape) < 96:  # default 8-px patches with 4-px stride are too coarse for tiny images
-            dis.setPatchSize(6)
-            dis.setPatchStride(2)
+        dis.setFinestScale(0)
+        dis.setPatchSize(8)
+        dis.setPatchStride(2)
+        dis.setVariationalRefinementIterations(20)
+        dis.setVariationalRefinementAlpha(5.0)
         flow = dis.calc(a, b, None)
     elif method == "farneback":
         flow = cv2.calcOpticalFlowFarneback(a, b, None, pyr_scale=0.5, levels=3, winsize=9, iterations=5,
                                             poly_n=5, poly_sigma=1.1, flags=0)
     else:
-        raise ValueError(f"method must be 'dis' or 'farneback', got {method!r}")
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     return flow.astype(np.float32)
+
+
+def _inside(uv: np.ndarray, H: int, W: int) -> np.ndarray:
+    """``(P,)`` bool: the continuous pixels ``uv`` ``(P, 2)`` fall on an ``H x W`` image (pixel centres are the
+    integers, so up to half a pixel beyond the outer centres)."""
+    with np.errstate(invalid="ignore"):
+        return (np.isfinite(uv).all(axis=1) & (uv[:, 0] > -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] > -0.5)
+                & (uv[:, 1] < H - 0.5))
+
+
+def _surface_depth(depth: np.ndarray, uv: np.ndarray, reference: np.ndarray, max_gap: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Depth of ``depth`` ``(H, W)`` at continuous pixels ``uv`` ``(P, 2)`` on the surface nearest ``reference``.
+
+    Of the four pixels around each query, the valid one whose depth is closest
+    to ``reference`` ``(P,)`` anchors the surface; the pixels within
+    ``max_gap`` of it are interpolated with their bilinear weights. A query is
+    valid when it is inside the image and those pixels carry at least half of
+    the bilinear weight. Returns ``(P,)`` depth (0 where invalid) and ``(P,)`` bool.
+    """
+    H, W = depth.shape
+    inside = _inside(uv, H, W)
+    u = np.clip(np.where(inside, uv[:, 0], 0), 0, W - 1)
+    v = np.clip(np.where(inside, uv[:, 1], 0), 0, H - 1)
+    u0, v0 = np.minimum(np.floor(u), W - 2).astype(np.int64), np.minimum(np.floor(v), H - 2).astype(np.int64)
+    du, dv = u - u0, v - v0
+    flat, base = depth.reshape(-1), v0 * W + u0
+    corners = np.stack([flat[base], flat[base + 1], flat[base + W], flat[base + W + 1]], axis=1).astype(np.float64)
+    weights = np.stack([(1 - du) * (1 - dv), du * (1 - dv), (1 - du) * dv, du * dv], axis=1)
+    usable = corners > 0
+    anchor_idx = np.argmin(np.where(usable, np.abs(corners - reference[:, None]), np.inf), axis=1)
+    anchor = np.take_along_axis(corners, anchor_idx[:, None], axis=1)
+    same = usable & (np.abs(corners - anchor) <= max_gap)
+    weight = (weights * same).sum(axis=1)
+    valid = inside & usable.any(axis=1) & (weight >= 0.5)
+    value = (corners * weights * same).sum(axis=1) / np.maximum(weight, 1e-12)
+    return np.where(valid, value, 0.0), valid
 
 
 def estimate_scene_flow(
@@ -66,75 +147,198 @@ def estimate_scene_flow(
     intrinsics: CameraIntrinsics,
     T_world_camera_t: np.ndarray | None = None,
     T_world_camera_t1: np.ndarray | None = None,
-    method: Method = "farneback",
+    *,
+    method: Method = "dis",
     fb_max_px: float = 1.0,
     max_depth_gap: float = 0.02,
+    max_flow_m: float = 0.05,
+    static_radius_px: int = 3,
+    static_max_rgb: float = 8.0,
+    static_max_depth_m: float = 0.003,
+    max_deviation_m: float | None = 0.01,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """3D scene flow of frame t's pixels from two RGB-D frames.
+    """3D scene flow of frame t's pixels from two RGB-D frames (the steps: see the module docstring).
 
     Args:
         rgb_t, rgb_t1: ``(H, W, 3)`` uint8.
-        depth_t, depth_t1: ``(H, W)`` float metres, 0 = invalid.
+        depth_t, depth_t1: ``(H, W)`` float metres, 0 (or NaN) = invalid.
         intrinsics: the camera (shared by both frames).
-        T_world_camera_t, T_world_camera_t1: ``(4, 4)`` camera-to-world poses;
-            omit both for a static camera.
+        T_world_camera_t, T_world_camera_t1: ``(4, 4)`` camera-to-world poses
+            (OpenCV axes); omit both for a static camera.
         method: optical-flow method, see :func:`optical_flow`.
         fb_max_px: forward-backward consistency threshold in pixels.
-        max_depth_gap: the four depth pixels around ``p'`` must span at most
-            this (metres), so the lookup never blends across an edge.
+        max_depth_gap: pixels around ``p'`` farther than this (metres) from the
+            anchor pixel's depth belong to another surface.
+        max_flow_m: the longest plausible motion of a point in one step
+            (metres); longer estimates are invalid. Raise it for fast motion or
+            low frame rates (the simulator's effector moves up to 4.3 cm).
+        static_radius_px: the neighbourhood radius of the static-point test
+            (step 5); 0 turns the test off.
+        static_max_rgb: the largest colour change (0-255 levels, any channel)
+            of a static neighbourhood.
+        static_max_depth_m: the largest depth change (metres) of a static
+            neighbourhood; below your sensor's noise the test rarely fires,
+            which is safe (the optical flow decides).
+        max_deviation_m: the local-consistency threshold (step 6, metres); None turns it off.
 
     Returns:
         ``flow`` ``(H, W, 3)`` float32 metres in the camera frame of t (0 where
         invalid) and ``valid`` ``(H, W)`` bool.
     """
+    import cv2
+
     H, W = intrinsics.height, intrinsics.width
+    for name, image in (("rgb_t", rgb_t), ("rgb_t1", rgb_t1)):
+        if getattr(image, "shape", None) != (H, W, 3):
+            raise ValueError(f"{name} must have shape ({H}, {W}, 3) to match the intrinsics, got "
+                             f"{getattr(image, 'shape', type(image).__name__)}")
     for name, d in (("depth_t", depth_t), ("depth_t1", depth_t1)):
-        if d.shape != (H, W):
-            raise ValueError(f"{name} must have shape ({H}, {W}) to match the intrinsics, got {d.shape}")
+        if getattr(d, "shape", None) != (H, W):
+            raise ValueError(f"{name} must have shape ({H}, {W}) to match the intrinsics, got "
+                             f"{getattr(d, 'shape', type(d).__name__)}")
     if (T_world_camera_t is None) != (T_world_camera_t1 is None):
         raise ValueError("give both T_world_camera_t and T_world_camera_t1, or neither (static camera)")
-    if fb_max_px <= 0:
-        raise ValueError(f"fb_max_px must be > 0, got {fb_max_px}")
+    for name, value in (("fb_max_px", fb_max_px), ("max_depth_gap", max_depth_gap), ("max_flow_m", max_flow_m),
+                        ("static_max_rgb", static_max_rgb), ("static_max_depth_m", static_max_depth_m)):
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be > 0, got {value}")
+    if max_deviation_m is not None and not (np.isfinite(max_deviation_m) and max_deviation_m > 0):
+        raise ValueError(f"max_deviation_m must be > 0 (or None: no local-consistency check), got {max_deviation_m}")
+    if isinstance(static_radius_px, bool) or not isinstance(static_radius_px, int | np.integer) or static_radius_px < 0:
+        raise ValueError(f"static_radius_px must be an int >= 0 (0: no static-point test), got {static_radius_px!r}")
+    d0 = np.where(np.isfinite(depth_t) & (depth_t > 0), depth_t, 0.0).astype(np.float64)
+    d1 = np.where(np.isfinite(depth_t1) & (depth_t1 > 0), depth_t1, 0.0).astype(np.float64)
     forward = optical_flow(rgb_t, rgb_t1, method)
     backward = optical_flow(rgb_t1, rgb_t, method)
     u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
-    target = np.stack([u + forward[..., 0], v + forward[..., 1]], axis=-1)  # p' (H, W, 2)
-
-    import cv2
-
+    target = np.stack([u + forward[..., 0], v + forward[..., 1]], axis=-1)
     back_at_target = cv2.remap(backward, target[..., 0], target[..., 1], cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
-    consistent = np.linalg.norm(forward + back_at_target, axis=-1) <= fb_max_px  # NaN (outside) -> False
+                               borderMode=cv2.BORDER_REPLICATE)
+    consistent = _inside(target.reshape(-1, 2), H, W).reshape(H, W) & (
+        np.linalg.norm(forward + back_at_target, axis=-1) <= fb_max_px)
+    motion = np.where(consistent[..., None], 0.5 * (forward - back_at_target), forward)
+    uv = np.stack([u + motion[..., 0], v + motion[..., 1]], axis=-1).reshape(-1, 2).astype(np.float64)
 
-    uv = torch.from_numpy(target.reshape(-1, 2)).double()
-    d1 = torch.from_numpy(np.ascontiguousarray(depth_t1, dtype=np.float64))[None, None]
-    z1, ok1 = sample_depth(d1, uv, torch.zeros(H * W, dtype=torch.int64), max_gap=max_depth_gap)
-    K_inv = intrinsics.K_inv
-    Y = (torch.cat([uv, torch.ones(H * W, 1, dtype=torch.float64)], dim=1) @ K_inv.T) * z1[:, None]
-    if T_world_camera_t is not None:  # camera t+1 -> camera t
-        M = torch.linalg.inv(torch.as_tensor(T_world_camera_t, dtype=torch.float64)) @ torch.as_tensor(
-            T_world_camera_t1, dtype=torch.float64)
-        Y = Y @ M[:3, :3].T + M[:3, 3]
-    X = unproject_depth(torch.from_numpy(np.ascontiguousarray(depth_t, dtype=np.float64)), intrinsics).reshape(-1, 3)
-    valid = (torch.from_numpy(depth_t.reshape(-1) > 0) & ok1).numpy().reshape(H, W) & consistent
-    flow = (Y - X).numpy().reshape(H, W, 3)
+    # camera t+1 -> camera t (identity for a static camera)
+    M = np.eye(4) if T_world_camera_t is None else (
+        np.linalg.inv(np.asarray(T_world_camera_t, np.float64)) @ np.asarray(T_world_camera_t1, np.float64))
+    X = unproject_depth(torch.from_numpy(d0), intrinsics).numpy().reshape(-1, 3)
+    M_inv = np.linalg.inv(M)
+    reference = X @ M_inv[2, :3] + M_inv[2, 3]  # X's depth seen from camera t+1
+    z1, found = _surface_depth(d1, uv, reference, max_depth_gap)
+    rays = np.concatenate([uv, np.ones((H * W, 1))], axis=1) @ intrinsics.K_inv.numpy().T
+    Y = (rays * z1[:, None]) @ M[:3, :3].T + M[:3, 3]
+    flow = (Y - X).reshape(H, W, 3)
+    valid = (d0 > 0) & consistent & found.reshape(H, W) & (np.linalg.norm(flow, axis=-1) <= max_flow_m)
+    if static_radius_px > 0:
+        static = (d0 > 0) & _unchanged(rgb_t, rgb_t1, d1, X, reference, M_inv, intrinsics, static_radius_px,
+                                       static_max_rgb, static_max_depth_m, max_depth_gap)
+        flow = np.where(static[..., None], 0.0, flow)
+        valid |= static
+    if max_deviation_m is not None:
+        valid &= _locally_consistent(flow, valid, d0, max_deviation_m, max_depth_gap)
     return np.where(valid[..., None], flow, 0.0).astype(np.float32), valid
 
 
-def estimate_episode_flow(episode: Episode, **kwargs) -> Episode:
-    """A copy of ``episode`` whose ``flow``/``flow_valid`` are estimated (:func:`estimate_scene_flow`).
+#: neighbourhood radius of the local-consistency check (5x5) and the fewest same-surface neighbours it needs
+_CONSISTENCY_RADIUS, _CONSISTENCY_MIN_NEIGHBOURS = 2, 3
 
-    ``kwargs`` go to :func:`estimate_scene_flow`; the metadata records
-    ``flow_source = "estimated"`` and the options.
+
+def _locally_consistent(flow: np.ndarray, valid: np.ndarray, depth: np.ndarray, max_deviation: float,
+                        max_depth_gap: float) -> np.ndarray:
+    """``(H, W)`` bool: step 6 of the module doc for ``(H, W, 3)`` flow, ``(H, W)`` validity and frame t's depth
+    (True where too few neighbours share the pixel's surface to judge)."""
+    H, W = depth.shape
+    r = _CONSISTENCY_RADIUS
+    pad_flow = np.pad(np.where(valid[..., None], flow, np.nan), ((r, r), (r, r), (0, 0)), constant_values=np.nan)
+    pad_depth = np.pad(depth, r, constant_values=0.0)
+    neighbours = []
+    for dv in range(-r, r + 1):
+        for du in range(-r, r + 1):
+            if du == 0 and dv == 0:
+                continue
+            window = (slice(r + dv, r + dv + H), slice(r + du, r + du + W))
+            same = (pad_depth[window] > 0) & (np.abs(pad_depth[window] - depth) <= max_depth_gap)
+            neighbours.append(np.where(same[..., None], pad_flow[window], np.nan))
+    stack = np.stack(neighbours)  # (K, H, W, 3), NaN: not a valid same-surface neighbour
+    count = np.isfinite(stack[..., 0]).sum(axis=0)
+    enough = count >= _CONSISTENCY_MIN_NEIGHBOURS
+    median = np.zeros_like(flow)
+    if enough.any():
+        median[enough] = np.nanmedian(stack[:, enough], axis=0)
+    return ~enough | (np.linalg.norm(flow - median, axis=-1) <= max_deviation)
+
+
+def _unchanged(rgb_t: np.ndarray, rgb_t1: np.ndarray, d1: np.ndarray, X: np.ndarray, reference: np.ndarray,
+               M_inv: np.ndarray, intrinsics: CameraIntrinsics, radius: int, max_rgb: float, max_depth: float,
+               max_depth_gap: float) -> np.ndarray:
+    """``(H, W)`` bool: the static world explains the pixel's whole neighbourhood (step 5 of the module doc).
+
+    ``X`` ``(H*W, 3)`` are frame t's points (camera t), ``reference`` ``(H*W,)`` their depths seen from camera
+    t+1 and ``M_inv`` camera t -> camera t+1; frame t+1 is sampled where the static points project.
     """
+    import cv2
+
+    H, W = d1.shape
+    P = X @ M_inv[:3, :3].T + M_inv[:3, 3]
+    uvw = P @ intrinsics.K.numpy().T
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    pixel = np.stack([u.ravel(), v.ravel()], axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.where(uvw[:, 2:] > 1e-9, uvw[:, :2] / uvw[:, 2:], np.nan)
+    # a pixel without depth at t (no point to move) is compared in place: its colour is still evidence
+    uv = np.where(reference[:, None] > 0, uv, pixel)
+    z1, found = _surface_depth(d1, uv, reference, max_depth_gap)
+    maps = uv.reshape(H, W, 2).astype(np.float32)
+    inside = _inside(uv, H, W).reshape(H, W)
+    seen = cv2.remap(rgb_t1.astype(np.float32), maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+    rgb_change = np.where(inside, np.abs(seen - rgb_t.astype(np.float32)).max(axis=-1), np.inf)
+    depth_change = np.where(found, np.abs(z1 - reference), np.inf).reshape(H, W)
+    # invalid depth at t is no evidence either way; any other unknown (outside, no surface) counts as changed
+    depth_change = np.where(reference.reshape(H, W) > 0, depth_change, 0.0)
+    change = np.maximum(rgb_change / max_rgb, depth_change / max_depth)
+    change = np.where(np.isfinite(change), change, np.float32(1e3)).astype(np.float32)
+    kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    return cv2.dilate(change, kernel, borderType=cv2.BORDER_REPLICATE) <= 1.0
+
+
+_OPTIONS = tuple(name for name, p in inspect.signature(estimate_scene_flow).parameters.items()
+                 if p.kind is inspect.Parameter.KEYWORD_ONLY)
+
+
+def flow_estimation_options(**options) -> dict:
+    """The estimator's options with the defaults filled in (what an estimated episode's metadata records).
+
+    Raises ``ValueError`` for an unknown option or method.
+    """
+    unknown = sorted(set(options) - set(_OPTIONS))
+    if unknown:
+        raise ValueError(f"unknown flow-estimation option(s) {unknown}; the options are {list(_OPTIONS)}")
+    parameters = inspect.signature(estimate_scene_flow).parameters
+    resolved = {name: options.get(name, parameters[name].default) for name in _OPTIONS}
+    if resolved["method"] not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {resolved['method']!r}")
+    return resolved
+
+
+def estimate_episode_flow(episode: Episode, **options) -> Episode:
+    """A copy of ``episode`` whose ``flow``/``flow_valid`` are estimated from its RGB-D frames.
+
+    ``options`` go to :func:`estimate_scene_flow` (``method``, ``fb_max_px``,
+    ``max_depth_gap``, ``max_flow_m``, the ``static_*`` test, ``max_deviation_m``); the metadata records
+    ``"flow_source": "estimated"`` and ``"flow_estimation"``: every option,
+    defaults included.
+    """
+    resolved = flow_estimation_options(**options)
     flows, valids = [], []
     for t in range(episode.num_steps):
         f, m = estimate_scene_flow(episode.rgb[t], episode.rgb[t + 1], episode.depth[t], episode.depth[t + 1],
                                    episode.intrinsics, episode.T_world_camera[t], episode.T_world_camera[t + 1],
-                                   **kwargs)
+                                   **resolved)
         flows.append(f)
         valids.append(m)
-    metadata = {**episode.metadata, "flow_source": "estimated", "flow_estimation": {k: v for k, v in kwargs.items()}}
+    metadata = {**episode.metadata, "flow_source": "estimated", "flow_estimation": resolved}
     return dataclasses.replace(episode, flow=np.stack(flows), flow_valid=np.stack(valids), metadata=metadata)
 
 
@@ -181,20 +385,34 @@ def flow_epe(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> float:
     return float(np.linalg.norm(pred[mask] - gt[mask], axis=-1).mean())
 
 
-def evaluate_estimated_flow(episode: Episode, min_motion: float = 1e-3, **kwargs) -> dict:
-    """End-point error of estimated flow against ``episode``'s ground truth, on moving pixels.
+def evaluate_estimated_flow(episode: Episode, min_motion: float = 1e-3, estimated: Episode | None = None,
+                            **options) -> dict:
+    """End-point errors of estimated flow against ``episode``'s ground truth, on moving and static pixels.
 
-    Moving pixels: ground truth valid with ``|f| > min_motion`` metres. Both
-    the estimate and the zero-flow baseline are scored on the moving pixels
-    where the estimate is valid (``coverage`` is that share of moving pixels).
+    Moving pixels: ground truth valid with ``|f| > min_motion`` metres; static:
+    valid and not moving. Both the estimate and the zero-flow baseline are
+    scored on the pixels where the estimate is valid (``coverage`` is that
+    share of the moving pixels, ``static_coverage`` of the static ones).
+
+    Args:
+        episode: an episode with ground-truth flow.
+        min_motion: the moving threshold in metres.
+        estimated: the estimate to score (default: :func:`estimate_episode_flow` of ``episode`` with ``options``).
 
     Returns:
-        ``{"epe_estimated_m", "epe_zero_flow_m", "coverage", "moving_pixels"}``.
+        ``{"epe_estimated_m", "epe_zero_flow_m", "coverage", "moving_pixels", "scored_moving",
+        "epe_static_m", "static_coverage", "static_pixels", "scored_static"}``; the EPEs are NaN
+        where nothing is scored.
     """
-    estimated = estimate_episode_flow(episode, **kwargs)
+    if estimated is None:
+        estimated = estimate_episode_flow(episode, **options)
     moving = episode.flow_valid & (np.linalg.norm(episode.flow, axis=-1) > min_motion)
-    scored = moving & estimated.flow_valid
+    static = episode.flow_valid & ~moving
+    scored, scored_static = moving & estimated.flow_valid, static & estimated.flow_valid
     return {"epe_estimated_m": flow_epe(estimated.flow, episode.flow, scored),
             "epe_zero_flow_m": flow_epe(np.zeros_like(episode.flow), episode.flow, scored),
             "coverage": float(scored.sum() / max(int(moving.sum()), 1)),
-            "moving_pixels": int(moving.sum())}
+            "moving_pixels": int(moving.sum()), "scored_moving": int(scored.sum()),
+            "epe_static_m": flow_epe(estimated.flow, episode.flow, scored_static),
+            "static_coverage": float(scored_static.sum() / max(int(static.sum()), 1)),
+            "static_pixels": int(static.sum()), "scored_static": int(scored_static.sum())}

@@ -5,7 +5,7 @@ Layout (the released Language Table data and the official loader)::
     root/{train,val,test}/<episode>/
         rgb.mp4          T+1 frames, H.264
         depth.tiff       (T+1, H, W) uint16 millimetres, 65535 = invalid, one page per frame
-        flow.tiff        (T, H, W, 3) float16 metres, one page per step
+        flow.tiff        (T, H, W, 3) float16 metres, one page per step (pcflow convert: optional)
         annotation.json  {"actions": T rows, "camera_intrinsics": 3x3,
                           "camera_poses": camera-to-world 4x4 (static camera) or T+1 of them}
 
@@ -32,7 +32,13 @@ wrong size, invalid intrinsics or poses) raises
 
 The format has no flow mask and no segmentation: the reader marks flow valid
 where frame t has depth, and segmentation is ``-1`` unless pcflow wrote the
-optional ``segmentation.tiff``. pcflow also writes its extras (body poses,
+optional ``segmentation.tiff``.
+
+**Without flow.** A data set recorded without ``flow.tiff`` is read by
+``pcflow convert`` (``require_flow=False``): its episodes get ``flow_valid``
+all False and ``metadata["flow_source"] = "none"``, unless the conversion
+estimates the flow (``--estimate-flow``). Everywhere else (training straight
+from the folder) the file is required. pcflow also writes its extras (body poses,
 states, metadata) under ``annotation.json["pcflow"]``; the official loader
 ignores both.
 
@@ -248,11 +254,14 @@ class _PaperEpisode:
     """One opened episode folder: annotation parsed, stacks mapped, every array checked against T, H, W;
     the video decoded lazily."""
 
-    def __init__(self, folder: Path, flow_frame: FlowFrame):
-        missing = [name for name in _FILES if not (folder / name).is_file()]
+    def __init__(self, folder: Path, flow_frame: FlowFrame, require_flow: bool = True):
+        missing = [name for name in _FILES if not (folder / name).is_file()
+                   and (require_flow or name != "flow.tiff")]
         if missing:
+            fix = " (data recorded without flow: pcflow convert it into a store, --estimate-flow estimates the flow)" \
+                if missing == ["flow.tiff"] else ""
             raise EpisodeStoreError(f"episode {folder} is missing {missing}: re-copy the episode folder (a paper-"
-                                    f"format episode has {list(_FILES)})", folder)
+                                    f"format episode has {list(_FILES)}){fix}", folder)
         path = folder / "annotation.json"
         annotation = read_json(path, _RECOPY, keys=_ANNOTATION_KEYS, error=EpisodeStoreError)
         self.actions = _annotation_array(path, annotation, "actions", np.float32)
@@ -265,7 +274,7 @@ class _PaperEpisode:
         self.extras = extras if isinstance(extras, dict) else {}
         self.flow_frame = flow_frame
         self.depth = _TiffStack(folder / "depth.tiff")
-        self.flow = _TiffStack(folder / "flow.tiff")
+        self.flow = _TiffStack(folder / "flow.tiff") if (folder / "flow.tiff").is_file() else None
         T = self.actions.shape[0]
         if len(self.depth.shape) != 3:
             _fail(self.depth.path, f"must be a stack of T+1 = {T + 1} (H, W) depth images, got shape {self.depth.shape}")
@@ -273,12 +282,13 @@ class _PaperEpisode:
         layouts = field_layouts(T, H, W)
         what = f"{T} actions in annotation.json, {H}x{W} depth images"
         _check_layout(self.depth.path, "depth", self.depth, layouts["depth"], what)
-        _check_layout(self.flow.path, "flow", self.flow, layouts["flow"], what)
+        if self.flow is not None:
+            _check_layout(self.flow.path, "flow", self.flow, layouts["flow"], what)
         self.float_depth = self.depth.dtype.kind == "f"
         if self.depth.dtype != np.uint16 and not self.float_depth:
             _fail(self.depth.path, f"must hold uint16 millimetres (65535 = invalid) or float metres, got dtype "
                                    f"{self.depth.dtype}", "convert it with pcflow.data.paper.depth_to_mm(metres)")
-        if self.flow.dtype.kind != "f":
+        if self.flow is not None and self.flow.dtype.kind != "f":
             _fail(self.flow.path, f"must hold float scene flow in metres (the format: float16), got dtype "
                                   f"{self.flow.dtype}", "re-write it as float16 metres")
         self.segmentation = None
@@ -350,11 +360,15 @@ class _PaperEpisode:
         check_window_range(self.folder.name, self.actions.shape[0], start, length)
         frames, steps = slice(start, start + length + 1), slice(start, start + length)
         depth = self._depth_metres(frames)
-        flow = self.flow.read(steps).astype(np.float32)
         T_wc = self.T_world_camera[frames]
-        if self.flow_frame == "world":
-            flow = _rotate_flow(flow, T_wc[:-1], to="camera")
-        valid = (depth[:-1] > 0) & np.isfinite(flow).all(axis=-1)
+        if self.flow is None:  # recorded without flow: none of it is known
+            flow = np.zeros((*depth[:-1].shape, 3), np.float32)
+            valid = np.zeros(depth[:-1].shape, bool)
+        else:
+            flow = self.flow.read(steps).astype(np.float32)
+            if self.flow_frame == "world":
+                flow = _rotate_flow(flow, T_wc[:-1], to="camera")
+            valid = (depth[:-1] > 0) & np.isfinite(flow).all(axis=-1)
         return Window(rgb=self.rgb[frames], depth=depth, flow=np.where(valid[..., None], flow, 0.0).astype(np.float32),
                       flow_valid=valid, actions=self.actions[steps], T_world_camera=T_wc,
                       intrinsics=self.intrinsics, episode_id=self.folder.name, start=start)
@@ -365,6 +379,9 @@ class _PaperEpisode:
         segmentation = (self.segmentation.read(slice(None)).astype(np.int32) if self.segmentation is not None
                         else np.full(w.depth.shape, -1, dtype=np.int32))
         path = self.folder / "annotation.json"
+        metadata = dict(self.extras.get("metadata") or {})
+        if self.flow is None:
+            metadata["flow_source"] = "none"
         extra = {}
         for name in ("body_poses", "states"):
             value = self.extras.get(name)
@@ -372,15 +389,18 @@ class _PaperEpisode:
         try:
             return Episode(rgb=w.rgb, depth=w.depth, segmentation=segmentation, flow=w.flow, flow_valid=w.flow_valid,
                            actions=w.actions, intrinsics=self.intrinsics, T_world_camera=w.T_world_camera,
-                           metadata=dict(self.extras.get("metadata") or {}), **extra)
+                           metadata=metadata, **extra)
         except (ValueError, TypeError) as e:
             _fail(path, f"has invalid pcflow extras ({e})", "delete its 'pcflow' entry or re-copy the file", e)
 
 
-def read_paper_episode(folder: str | Path, flow_frame: FlowFrame = "world") -> Episode:
-    """Read one paper-format episode folder as an :class:`Episode` (flow in the camera frame of t)."""
+def read_paper_episode(folder: str | Path, flow_frame: FlowFrame = "world", require_flow: bool = True) -> Episode:
+    """Read one paper-format episode folder as an :class:`Episode` (flow in the camera frame of t).
+
+    ``require_flow=False`` also reads a folder without ``flow.tiff`` (``flow_valid`` all False).
+    """
     _check_flow_frame(flow_frame)
-    return _PaperEpisode(Path(folder), flow_frame).episode()
+    return _PaperEpisode(Path(folder), flow_frame, require_flow).episode()
 
 
 class PaperFormat:
@@ -390,9 +410,11 @@ class PaperFormat:
         root: the folder holding ``train/``, ``val/``, ``test/``.
         flow_frame: the frame of the files' flow (see the module doc).
         cache_size: episodes kept open per process (each holds its decoded video).
+        require_flow: refuse episodes without ``flow.tiff`` (False: read them with no valid flow).
     """
 
-    def __init__(self, root: str | Path, flow_frame: FlowFrame = "world", cache_size: int = 8):
+    def __init__(self, root: str | Path, flow_frame: FlowFrame = "world", cache_size: int = 8,
+                 require_flow: bool = True):
         _check_flow_frame(flow_frame)
         if cache_size < 1:
             raise ValueError(f"cache_size must be >= 1, got {cache_size}")
@@ -401,6 +423,7 @@ class PaperFormat:
             raise EpisodeStoreError(f"{self.root} does not exist")
         self.flow_frame = flow_frame
         self.cache_size = cache_size
+        self.require_flow = require_flow
         self._open: OrderedDict[tuple[str, str], _PaperEpisode] = OrderedDict()
 
     def episode_ids(self, split: str) -> list[str]:
@@ -413,7 +436,7 @@ class PaperFormat:
             return self._open[key]
         if split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-        opened = _PaperEpisode(self.root / split / episode_id, self.flow_frame)
+        opened = _PaperEpisode(self.root / split / episode_id, self.flow_frame, self.require_flow)
         self._open[key] = opened
         if len(self._open) > self.cache_size:
             self._open.popitem(last=False)
