@@ -152,6 +152,7 @@ def collect(
     policy: str = "mixed",
     split_fractions: tuple[float, float, float] = (0.8, 0.1, 0.1),
     start_method: Literal["spawn", "fork", "forkserver"] = "spawn",
+    task_options: dict[str, int | float | str] | None = None,
 ) -> None:
     """Collect episodes into a zarr episode store (resumable: re-run the same command).
 
@@ -169,11 +170,13 @@ def collect(
         policy: the scripted policy of the simulator.
         split_fractions: train, val, test shares.
         start_method: how worker processes start.
+        task_options: fields of the task's config, e.g. ``--task-options num_blocks 1`` for push.
     """
     from pcflow.data.collect import collect as run_collect
 
     report = run_collect(out, task, episodes, num_steps=steps, seed=seed, workers=workers, image_size=image_size,
-                         policy=policy, split_fractions=split_fractions, start_method=start_method)
+                         policy=policy, split_fractions=split_fractions, start_method=start_method,
+                         task_kwargs=task_options)
     print(f"{report.root}: {report.requested} episodes ({report.skipped} already there, {report.collected} "
           f"collected, {report.cleaned_partial} partial removed), {report.transitions_per_second:.1f} transitions/s")
 
