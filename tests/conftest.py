@@ -43,3 +43,22 @@ def random_rigid(rng, scale=1.0) -> torch.Tensor:
     T[:3, :3] = R
     T[:3, 3] = rng.normal(size=3) * scale
     return torch.from_numpy(T)
+
+
+def save_tiny_depth_anything(folder):
+    """Write a tiny metric Depth Anything (a 4-layer DINOv2 backbone, random weights) to ``folder``; returns it.
+
+    Skips the test when transformers is missing.
+    """
+    import pytest
+
+    transformers = pytest.importorskip("transformers")
+    backbone = transformers.Dinov2Config(hidden_size=32, num_hidden_layers=4, num_attention_heads=2,
+                                         intermediate_size=64, image_size=28, patch_size=14,
+                                         out_features=["stage1", "stage2", "stage3", "stage4"],
+                                         reshape_hidden_states=False)
+    config = transformers.DepthAnythingConfig(backbone_config=backbone, neck_hidden_sizes=[8, 16, 32, 32],
+                                              fusion_hidden_size=16, head_hidden_size=8, reassemble_hidden_size=32,
+                                              depth_estimation_type="metric", max_depth=6)
+    transformers.DepthAnythingForDepthEstimation(config).save_pretrained(folder)
+    return folder

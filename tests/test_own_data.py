@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import save_tiny_depth_anything
 from PIL import Image
 
 from pcflow.cli import main
@@ -210,20 +211,12 @@ def test_paper_format_without_flow(tmp_path):
 
 
 def test_depth_from_a_local_model(small, tmp_path):
-    transformers = pytest.importorskip("transformers")
     import torch
 
     from pcflow.models import DepthAnythingEstimator
 
-    backbone = transformers.Dinov2Config(hidden_size=32, num_hidden_layers=4, num_attention_heads=2,
-                                         intermediate_size=64, image_size=28, patch_size=14,
-                                         out_features=["stage1", "stage2", "stage3", "stage4"],
-                                         reshape_hidden_states=False)
-    config = transformers.DepthAnythingConfig(backbone_config=backbone, neck_hidden_sizes=[8, 16, 32, 32],
-                                              fusion_hidden_size=16, head_hidden_size=8, reassemble_hidden_size=32,
-                                              depth_estimation_type="metric", max_depth=6)
     torch.manual_seed(0)
-    transformers.DepthAnythingForDepthEstimation(config).save_pretrained(tmp_path / "da")
+    save_tiny_depth_anything(tmp_path / "da")
     folder = write_recording_episode(tmp_path / "rec" / "ep", small)
     shutil.rmtree(folder / "depth")  # a robot without a depth sensor
     convert(tmp_path / "rec", tmp_path / "store", depth_model=tmp_path / "da", split_fractions=(1, 0, 0),

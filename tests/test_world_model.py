@@ -12,6 +12,8 @@ import torch
 
 pytest.importorskip("diffusers")
 
+from conftest import save_tiny_depth_anything  # noqa: E402
+
 from backbones.pushes import push_batches  # noqa: E402
 from pcflow.models import (  # noqa: E402
     GeneratorConfig,
@@ -323,17 +325,9 @@ def test_stable_diffusion_folder_loads_and_widens_conv_in(batches, tmp_path):
 
 # ------------------------------------------------------------------ optional pieces
 def test_depth_anything_hook_from_local_folder(batches, tmp_path):
-    transformers = pytest.importorskip("transformers")
     from pcflow.models import DepthAnythingEstimator
 
-    backbone = transformers.Dinov2Config(hidden_size=32, num_hidden_layers=4, num_attention_heads=2,
-                                         intermediate_size=64, image_size=28, patch_size=14,
-                                         out_features=["stage1", "stage2", "stage3", "stage4"],
-                                         reshape_hidden_states=False)
-    config = transformers.DepthAnythingConfig(backbone_config=backbone, neck_hidden_sizes=[8, 16, 32, 32],
-                                              fusion_hidden_size=16, head_hidden_size=8, reassemble_hidden_size=32,
-                                              depth_estimation_type="metric", max_depth=6)
-    transformers.DepthAnythingForDepthEstimation(config).save_pretrained(tmp_path / "da")
+    save_tiny_depth_anything(tmp_path / "da")
     with pytest.raises(FileNotFoundError, match="depth model"):
         DepthAnythingEstimator(tmp_path / "missing")
     estimator = DepthAnythingEstimator(tmp_path / "da", max_depth=6.0)
