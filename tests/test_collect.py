@@ -149,3 +149,10 @@ def test_push_task_end_to_end(tmp_path):
     assert len(store) == 2
     episode = store.read_episode(*store.episodes()[0])
     assert episode.rgb.shape == (3, 32, 32, 3) and episode.metadata["task"] == "push"
+    assert episode.metadata["config"]["num_blocks"] == 2  # the task's default
+    main(["collect", "--task", "push", "--episodes", "1", "--out", str(tmp_path / "one"), "--steps", "1",
+          "--image-size", "32", "--task-options", "num_blocks", "1"])
+    one = EpisodeStore(tmp_path / "one")
+    episode = one.read_episode(*one.episodes()[0])
+    assert episode.metadata["config"]["num_blocks"] == 1
+    assert sum(name.startswith("block") for name in episode.metadata["body_names"]) == 1
