@@ -552,6 +552,11 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
                           "(pcflow collect --split-fractions)", config.data)
     action_dim = int(dataset[0].actions.shape[-1])
     model = _build_model(config, source, action_dim).to(device)
+    train_ids = source.episode_ids("train")
+    if model.variant != "vanilla" and all(source.metadata("train", e).get("flow_source") == "none" for e in train_ids):
+        raise PcflowError(f"--data {config.data} holds no scene flow (converted without it: flow_source 'none'), "
+                          f"and the {model.variant} world model learns from flow: convert the recording with "
+                          "pcflow convert --estimate-flow, or train --preset vanilla", config.data)
     parameters = model.trainable_parameters()
     optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
     scheduler = warmup_schedule(optimizer, config.warmup_steps)

@@ -18,6 +18,8 @@ from pcflow.data.paper import PaperFormat, write_paper_episode
 from pcflow.data.raycast import raycast_episode
 from pcflow.data.recording import RecordingFormat, is_recording, read_recording_episode, write_recording_episode
 from pcflow.data.store import EpisodeStore, EpisodeStoreError, assign_splits
+from pcflow.errors import PcflowError
+from pcflow.train import TrainConfig, train
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "data.md"
 
@@ -203,6 +205,10 @@ def test_paper_format_without_flow(tmp_path):
     convert(root, tmp_path / "plain", progress=False)
     plain = EpisodeStore(tmp_path / "plain").read_episode("train", "ep0")
     assert not plain.flow_valid.any() and plain.metadata["flow_source"] == "none"
+    with pytest.raises(PcflowError, match="holds no scene flow .* pcflow convert --estimate-flow"):
+        train(TrainConfig(data=tmp_path / "plain", out=tmp_path / "run", preset="flowdreamer", size="tiny", steps=1,
+                          batch_size=1, progress=False, tensorboard=False))
+    assert not (tmp_path / "run").exists()  # refused before anything was written
     convert(root, tmp_path / "estimated", estimate_flow=True, flow_method="farneback", progress=False)
     estimated = EpisodeStore(tmp_path / "estimated").read_episode("test", "ep1")
     assert estimated.metadata["flow_source"] == "estimated" and estimated.flow_valid.mean() > 0.5
