@@ -185,7 +185,7 @@ class FlowAdvection(PlanningModel):
     segmentation) give the body centroids.
 
     Two corrections keep a learned flow from falling apart over a horizon
-    (measured in docs/results.md, "Visual planning"): each body's predicted
+    (measured in docs/results.md, "Visual planning with the learned stage 1"): each body's predicted
     flow is replaced by the rigid motion that fits it best
     (:func:`~pcflow.flow.fit_segment_motion`), so bodies stay whole and the
     static scene stays put; and the surface a moved body uncovers is filled
