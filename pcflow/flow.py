@@ -91,6 +91,9 @@ def fit_segment_motion(
     check_tensor("points", points, ("P", 3), floating=True)
     check_tensor("flow", flow, points.shape, floating=True)
     check_tensor("segment", segment, (points.shape[0],), dtypes=(torch.int64,))
+    if len(segment) and not (0 <= int(segment.min()) and int(segment.max()) < num_segments):
+        raise ValueError(f"segment values must lie in [0, num_segments={num_segments}), got "
+                         f"[{int(segment.min())}, {int(segment.max())}]")
     dtype = points.dtype
     count = torch.zeros(num_segments, dtype=dtype, device=points.device).index_add_(
         0, segment, torch.ones_like(points[:, 0]))

@@ -110,6 +110,8 @@ def test_segment_motion_recovers_rigid_motions_and_matches_the_reference(rng):
     assert torch.allclose(fitted[small], noisy[small].mean(0).expand(3, 3), atol=1e-12)
     fit = ~small  # the fit averages the noise away
     assert (fitted - rigid)[fit].norm(dim=1).mean() < (noisy - rigid)[fit].norm(dim=1).mean() / 3
+    with pytest.raises(ValueError, match=r"segment values must lie in \[0, num_segments=4\)"):
+        fit_segment_motion(points, noisy, segment, 4)
     translation = fit_segment_motion(points, noisy, segment, 5, rotation=False)
     for s in range(5):
         assert torch.allclose(translation[segment == s], noisy[segment == s].mean(0), atol=1e-12)
