@@ -31,7 +31,7 @@ from typing import Any, Literal
 import numpy as np
 
 from pcflow.data.datasets import TransitionDataset
-from pcflow.data.store import is_store
+from pcflow.data.store import EpisodeStore, is_store
 from pcflow.io import atomic_write_bytes
 from pcflow.jobs.collect import CollectConfig, collect
 from pcflow.jobs.evaluate import (
@@ -136,6 +136,16 @@ def _ensure_data(config: AblationConfig) -> None:
     collect(CollectConfig(out=config.data, task=config.task, episodes=config.episodes, steps=config.episode_steps,
                           seed=0, workers=config.collect_workers, image_size=config.image_size,
                           split_fractions=(0.7, 0.1, 0.2)))
+
+
+def _data_title(data: Path) -> str:
+    """What the runs were trained on, from the store's own record (the task options only say what would have been
+    collected had the store been missing)."""
+    collection = EpisodeStore(data).attrs.get("collection")
+    if not collection:
+        return f"episodes in {data}"
+    size = collection.get("image_size")
+    return f"{collection.get('task')}, {size}x{size}" if size else str(collection.get("task"))
 
 
 def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | None:
@@ -343,7 +353,7 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
                                           for k in ("psnr", "psnr_moving", "ssim")}))
     wall = time.perf_counter() - start
 
-    lines = [f"# Ablation: {config.task}, {config.image_size}x{config.image_size}, {config.steps} steps x batch "
+    lines = [f"# Ablation: {_data_title(config.data)}, {config.steps} steps x batch "
              f"{config.batch_size}, lr {config.lr:g}, model size {config.size}, seeds {list(config.seeds)}\n",
              f"Test split, {next(iter(records.values()))[0]['metrics']['windows']} rollout windows of {config.window} "
              f"steps from one context frame, {config.scheduler.upper()} {config.num_inference_steps} steps. "

@@ -60,6 +60,8 @@ def test_ablation_tables_every_variant_and_resumes(store, tmp_path):
     assert correlation["windows_moving"] == correlation["windows"] > 0 and "psnr_moving" in correlation
     assert summary["copy_context_frame"] == copy_frame_baseline(store, 3)
     table = (tmp_path / "ablation" / "results.md").read_text()
+    # the title names the data trained on, not the task options that would have collected a missing store
+    assert table.startswith("# Ablation: raycast-tabletop, 32x32, 2 steps")
     for row in ("FlowDreamer (n=1)", "Vanilla (n=1)", "Copy the context frame", "reversed flow"):
         assert row in table
     header = next(line for line in table.splitlines() if line.startswith("| Method | PSNR"))
