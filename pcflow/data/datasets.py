@@ -18,6 +18,7 @@ the sample (one chunk per frame in the store, one page per frame in TIFFs).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -163,10 +164,31 @@ class WindowDataset(Dataset):
 
 class TransitionDataset(WindowDataset):
     """Every transition ``(t, t+1)`` of every episode of ``split``; :meth:`collate` gives a
-    :class:`~pcflow.data.batch.TransitionBatch`."""
+    :class:`~pcflow.data.batch.TransitionBatch`.
 
-    def __init__(self, source: EpisodeSource | str | Path, split: str):
+    Args:
+        previous_actions: ``k`` > 0 appends the ``k`` actions before each transition's, most
+            recent first, zeros before the episode's start: actions ``(1, A * (k + 1))``. A
+            robosuite arm under OSC carries its velocity from one step into the next, so one
+            frame and its action do not fix the arm's motion; earlier actions stand in for
+            that velocity.
+    """
+
+    def __init__(self, source: EpisodeSource | str | Path, split: str, previous_actions: int = 0):
+        if previous_actions < 0:
+            raise ValueError(f"previous_actions must be >= 0, got {previous_actions}")
         super().__init__(source, split, length=1, stride=1)
+        self.previous_actions = previous_actions
+
+    def __getitem__(self, i: int) -> Window:
+        window = super().__getitem__(i)
+        if not self.previous_actions:
+            return window
+        episode_id, start = self.index[i]
+        actions = self.source.actions(self.split, episode_id)
+        past = [actions[start - j] if start >= j else np.zeros_like(actions[0])
+                for j in range(1, self.previous_actions + 1)]
+        return dataclasses.replace(window, actions=np.concatenate([window.actions[0], *past])[None])
 
     @staticmethod
     def collate(windows: list[Window]) -> TransitionBatch:

@@ -52,6 +52,20 @@ def test_transitions_pair_the_right_frames(data, fmt):
         assert np.allclose(batch.frame.T_world_camera[i].numpy(), ep.T_world_camera[t])
 
 
+
+@pytest.mark.parametrize("fmt", ["store", "paper"])
+def test_previous_actions_are_the_episodes_own_most_recent_first(data, fmt):
+    root, episodes = data
+    dataset = TransitionDataset(root / fmt, "train", previous_actions=2)
+    batch = dataset.collate([dataset[i] for i in range(len(dataset))])
+    assert batch.actions.shape == (3 * STEPS, 9)
+    for i, (episode_id, t) in enumerate(dataset.index):
+        actions = episodes[episode_id].actions
+        expected = [actions[t - j] if t >= j else np.zeros(3) for j in range(3)]  # this step's, then earlier
+        np.testing.assert_array_equal(batch.actions[i].numpy(), np.concatenate(expected).astype(np.float32))
+    with pytest.raises(ValueError, match="previous_actions must be >= 0"):
+        TransitionDataset(root / fmt, "train", previous_actions=-1)
+
 def test_windows(data):
     root, episodes = data
     dataset = WindowDataset(root / "store", "train", length=2, stride=1)
