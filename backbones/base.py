@@ -35,7 +35,7 @@ import torch
 from torch import nn
 
 from pcflow._checks import check_int, check_tensor
-from pcflow.data.actions import check_action_bounds, normalize_actions
+from pcflow.data.actions import check_action_bounds, network_actions
 from pcflow.data.batch import TransitionBatch
 from pcflow.errors import CheckpointError, file_message
 from pcflow.geometry.frames import RGBDFrame
@@ -103,6 +103,8 @@ class BackboneConfig:
             the plain mean is dominated by the static scene and leaves a long
             plateau where predicting zero is optimal.
         moving_threshold_m: what ``"balanced"`` counts as moving, metres per step.
+        action_history: ``k``, the earlier actions each prediction also sees (``past_actions``;
+            see :mod:`pcflow.data.actions`): the network's action input is ``A * (k + 1)`` wide.
     """
 
     #: the registered name (set by :func:`register_backbone`).
@@ -116,9 +118,11 @@ class BackboneConfig:
     action_high: tuple[float, ...] | None = None
     loss: str = "mse"
     moving_threshold_m: float = 1e-3
+    action_history: int = 0
 
     def __post_init__(self) -> None:
         self.action_dim = check_int("action_dim", self.action_dim)
+        self.action_history = check_int("action_history", self.action_history, minimum=0)
         if not self.flow_scale > 0:
             raise ValueError(f"flow_scale must be > 0, got {self.flow_scale!r}")
         self.action_low, self.action_high = check_action_bounds(self.action_low, self.action_high, self.action_dim)
@@ -131,6 +135,11 @@ class BackboneConfig:
         """A freshly initialised module (seed torch's RNG first for a reproducible init); each backbone's
         config returns its own module class."""
         raise NotImplementedError(f"{type(self).__name__} must implement build()")
+
+    @property
+    def action_input_dim(self) -> int:
+        """Width of the network's action input: the action and its ``action_history`` predecessors."""
+        return self.action_dim * (self.action_history + 1)
 
     def to_dict(self) -> dict[str, Any]:
         """The fields as plain JSON-able values, plus ``"name"``."""
@@ -149,10 +158,12 @@ class FlowBackbone(nn.Module):
         self.config = config
 
     def predict_scaled(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud) -> torch.Tensor:
-        """``(P, 3)`` flow x ``flow_scale`` for ``points`` (already checked against ``frame``)."""
+        """``(P, 3)`` flow x ``flow_scale`` for ``points`` (already checked against ``frame``); ``actions``
+        ``(B, config.action_input_dim)`` as the network sees them (:func:`~pcflow.data.actions.network_actions`)."""
         raise NotImplementedError
 
-    def forward(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud | None = None) -> FlowPrediction:
+    def forward(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud | None = None,
+                past_actions: torch.Tensor | None = None) -> FlowPrediction:
         """Predict per-point flow.
 
         Args:
@@ -161,16 +172,28 @@ class FlowBackbone(nn.Module):
             points: frame t's cloud, camera frame, with ``pixel_idx`` (needed to
                 splat). Default ``frame.to_points()``. Any subset of the frame's
                 pixels (in any order within each cloud) is fine.
+            past_actions: ``(B, k, A)`` the ``k = config.action_history`` actions before
+                ``actions``, oldest first, robot units (None: zeros, at rest); ignored when k = 0.
 
         Returns:
             a :class:`FlowPrediction`, flow in metres.
         """
         points = self.check_inputs(frame, actions, points)
-        actions = normalize_actions(actions, self.config.action_low, self.config.action_high)
+        actions = network_actions(actions, past_actions, self.config.action_history, self.config.action_low,
+                                  self.config.action_high)
         flow = self.predict_scaled(frame, actions, points) / self.config.flow_scale
         points = points.with_attributes(flow=flow)
         image, mask = points.splat("flow")
         return FlowPrediction(points=points, image=image, mask=mask)
+
+    def predict_transitions(self, batch: TransitionBatch, points: PointCloud | None = None) -> FlowPrediction:
+        """:meth:`forward` on a batch's frame, actions and ``past_actions``; a backbone with an action
+        history refuses a batch loaded without one (zeros would silently stand in for every history)."""
+        if self.config.action_history and batch.past_actions is None:
+            k = self.config.action_history
+            raise ValueError(f"this backbone sees the {k} actions before each one, but the batch has no "
+                             f"past_actions: load the data with TransitionDataset(..., action_history={k})")
+        return self(batch.frame, batch.actions, points, past_actions=batch.past_actions)
 
     def check_inputs(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud | None) -> PointCloud:
         """Raise ``ValueError`` on inputs that do not fit together; return the cloud to use."""

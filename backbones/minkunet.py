@@ -184,7 +184,7 @@ class MinkUNet34BFlow(FlowBackbone):
         super().__init__(config)
         ME = import_minkowski()
         P, init, E, eps = config.planes, config.init_dim, config.action_embed_dim, config.norm_eps
-        self.action_mlp = nn.Sequential(nn.Linear(config.action_dim, E), nn.SiLU(), nn.Linear(E, E))
+        self.action_mlp = nn.Sequential(nn.Linear(config.action_input_dim, E), nn.SiLU(), nn.Linear(E, E))
 
         def conv(cin: int, cout: int, kernel: int, stride: int = 1) -> nn.Module:
             return ME.MinkowskiConvolution(cin, cout, kernel_size=kernel, stride=stride, dimension=3)

@@ -47,7 +47,7 @@ def train_backbone(
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(seed)
         history = optimise(list(backbone.parameters()),
-                           lambda batch: {"loss": backbone.loss(backbone(batch.frame, batch.actions), batch)},
+                           lambda batch: {"loss": backbone.loss(backbone.predict_transitions(batch), batch)},
                            batches, steps, device, lr=lr, weight_decay=weight_decay, grad_clip_norm=grad_clip_norm,
                            warmup_steps=warmup_steps, lr_decay=lr_decay, on_step=on_step)
     return [row["loss"] for row in history]
@@ -73,7 +73,7 @@ def evaluate_backbone(backbone: FlowBackbone, batches: Iterable[TransitionBatch]
     squared = zero_squared = 0.0
     for batch in batches:
         batch = batch.to(device)
-        prediction = backbone(batch.frame, batch.actions)
+        prediction = backbone.predict_transitions(batch)
         error, valid = point_errors(prediction, batch)
         target = prediction.flow - error
         errors.update(prediction.flow, target, valid)

@@ -149,7 +149,7 @@ class UNet2DFlow(FlowBackbone):
         super().__init__(config)
         c, E, g = config.base_channels, config.action_embed_dim, config.norm_groups
         widths = [c * m for m in LEVEL_MULTIPLIERS]
-        self.action_mlp = nn.Sequential(nn.Linear(config.action_dim, E), nn.SiLU(), nn.Linear(E, E))
+        self.action_mlp = nn.Sequential(nn.Linear(config.action_input_dim, E), nn.SiLU(), nn.Linear(E, E))
         in_channels = 4 + (3 if config.use_xyz else 0)
         self.down = nn.ModuleList()
         for w in widths:

@@ -66,7 +66,7 @@ def score(backbone, batches: list, groups: torch.Tensor) -> dict[str, dict[str, 
     errors = {"all": FlowErrors(), **{name: FlowErrors() for name in GROUPS}}
     offset = 0
     for batch in batches:
-        prediction = backbone(batch.frame, batch.actions)
+        prediction = backbone.predict_transitions(batch)
         error, valid = point_errors(prediction, batch)
         target = prediction.flow - error
         points = prediction.points
@@ -95,7 +95,7 @@ def main(
     action_normalization: str = "bounds",
     use_xyz: bool = False,
     base_channels: int | None = None,
-    previous_actions: int = 0,
+    action_history: int = 0,
     eval_every: int = 250,
     max_test_transitions: int = 480,
     seed: int = 0,
@@ -114,8 +114,8 @@ def main(
         action_normalization: ``bounds``, ``data`` or ``none`` (see :mod:`pcflow.data.actions`).
         use_xyz: also feed the backbone the camera-frame point map.
         base_channels: the U-Net's first width (None: the ``small`` world model's, 16).
-        previous_actions: also feed the backbone this many earlier actions of the episode
-            (``TransitionDataset(previous_actions=...)``; their bounds are the action's).
+        action_history: also feed the backbone this many earlier actions of the episode
+            (see :mod:`pcflow.data.actions`).
         eval_every: steps between scores on the test transitions.
         max_test_transitions: score at most this many test transitions (in order).
         seed: model initialisation and data order.
@@ -133,24 +133,24 @@ def main(
         collect(CollectConfig(out=data, task=task, episodes=episodes, steps=episode_steps, seed=0,
                               workers=collect_workers, image_size=image_size, split_fractions=(0.8, 0.1, 0.1)))
     source = open_source(data)
-    train_set, test_set = (TransitionDataset(source, split, previous_actions) for split in ("train", "test"))
+    train_set, test_set = (TransitionDataset(source, split, action_history) for split in ("train", "test"))
     test_set.index = test_set.index[:max_test_transitions]
     groups = _group_maps(source, "test", test_set)
     test_batches = [test_set.collate([test_set[j] for j in range(i, min(i + 32, len(test_set)))])
                     for i in range(0, len(test_set), 32)]
-    low, high = (np.tile(bound, previous_actions + 1).tolist() if bound is not None else None
-                 for bound in action_bounds(source, "train", action_normalization))
+    low, high = action_bounds(source, "train", action_normalization)
 
     stage1 = world_model_config("flowdreamer", "small")
     options = {**stage1.backbone_options, **({} if base_channels is None else {"base_channels": base_channels})}
     torch.manual_seed(seed)
     backbone = make_backbone(stage1.backbone, stage1.backbone_preset, action_dim=int(train_set[0].actions.shape[-1]),
-                             action_low=low, action_high=high, loss=loss, use_xyz=use_xyz, **options)
+                             action_low=low, action_high=high, loss=loss, use_xyz=use_xyz,
+                             action_history=action_history, **options)
     loader = DataLoader(train_set, batch_size=batch_size, shuffle=True, drop_last=True, collate_fn=train_set.collate,
                         generator=torch.Generator().manual_seed(seed))
     print(f"stage 1 on {data}: {len(train_set)} train / {len(test_set)} test transitions, {steps} steps x batch "
           f"{batch_size}, lr {lr:g} (warm-up {warmup_steps}, {lr_decay}), loss {loss}, actions {action_normalization}, "
-          f"use_xyz {use_xyz}, previous actions {previous_actions}, {backbone.num_parameters() / 1e6:.2f} M parameters, seed {seed}")
+          f"use_xyz {use_xyz}, action history {action_history}, {backbone.num_parameters() / 1e6:.2f} M parameters, seed {seed}")
     print("| step | s | moving EPE mm (all) | / zero | pusher / zero | blocks / zero | static EPE mm |")
     print("|---:|---:|---:|---:|---:|---:|---:|")
     curve, start = [], time.perf_counter()
@@ -173,7 +173,7 @@ def main(
                           "warmup_steps": warmup_steps, "lr_decay": lr_decay, "loss": loss,
                           "action_normalization": action_normalization,
                           "use_xyz": use_xyz, "base_channels": options["base_channels"],
-                          "previous_actions": previous_actions, "seed": seed,
+                          "action_history": action_history, "seed": seed,
                           "zero_flow_epe_moving_mm": 1e3 * final["all_zero_flow_epe_moving_m"]},
               "curve": curve}
     if out is not None:

@@ -31,6 +31,7 @@ import torch
 
 from pcflow._checks import check_int
 from pcflow._optional import require
+from pcflow.data.actions import previous_actions
 from pcflow.data.datasets import open_source
 from pcflow.data.episode import Episode
 from pcflow.data.store import SPLITS
@@ -304,7 +305,8 @@ class TrainingView(FlowViewer):
         """Predict and show sample 0 of ``batch`` (a ``TransitionBatch``); returns what is shown."""
         sample = batch.frame[0].to("cpu")
         prediction = model.predict(batch.frame[0], batch.actions[:1], seed=self.seed,
-                                   num_inference_steps=self.num_inference_steps)
+                                   num_inference_steps=self.num_inference_steps,
+                                   past_actions=None if batch.past_actions is None else batch.past_actions[:1])
         shown = flow_frame_from_rgbd(sample, gt_flow=batch.flow[:1].cpu(), pred_flow=prediction.flow.cpu(),
                                      flow_valid=batch.flow_valid[:1].cpu())
         self.update(shown)
@@ -328,7 +330,9 @@ def world_model_predictor(model, seed: int = 0, num_inference_steps: int | None 
             frame = RGBDFrame.from_numpy(episode.rgb[t], episode.depth[t], episode.intrinsics,
                                          T_world_camera=episode.T_world_camera[t])
             actions = torch.from_numpy(episode.actions[t : t + 1])
-            next_rgb, flow, _ = model.predict(frame, actions, seed=seed + t, num_inference_steps=num_inference_steps)
+            past = torch.from_numpy(previous_actions(episode.actions, t, model.config.action_history))[None]
+            next_rgb, flow, _ = model.predict(frame, actions, seed=seed + t, num_inference_steps=num_inference_steps,
+                                              past_actions=past)
             if len(cache) > 256:  # bound the memory of a long browsing session
                 cache.clear()
             cache[key] = StepPrediction(

@@ -20,6 +20,16 @@ Where the bounds come from (:func:`action_bounds`):
 * ``"none"``: no normalisation (actions reach the networks raw, as in the
   official FlowDreamer code; checkpoints written before normalisation existed
   load this way).
+
+Action history (``action_history = k`` in a backbone's or world model's
+config): each prediction also sees the ``k`` actions before its own, oldest
+first, zeros before an episode's start (:func:`previous_actions`). A robosuite
+arm under OSC carries its velocity from one step into the next, so one frame
+and its action do not fix the arm's motion (measured on ``robosuite-push``:
+a linear fit of the end-effector's step from the action explains 79 % of its
+variance, 89 % with the previous action too); the previous actions stand in
+for that velocity. Rollouts and planners move the history along
+(:func:`push_action`).
 """
 
 from __future__ import annotations
@@ -31,7 +41,10 @@ from typing import Literal
 import numpy as np
 import torch
 
-__all__ = ["ACTION_NORMALIZATION", "action_bounds", "check_action_bounds", "normalize_actions"]
+from pcflow._checks import check_tensor
+
+__all__ = ["ACTION_NORMALIZATION", "action_bounds", "check_action_bounds", "normalize_actions", "network_actions",
+           "previous_actions", "push_action"]
 
 ACTION_NORMALIZATION = ("bounds", "data", "none")
 
@@ -70,6 +83,41 @@ def normalize_actions(actions: torch.Tensor, low: Sequence[float] | None,
     low_t = torch.as_tensor(low, dtype=actions.dtype, device=actions.device)
     high_t = torch.as_tensor(high, dtype=actions.dtype, device=actions.device)
     return (actions - low_t) * (2.0 / (high_t - low_t)) - 1.0
+
+
+def network_actions(actions: torch.Tensor, past_actions: torch.Tensor | None, action_history: int,
+                    low: Sequence[float] | None, high: Sequence[float] | None) -> torch.Tensor:
+    """What a network's action input sees: ``(B, A * (k + 1))``, the normalised action, then its ``k``
+    predecessors oldest first (``past_actions`` ``(B, k, A)`` in the robot's units; None: zeros, the robot
+    at rest as at an episode's start)."""
+    current = normalize_actions(actions, low, high)
+    if not action_history:
+        return current
+    B, A = actions.shape
+    if past_actions is None:
+        past_actions = torch.zeros(B, action_history, A, dtype=actions.dtype, device=actions.device)
+    check_tensor("past_actions", past_actions, (B, action_history, A), floating=True)
+    past = normalize_actions(past_actions.to(actions), low, high)
+    return torch.cat([current, past.flatten(1)], dim=1)
+
+
+def previous_actions(actions: np.ndarray, start: int, k: int) -> np.ndarray:
+    """``(k, A)`` the ``k`` actions of ``actions`` ``(T, A)`` before step ``start``, oldest first, zeros
+    where they would precede the episode's start (the robot at rest)."""
+    if k < 0 or start < 0:
+        raise ValueError(f"k and start must be >= 0, got {k} and {start}")
+    out = np.zeros((k, actions.shape[-1]), dtype=actions.dtype)
+    seen = actions[max(0, start - k):start]
+    if len(seen):
+        out[k - len(seen):] = seen
+    return out
+
+
+def push_action(history: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """The history ``(B, k, A)`` one step on: ``action`` ``(B, A)`` appended, the oldest dropped (k = 0: unchanged)."""
+    if history.shape[1] == 0:
+        return history
+    return torch.cat([history[:, 1:], action[:, None].to(history)], dim=1)
 
 
 def action_bounds(source, split: str = "train",

@@ -23,6 +23,8 @@ class TransitionBatch:
             t's pixels, metres, camera frame of t.
         flow_valid: ``(B, 1, H, W)`` bool, where ``flow`` is known.
         next_frame: frame t+1.
+        past_actions: ``(B, k, A)`` the ``k`` actions before ``actions``, oldest first (zeros before an
+            episode's start), for models with an action history; None: not loaded.
     """
 
     frame: RGBDFrame
@@ -30,10 +32,13 @@ class TransitionBatch:
     flow: torch.Tensor
     flow_valid: torch.Tensor
     next_frame: RGBDFrame
+    past_actions: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         B, H, W = self.frame.batch_size, self.frame.height, self.frame.width
         check_tensor("actions", self.actions, (B, None), floating=True)
+        if self.past_actions is not None:
+            check_tensor("past_actions", self.past_actions, (B, None, self.actions.shape[1]), floating=True)
         check_tensor("flow", self.flow, (B, 3, H, W), floating=True)
         check_tensor("flow_valid", self.flow_valid, (B, 1, H, W), dtypes=(torch.bool,))
         if (self.next_frame.batch_size, self.next_frame.height, self.next_frame.width) != (B, H, W):
@@ -48,8 +53,10 @@ class TransitionBatch:
         if isinstance(index, int):
             index = slice(index, index + 1 if index != -1 else None)
         return TransitionBatch(self.frame[index], self.actions[index], self.flow[index], self.flow_valid[index],
-                               self.next_frame[index])
+                               self.next_frame[index],
+                               None if self.past_actions is None else self.past_actions[index])
 
     def to(self, device) -> TransitionBatch:
         return TransitionBatch(self.frame.to(device), self.actions.to(device), self.flow.to(device),
-                               self.flow_valid.to(device), self.next_frame.to(device))
+                               self.flow_valid.to(device), self.next_frame.to(device),
+                               None if self.past_actions is None else self.past_actions.to(device))

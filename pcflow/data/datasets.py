@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from pcflow.data.actions import previous_actions
 from pcflow.data.batch import TransitionBatch
 from pcflow.data.paper import PaperFormat, is_paper_format
 from pcflow.data.store import SPLITS, EpisodeStore, EpisodeStoreError, is_store
@@ -64,6 +65,7 @@ class WindowBatch:
         T_world_camera: ``(B, L+1, 4, 4)`` float32.
         intrinsics: one camera, or a tuple of ``B``.
         episode_ids, starts: where each window comes from.
+        past_actions: ``(B, k, A)`` the ``k`` actions before each window, oldest first, or None.
     """
 
     rgb: torch.Tensor
@@ -75,6 +77,7 @@ class WindowBatch:
     intrinsics: CameraIntrinsics | tuple[CameraIntrinsics, ...]
     episode_ids: list[str]
     starts: list[int]
+    past_actions: torch.Tensor | None = None
 
     @property
     def length(self) -> int:
@@ -88,8 +91,12 @@ class WindowBatch:
         """Step ``step`` (0 .. L-1) of every window as a :class:`TransitionBatch`."""
         if not 0 <= step < self.length:
             raise ValueError(f"step must lie in [0, {self.length}), got {step}")
+        past = None
+        if self.past_actions is not None:  # the window's own earlier steps move into the history
+            k = self.past_actions.shape[1]
+            past = torch.cat([self.past_actions, self.actions[:, :step]], dim=1)[:, -k:] if k else self.past_actions
         return TransitionBatch(self.frame(step), self.actions[:, step], self.flow[:, step],
-                               self.flow_valid[:, step], self.frame(step + 1))
+                               self.flow_valid[:, step], self.frame(step + 1), past)
 
 
 def collate_windows(windows: list[Window]) -> WindowBatch:
@@ -109,7 +116,8 @@ def collate_windows(windows: list[Window]) -> WindowBatch:
     return WindowBatch(rgb=rgb, depth=stack("depth")[:, :, None], flow=stack("flow").permute(0, 1, 4, 2, 3),
                        flow_valid=stack("flow_valid")[:, :, None], actions=stack("actions"),
                        T_world_camera=stack("T_world_camera").float(), intrinsics=intrinsics,
-                       episode_ids=[w.episode_id for w in windows], starts=[w.start for w in windows])
+                       episode_ids=[w.episode_id for w in windows], starts=[w.start for w in windows],
+                       past_actions=None if any(w.past_actions is None for w in windows) else stack("past_actions"))
 
 
 def collate_transitions(windows: list[Window]) -> TransitionBatch:
@@ -129,13 +137,18 @@ class WindowDataset(Dataset):
         length: transitions per window (``L``; ``L + 1`` frames).
         stride: steps between window starts (``length`` for non-overlapping
             windows, as the paper's rollouts; 1 for every start).
+        action_history: ``k`` > 0 also loads the ``k`` actions before each window
+            (``Window.past_actions``; see :mod:`pcflow.data.actions`).
 
     Episodes shorter than ``length`` contribute no windows. Items are
     :class:`~pcflow.data.window.Window` (numpy); batch them with
     :meth:`collate`.
     """
 
-    def __init__(self, source: EpisodeSource | str | Path, split: str, length: int, stride: int = 1):
+    def __init__(self, source: EpisodeSource | str | Path, split: str, length: int, stride: int = 1,
+                 action_history: int = 0):
+        if action_history < 0:
+            raise ValueError(f"action_history must be >= 0, got {action_history}")
         if split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
         if length < 1:
@@ -143,7 +156,7 @@ class WindowDataset(Dataset):
         if stride < 1:
             raise ValueError(f"stride must be >= 1, got {stride}")
         self.source = open_source(source) if isinstance(source, (str, Path)) else source
-        self.split, self.length, self.stride = split, length, stride
+        self.split, self.length, self.stride, self.action_history = split, length, stride, action_history
         index = []
         for episode_id in self.source.episode_ids(split):
             steps = self.source.num_steps(split, episode_id)
@@ -155,7 +168,11 @@ class WindowDataset(Dataset):
 
     def __getitem__(self, i: int) -> Window:
         episode_id, start = self.index[i]
-        return self.source.read_window(self.split, episode_id, start, self.length)
+        window = self.source.read_window(self.split, episode_id, start, self.length)
+        if not self.action_history:
+            return window
+        past = previous_actions(self.source.actions(self.split, episode_id), start, self.action_history)
+        return dataclasses.replace(window, past_actions=past)
 
     @staticmethod
     def collate(windows: list[Window]) -> WindowBatch:
@@ -164,32 +181,10 @@ class WindowDataset(Dataset):
 
 class TransitionDataset(WindowDataset):
     """Every transition ``(t, t+1)`` of every episode of ``split``; :meth:`collate` gives a
-    :class:`~pcflow.data.batch.TransitionBatch`.
+    :class:`~pcflow.data.batch.TransitionBatch` (with ``past_actions`` when ``action_history`` > 0)."""
 
-    Args:
-        previous_actions: ``k`` > 0 appends the ``k`` actions before each transition's, most
-            recent first, zeros before the episode's start: actions ``(1, A * (k + 1))``. A
-            robosuite arm under OSC carries its velocity from one step into the next, so one
-            frame and its action do not fix the arm's motion; earlier actions stand in for
-            that velocity.
-    """
-
-    def __init__(self, source: EpisodeSource | str | Path, split: str, previous_actions: int = 0):
-        if previous_actions < 0:
-            raise ValueError(f"previous_actions must be >= 0, got {previous_actions}")
-        super().__init__(source, split, length=1, stride=1)
-        self.previous_actions = previous_actions
-
-    def __getitem__(self, i: int) -> Window:
-        window = super().__getitem__(i)
-        if not self.previous_actions:
-            return window
-        episode_id, start = self.index[i]
-        actions = self.source.actions(self.split, episode_id)
-        past = [actions[start - j] if start >= j else np.zeros_like(actions[0])
-                for j in range(1, self.previous_actions + 1)]
-        return dataclasses.replace(window, actions=np.concatenate([window.actions[0], *past])[None])
-
+    def __init__(self, source: EpisodeSource | str | Path, split: str, action_history: int = 0):
+        super().__init__(source, split, length=1, stride=1, action_history=action_history)
     @staticmethod
     def collate(windows: list[Window]) -> TransitionBatch:
         return collate_transitions(windows)

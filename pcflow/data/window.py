@@ -31,6 +31,8 @@ class Window:
         T_world_camera: ``(L+1, 4, 4)`` float64 camera-to-world poses.
         intrinsics: the episode's camera.
         episode_id, start: where the window comes from.
+        past_actions: ``(k, A)`` float32 the ``k`` actions before ``start``, oldest first, zeros before
+            the episode's start (:func:`~pcflow.data.actions.previous_actions`); None when not asked for.
     """
 
     rgb: np.ndarray
@@ -42,6 +44,7 @@ class Window:
     intrinsics: CameraIntrinsics
     episode_id: str
     start: int
+    past_actions: np.ndarray | None = None
 
     @property
     def length(self) -> int:

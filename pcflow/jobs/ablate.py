@@ -70,6 +70,7 @@ class AblationConfig:
         batch_size: samples per step.
         lr: AdamW learning rate (above the paper's 1e-4 because a CPU budget is a few thousand steps).
         warmup_steps: linear learning-rate warm-up.
+        action_history: the earlier actions both stages also see (``pcflow train --action-history``).
         time_budget_s: also cap each run's training at this many seconds (0: steps only), to
             compare variants at equal wall-clock as well as at equal steps.
         context_noise_max, context_noise_sample: stage 2's context-frame noise augmentation
@@ -101,6 +102,7 @@ class AblationConfig:
     batch_size: int = 8
     lr: float = 1e-3
     warmup_steps: int = 100
+    action_history: int = 0
     time_budget_s: float = 0.0
     context_noise_max: float = 0.0
     context_noise_sample: float = 0.0
@@ -162,6 +164,7 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
     result = train(TrainConfig(data=config.data, out=run, preset=variant, size=config.size, steps=config.steps,
                                batch_size=config.batch_size, lr=config.lr, stage1_steps=config.stage1_steps, seed=seed,
                                warmup_steps=config.warmup_steps, time_budget_s=config.time_budget_s,
+                               action_history=config.action_history,
                                context_noise_max=config.context_noise_max,
                                context_noise_sample=config.context_noise_sample,
                                checkpoint_every=max(1, config.steps // 4), log_every=max(1, config.steps // 20),
@@ -190,7 +193,7 @@ def _learning_curve(config: AblationConfig, seed: int):
     rows: list[dict[str, Any]] = []
     if not config.curve_points:
         return rows, None
-    held_out = TransitionDataset(config.data, "val")
+    held_out = TransitionDataset(config.data, "val", action_history=config.action_history)
     if len(held_out) == 0:
         raise ValueError(f"{config.data} has no val transitions for the learning curves (set curve_points=0)")
     # spread over every val episode, not the first one or two

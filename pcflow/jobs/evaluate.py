@@ -145,14 +145,17 @@ def rollout_windows(model, windows, seed: int, num_inference_steps: int | None =
                     scheduler: str | None = None, reverse_flow: bool = False):
     """Roll a :class:`~pcflow.data.datasets.WindowBatch` out from its first frame only.
 
-    The model sees frame 0 (RGB, depth, camera) and the ``L`` actions; frames
+    The model sees frame 0 (RGB, depth, camera), the ``L`` actions (and the window's
+    ``past_actions``, for a model with an action history); frames
     ``1 .. L`` are never passed, except that ``gtflow`` is given the
     ground-truth flows. Returns the :class:`~pcflow.models.Rollout`.
     """
     device = model.device
     flows = (windows.flow * windows.flow_valid).to(device) if model.spec.gt_flow else None
+    past = None if windows.past_actions is None else windows.past_actions.to(device)
     return model.rollout(windows.frame(0).to(device), windows.actions.to(device), seed=seed, flows=flows,
-                         num_inference_steps=num_inference_steps, scheduler=scheduler, reverse_flow=reverse_flow)
+                         num_inference_steps=num_inference_steps, scheduler=scheduler, reverse_flow=reverse_flow,
+                         past_actions=past)
 
 
 def _format(value: float | None, fmt: str, spread: float | None = None) -> str:
@@ -290,7 +293,8 @@ def score_next_frame(model, batch, seed: int = 0, num_inference_steps: int | Non
     batch = batch.to(device)
     flow = batch.flow * batch.flow_valid if model.spec.gt_flow else None
     prediction = model.predict(batch.frame, batch.actions, seed=seed, flow=flow,
-                               num_inference_steps=num_inference_steps, scheduler=scheduler)
+                               num_inference_steps=num_inference_steps, scheduler=scheduler,
+                               past_actions=batch.past_actions)
     valid = batch.flow_valid & (batch.frame.depth > 0)
     regions = moving_region(batch.frame.rgb, batch.next_frame.rgb, batch.flow, valid)[:, None]
     gt = batch.next_frame.rgb[:, None]
@@ -352,7 +356,8 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     if model is None:
         model = load_checkpoint_model(config.ckpt, device)
     model = model.to(device).eval()
-    dataset = WindowDataset(open_source(config.data), config.split, length=config.window, stride=config.window)
+    dataset = WindowDataset(open_source(config.data), config.split, length=config.window, stride=config.window,
+                            action_history=model.config.action_history)
     count = len(dataset) if not config.max_windows else min(config.max_windows, len(dataset))
     if count == 0:
         raise ValueError(f"no {config.split} episode of {config.data} has {config.window} steps: "

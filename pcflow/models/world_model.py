@@ -49,7 +49,7 @@ from torch import nn
 
 from backbones import make_backbone, point_errors, train_backbone
 from pcflow._checks import check_int, check_tensor
-from pcflow.data.actions import check_action_bounds, normalize_actions
+from pcflow.data.actions import check_action_bounds, network_actions, push_action
 from pcflow.data.batch import TransitionBatch
 from pcflow.errors import CheckpointError, file_message
 from pcflow.geometry.depth import geometric_next_depth
@@ -94,6 +94,9 @@ class WorldModelConfig:
         action_low, action_high: ``A`` floats each: actions in ``[low, high]``
             reach both stages as ``[-1, 1]`` (None: raw, the official code's
             behaviour and that of checkpoints written before this option).
+        action_history: ``k``, the earlier actions both stages also see (``past_actions``,
+            oldest first; :mod:`pcflow.data.actions`). 0, the paper's set-up, for every
+            built-in preset; checkpoints written before this option load with 0.
     """
 
     variant: VariantName = "flowdreamer"
@@ -110,6 +113,7 @@ class WorldModelConfig:
     depth_fill_iterations: int = 2
     action_low: tuple[float, ...] | None = None
     action_high: tuple[float, ...] | None = None
+    action_history: int = 0
 
     def __post_init__(self) -> None:
         if isinstance(self.generator, dict):
@@ -117,9 +121,11 @@ class WorldModelConfig:
         variant = get_variant(self.variant)
         self.action_dim = check_int("action_dim", self.action_dim)
         self.action_low, self.action_high = check_action_bounds(self.action_low, self.action_high, self.action_dim)
-        if {"action_low", "action_high"} & set(self.backbone_options):
-            raise ValueError("set action_low/action_high on the world model, not in backbone_options: "
-                             "both stages take the world model's bounds")
+        self.action_history = check_int("action_history", self.action_history, minimum=0)
+        shared = sorted({"action_low", "action_high", "action_history"} & set(self.backbone_options))
+        if shared:
+            raise ValueError(f"set {'/'.join(shared)} on the world model, not in backbone_options: "
+                             "both stages take the world model's")
         if (self.backbone is None) == variant.has_backbone:
             need = "needs a backbone" if variant.has_backbone else "has no flow backbone (set backbone=None)"
             raise ValueError(f"variant {self.variant!r} {need}")
@@ -300,10 +306,11 @@ class WorldModel(nn.Module):
         if self.spec.has_backbone:
             self.backbone = make_backbone(config.backbone, config.backbone_preset, action_dim=config.action_dim,
                                           action_low=config.action_low, action_high=config.action_high,
-                                          **config.backbone_options)
+                                          action_history=config.action_history, **config.backbone_options)
         else:
             self.backbone = None
-        self.generator = config.generator.build(config.action_dim, use_flow=self.spec.uses_flow)
+        self.generator = config.generator.build(config.action_dim * (config.action_history + 1),
+                                                use_flow=self.spec.uses_flow)
         if self.frozen_stage1:
             self.backbone.requires_grad_(False)
         # a learned next-depth model is external (its own weights and path), so it is kept out of the
@@ -343,16 +350,21 @@ class WorldModel(nn.Module):
         """Use ``estimator(rgb (B,3,H,W)) -> depth (B,1,H,W)`` for the next depth instead of geometry (None: geometric)."""
         self.__dict__["depth_estimator"] = estimator
 
-    def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
-        """``(..., A)`` robot-unit actions as stage 2 sees them (``[-1, 1]`` at the config's bounds; the
-        backbone applies the same map itself)."""
-        return normalize_actions(actions, self.config.action_low, self.config.action_high)
+    def normalize_actions(self, actions: torch.Tensor, past_actions: torch.Tensor | None = None) -> torch.Tensor:
+        """``(B, A)`` robot-unit actions (and their ``(B, k, A)`` history) as stage 2 sees them: ``[-1, 1]`` at
+        the config's bounds, the history appended (:func:`~pcflow.data.actions.network_actions`; the backbone
+        applies the same map itself)."""
+        return network_actions(actions, past_actions, self.config.action_history, self.config.action_low,
+                               self.config.action_high)
 
     # ------------------------------------------------------------------ checks
-    def _check(self, frame: RGBDFrame, actions: torch.Tensor) -> None:
+    def _check(self, frame: RGBDFrame, actions: torch.Tensor, past_actions: torch.Tensor | None = None) -> None:
         if not isinstance(frame, RGBDFrame):
             raise ValueError(f"frame must be an RGBDFrame, got {type(frame).__name__}")
-        check_tensor("actions", actions, (frame.batch_size, self.config.action_dim), floating=True)
+        B, A, k = frame.batch_size, self.config.action_dim, self.config.action_history
+        check_tensor("actions", actions, (B, A), floating=True)
+        if past_actions is not None and k:
+            check_tensor("past_actions", past_actions, (B, k, A), floating=True)
 
     def _flow_argument(self, frame: RGBDFrame, flow: torch.Tensor | None) -> None:
         if flow is not None:
@@ -363,12 +375,12 @@ class WorldModel(nn.Module):
             raise ValueError(f"the {self.variant} world model is fed ground-truth flow: pass flow= (B, 3, H, W)")
 
     # -------------------------------------------------------------- stage 1
-    def _stage1(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud):
+    def _stage1(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud, past_actions: torch.Tensor | None):
         """Backbone prediction; no autograd graph for SepTrain's frozen stage 1."""
         if self.frozen_stage1:
             with torch.no_grad():
-                return self.backbone(frame, actions, points)
-        return self.backbone(frame, actions, points)
+                return self.backbone(frame, actions, points, past_actions=past_actions)
+        return self.backbone(frame, actions, points, past_actions=past_actions)
 
     # ------------------------------------------------------------- training
     def training_step(self, batch: TransitionBatch, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
@@ -385,10 +397,14 @@ class WorldModel(nn.Module):
         if not isinstance(batch, TransitionBatch):
             raise ValueError(f"batch must be a TransitionBatch, got {type(batch).__name__}")
         frame = batch.frame
-        self._check(frame, batch.actions)
+        self._check(frame, batch.actions, batch.past_actions)
+        if self.config.action_history and batch.past_actions is None:
+            k = self.config.action_history
+            raise ValueError(f"this world model sees the {k} actions before each one, but the batch has no "
+                             f"past_actions: load the data with TransitionDataset(..., action_history={k})")
         losses: dict[str, torch.Tensor] = {}
         if self.backbone is not None:
-            prediction = self._stage1(frame, batch.actions, frame.to_points(with_colors=False))
+            prediction = self._stage1(frame, batch.actions, frame.to_points(with_colors=False), batch.past_actions)
             flow = prediction.image
             losses["flow"] = self.backbone.loss(prediction, batch)
             losses.update(_moving_point_errors(prediction, batch, self.backbone.config.moving_threshold_m))
@@ -399,7 +415,7 @@ class WorldModel(nn.Module):
         latent = self.generator.latent
         z_t, z_next = latent.encode(frame.rgb), latent.encode(batch.next_frame.rgb)
         losses["diffusion"] = self.generator.loss(z_next, z_t, frame.depth, flow,
-                                                  self.normalize_actions(batch.actions), generator)
+                                                  self.normalize_actions(batch.actions, batch.past_actions), generator)
         losses["loss"] = losses["diffusion"]
         if self.spec.joint:
             losses["loss"] = losses["diffusion"] + self.config.alpha * losses["flow"]
@@ -423,11 +439,13 @@ class WorldModel(nn.Module):
     def predict(self, frame: RGBDFrame, actions: torch.Tensor, *, seed: int | None = None,
                 generator: torch.Generator | None = None, num_inference_steps: int | None = None,
                 scheduler: str | None = None, flow: torch.Tensor | None = None,
-                reverse_flow: bool = False) -> Prediction:
+                reverse_flow: bool = False, past_actions: torch.Tensor | None = None) -> Prediction:
         """Predict frame t+1 for ``actions`` ``(B, A)``.
 
         Args:
             frame: frame t, ``B`` samples.
+            past_actions: ``(B, k, A)`` the ``k = config.action_history`` actions before ``actions``,
+                oldest first, robot units (None: zeros, the robot at rest); ignored when k = 0.
             seed / generator: the sampling noise (same seed -> same sample); neither: torch's global RNG.
             num_inference_steps, scheduler: override the config's sampler.
             flow: ``(B, 3, H, W)`` metres, fed to stage 2 instead of stage 1's
@@ -435,32 +453,33 @@ class WorldModel(nn.Module):
             reverse_flow: feed stage 2 ``-flow`` (the paper's analysis); the
                 next depth still follows the forward flow.
         """
-        self._check(frame, actions)
+        self._check(frame, actions, past_actions)
         self._flow_argument(frame, flow)
         rng = _rng(frame.device, seed, generator)
         was_training = self.training
         self.eval()
         try:
-            return self._predict(frame, actions.to(frame.rgb), rng, num_inference_steps or self.config.num_inference_steps,
+            return self._predict(frame, actions.to(frame.rgb), past_actions, rng,
+                                 num_inference_steps or self.config.num_inference_steps,
                                  scheduler or self.config.scheduler, flow, reverse_flow)
         finally:
             self.train(was_training)
 
-    def _predict(self, frame, actions, rng, steps, scheduler, flow, reverse_flow) -> Prediction:
+    def _predict(self, frame, actions, past_actions, rng, steps, scheduler, flow, reverse_flow) -> Prediction:
         B, H, W = frame.batch_size, frame.height, frame.width
         points = frame.to_points(with_colors=False)
         if flow is not None:
             flow_image = flow * frame.valid_mask
             point_flow = flow.reshape(B, 3, H * W)[points.batch_idx, :, points.pixel_idx]
         elif self.backbone is not None:
-            prediction = self.backbone(frame, actions, points)
+            prediction = self.backbone(frame, actions, points, past_actions=past_actions)
             flow_image, point_flow = prediction.image, prediction.flow
         else:
             flow_image, point_flow = None, None
         stage2_flow = -flow_image if (reverse_flow and flow_image is not None) else flow_image
         latent = self.generator.latent
         z_t = latent.encode(frame.rgb)
-        z_next = self.generator.sample(z_t, frame.depth, stage2_flow, self.normalize_actions(actions), steps,
+        z_next = self.generator.sample(z_t, frame.depth, stage2_flow, self.normalize_actions(actions, past_actions), steps,
                                        scheduler, rng)
         next_rgb = latent.decode(z_next)
         estimator = self.__dict__["depth_estimator"]
@@ -479,13 +498,14 @@ class WorldModel(nn.Module):
     def rollout(self, frame0: RGBDFrame, actions: torch.Tensor, *, seed: int | None = None,
                 generator: torch.Generator | None = None, flows: torch.Tensor | None = None,
                 num_inference_steps: int | None = None, scheduler: str | None = None,
-                reverse_flow: bool = False) -> Rollout:
+                reverse_flow: bool = False, past_actions: torch.Tensor | None = None) -> Rollout:
         """Autoregressive rollout from one context frame for ``actions`` ``(B, T, A)``.
 
         Each predicted RGB and next depth become the next step's frame (same
         camera). ``flows`` ``(B, T, 3, H, W)`` replaces stage 1 at every step
         (required for ``gtflow``). One random stream drives all steps, so a
-        seed fixes the whole rollout.
+        seed fixes the whole rollout. ``past_actions`` ``(B, k, A)``: the actions
+        before ``actions[:, 0]`` (None: zeros); each step's action then joins the history.
         """
         if not isinstance(frame0, RGBDFrame):
             raise ValueError(f"frame0 must be an RGBDFrame, got {type(frame0).__name__}")
@@ -494,10 +514,17 @@ class WorldModel(nn.Module):
         if flows is not None:
             check_tensor("flows", flows, (frame0.batch_size, T, 3, frame0.height, frame0.width), floating=True)
         rng = _rng(frame0.device, seed, generator)
+        B, A, k = frame0.batch_size, self.config.action_dim, self.config.action_history
+        history = torch.zeros(B, k, A, dtype=actions.dtype, device=actions.device)
+        if past_actions is not None and k:
+            check_tensor("past_actions", past_actions, (B, k, A), floating=True)
+            history = past_actions.to(actions)
         frame, rgb, out_flows, depths = frame0, [], [], []
         for t in range(T):
             step = self.predict(frame, actions[:, t], generator=rng, flow=None if flows is None else flows[:, t],
-                                num_inference_steps=num_inference_steps, scheduler=scheduler, reverse_flow=reverse_flow)
+                                num_inference_steps=num_inference_steps, scheduler=scheduler, reverse_flow=reverse_flow,
+                                past_actions=history)
+            history = push_action(history, actions[:, t])
             rgb.append(step.next_rgb)
             out_flows.append(step.flow)
             depths.append(step.next_depth)

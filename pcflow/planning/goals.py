@@ -30,10 +30,13 @@ class Observation:
     Attributes:
         frame: the rendered :class:`~pcflow.sim.SimFrame` (rgb, depth, segmentation, camera).
         state: ``(S,)`` the simulator state; only the simulator oracle reads it.
+        past_actions: ``(t, A)`` the actions executed so far in the episode, oldest first (None: none);
+            models with an action history start their imagined sequences from them.
     """
 
     frame: object
     state: np.ndarray
+    past_actions: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from pcflow._checks import check_int
+from pcflow.data.actions import previous_actions, push_action
 from pcflow.geometry.flow import fit_segment_motion
 from pcflow.geometry.frames import RGBDFrame
 from pcflow.geometry.points import PointCloud
@@ -124,6 +125,17 @@ def _expand(frame: RGBDFrame, n: int) -> RGBDFrame:
                      frame.T_world_camera.expand(n, 4, 4))
 
 
+def _history(observation: Observation, action_history: int, action_dim: int, n: int,
+             device: torch.device) -> torch.Tensor:
+    """``(n, k, A)`` the last ``k`` executed actions of ``observation`` (zeros before the episode's start),
+    the history every imagined sequence starts from."""
+    executed = observation.past_actions
+    if executed is None:
+        executed = np.zeros((0, action_dim), dtype=np.float32)
+    past = previous_actions(np.asarray(executed, dtype=np.float32), len(executed), action_history)
+    return torch.from_numpy(past).to(device).expand(n, -1, -1)
+
+
 def _chunks(total: int, size: int):
     for start in range(0, total, size):
         yield slice(start, min(start + size, total))
@@ -160,11 +172,14 @@ class WorldModelPixels(PlanningModel):
         actions = self.check(actions, self.model.config.action_dim, outputs)
         frame = to_rgbd(observation.frame).to(self.model.device)
         actions_t = torch.from_numpy(actions).to(self.model.device)
+        config = self.model.config
         rgb = []
         for part in _chunks(len(actions), self.batch_size):
             chunk = actions_t[part]
+            past = _history(observation, config.action_history, config.action_dim, len(chunk), self.model.device)
             rollout = self.model.rollout(_expand(frame, len(chunk)), chunk, generator=self.generator,
-                                         num_inference_steps=self.num_inference_steps, scheduler=self.scheduler)
+                                         num_inference_steps=self.num_inference_steps, scheduler=self.scheduler,
+                                         past_actions=past)
             rgb.append(rollout.rgb.cpu())
         return Imagination(rgb=torch.cat(rgb))
 
@@ -241,10 +256,13 @@ class FlowAdvection(PlanningModel):
             batch_idx = torch.arange(n, device=device).repeat_interleave(P)
             pixel_idx = cloud0.pixel_idx.repeat(n)
             frames, bodies, tracks = [], [], []
+            config = self.backbone.config
+            history = _history(observation, config.action_history, config.action_dim, n, device)
             for t in range(actions.shape[1]):
                 points = PointCloud(positions, batch_idx, n, pixel_idx=pixel_idx, image_size=(H, W),
                                     intrinsics=frame.intrinsics, T_world_camera=frame.T_world_camera)
-                flow = self.backbone(frame, actions_t[part, t], points).flow
+                flow = self.backbone(frame, actions_t[part, t], points, past_actions=history).flow
+                history = push_action(history, actions_t[part, t])
                 if self.rigid_bodies:
                     segment = batch_idx * len(body_labels) + body_index.repeat(n)
                     flow = fit_segment_motion(positions, flow, segment, n * len(body_labels))

@@ -272,7 +272,7 @@ def _run_episode(env, controller, config: PlanConfig, seed: int, e: int, record:
     states.append(env.get_state())
     goal_image = to_uint8_image(goal.rgb)
     for step in range(config.steps):
-        observation = Observation(frame, states[-1])
+        observation = Observation(frame, states[-1], np.array(actions).reshape(len(actions), env.action_dim))
         start = time.perf_counter()
         action, imagined = controller.act(observation, imagine=record)
         seconds.append(time.perf_counter() - start)

@@ -102,6 +102,8 @@ class TrainConfig:
             ``bounds`` (the task's bounds recorded in the data, else the training
             actions' min/max), ``data`` (training min/max) or ``none`` (raw, the
             official code). The bounds are saved with the model.
+        action_history: the earlier actions both stages also see (0: the paper); try 1-2 for
+            a robosuite arm, whose velocity carries over between steps (:mod:`pcflow.data.actions`).
         context_noise_max: context-frame noise augmentation of stage 2 (the
             largest noise level on the context latent; 0: off, the paper). Keeps
             autoregressive rollouts from drifting (docs/world_model.md).
@@ -142,6 +144,7 @@ class TrainConfig:
     alpha: float = 1.0
     flow_loss: Literal["balanced", "mse"] = "balanced"
     action_normalization: Literal["bounds", "data", "none"] = "bounds"
+    action_history: int = 0
     context_noise_max: float = 0.0
     context_noise_sample: float = 0.0
     stage1_steps: int = 0
@@ -163,6 +166,7 @@ class TrainConfig:
         self.data, self.out = Path(self.data), Path(self.out)
         for name in ("steps", "batch_size", "grad_accum", "log_every", "checkpoint_every", "keep_checkpoints"):
             setattr(self, name, check_int(name, getattr(self, name)))
+        self.action_history = check_int("action_history", self.action_history, minimum=0)
         if self.batch_size % self.grad_accum:
             raise ValueError(f"batch_size ({self.batch_size}) must be divisible by grad_accum ({self.grad_accum})")
         if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip_norm < 0 or self.warmup_steps < 0:
@@ -342,7 +346,7 @@ _RESUME_MAY_CHANGE = {"out", "steps", "max_steps_this_run", "time_budget_s", "pr
 
 #: What runs recorded before these options existed did (they resume with them).
 _OPTIONS_BEFORE_THEY_EXISTED = {"flow_loss": "mse", "action_normalization": "none", "context_noise_max": 0.0,
-                                "context_noise_sample": 0.0, "lr_decay": "constant"}
+                                "context_noise_sample": 0.0, "lr_decay": "constant", "action_history": 0}
 
 
 def _check_resumable(saved: dict, config, checkpoint: Path) -> None:
@@ -502,6 +506,7 @@ def _build_model(config: TrainConfig, source, action_dim: int):
     wm_config = world_model_config(config.preset, size=config.size, action_dim=action_dim,
                                    pretrained_path=None if config.pretrained_path is None else str(config.pretrained_path),
                                    alpha=config.alpha, action_low=low, action_high=high,
+                                   action_history=config.action_history,
                                    generator={"context_noise_max": config.context_noise_max,
                                               "context_noise_sample": config.context_noise_sample})
     if wm_config.backbone is not None:
@@ -551,7 +556,7 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
                           "paper-format folder", config.data)
     checkpoint = _check_resume_state(out, config)
     source = open_source(config.data)
-    dataset = TransitionDataset(source, "train")
+    dataset = TransitionDataset(source, "train", action_history=config.action_history)
     if len(dataset) == 0:
         raise PcflowError(f"--data {config.data} has no training transitions ({len(source.episode_ids('train'))} "
                           "train episodes): collect more episodes, or give the train split a share "

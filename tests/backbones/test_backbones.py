@@ -5,6 +5,7 @@ U-Net's optional cross-attention. MinkowskiEngine cases skip only if it is not
 installed; ``make setup`` builds it, so in CI they run.
 """
 
+import dataclasses
 import math
 
 import pytest
@@ -170,6 +171,28 @@ def test_changing_the_action_changes_the_flow(name, options, pushes):
     with torch.no_grad():
         difference = (backbone(batch.frame, batch.actions).flow - backbone(batch.frame, other).flow).abs().max()
     assert difference > 1e-4  # metres
+
+
+@pytest.mark.parametrize("name,options", CASES)
+def test_the_action_history_reaches_the_network(name, options, pushes):
+    """``past_actions`` widen the action input; None means zeros; a batch without them is refused in training."""
+    backbone = build(name, action_history=2, **options)
+    assert backbone.config.action_input_dim == 3 * backbone.config.action_dim
+    generator = torch.Generator().manual_seed(0)
+    with_history = [dataclasses.replace(b, past_actions=torch.randn(b.batch_size, 2, 2, generator=generator))
+                    for b in pushes]
+    with pytest.raises(ValueError, match="action_history=2"):
+        backbone.predict_transitions(pushes[0])
+    train_backbone(backbone, with_history, steps=3, lr=1e-3)
+    batch = with_history[0]
+    zeros = torch.zeros_like(batch.past_actions)
+    with torch.no_grad():
+        at_rest = backbone(batch.frame, batch.actions, past_actions=zeros).flow
+        assert torch.equal(backbone(batch.frame, batch.actions).flow, at_rest)
+        difference = (backbone.predict_transitions(batch).flow - at_rest).abs().max()
+    assert difference > 1e-4  # metres: the history changes the prediction
+    with pytest.raises(ValueError, match="past_actions"):
+        backbone(batch.frame, batch.actions, past_actions=zeros[:, :1])
 
 
 @pytest.mark.parametrize("name,options", CASES)

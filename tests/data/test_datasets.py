@@ -54,17 +54,25 @@ def test_transitions_pair_the_right_frames(data, fmt):
 
 
 @pytest.mark.parametrize("fmt", ["store", "paper"])
-def test_previous_actions_are_the_episodes_own_most_recent_first(data, fmt):
+def test_action_history_is_the_episodes_own_oldest_first(data, fmt):
     root, episodes = data
-    dataset = TransitionDataset(root / fmt, "train", previous_actions=2)
+    dataset = TransitionDataset(root / fmt, "train", action_history=2)
     batch = dataset.collate([dataset[i] for i in range(len(dataset))])
-    assert batch.actions.shape == (3 * STEPS, 9)
+    assert batch.actions.shape == (3 * STEPS, 3) and batch.past_actions.shape == (3 * STEPS, 2, 3)
     for i, (episode_id, t) in enumerate(dataset.index):
         actions = episodes[episode_id].actions
-        expected = [actions[t - j] if t >= j else np.zeros(3) for j in range(3)]  # this step's, then earlier
-        np.testing.assert_array_equal(batch.actions[i].numpy(), np.concatenate(expected).astype(np.float32))
-    with pytest.raises(ValueError, match="previous_actions must be >= 0"):
-        TransitionDataset(root / fmt, "train", previous_actions=-1)
+        expected = [actions[t - j] if t >= j else np.zeros(3) for j in (2, 1)]  # zeros before the start
+        np.testing.assert_array_equal(batch.past_actions[i].numpy(), np.stack(expected).astype(np.float32))
+    # a window's own steps move into the history: step s of a window is the transition at start + s
+    windows = WindowDataset(root / fmt, "train", length=STEPS, stride=STEPS, action_history=2)
+    whole = windows.collate([windows[i] for i in range(len(windows))])
+    for step in range(STEPS):
+        rows = [dataset.index.index((eid, start + step)) for eid, start in zip(whole.episode_ids, whole.starts)]
+        assert torch.equal(whole.transition(step).past_actions, batch.past_actions[rows])
+    assert TransitionDataset(root / fmt, "train")[0].past_actions is None
+    with pytest.raises(ValueError, match="action_history must be >= 0"):
+        TransitionDataset(root / fmt, "train", action_history=-1)
+
 
 def test_windows(data):
     root, episodes = data

@@ -42,6 +42,23 @@ def test_rollout_sees_only_the_context_frame(trained):
     assert not torch.equal(rollout_windows(model, windows, seed=5, num_inference_steps=2).rgb, reference.rgb)
 
 
+def test_a_model_with_an_action_history_trains_and_rolls_out_from_each_windows_own_past(trained, tmp_path):
+    data, _ = trained
+    train(TrainConfig(data=data, out=tmp_path / "run", preset="flowdreamer", size="tiny", steps=2, batch_size=2,
+                      action_history=2, progress=False, tensorboard=False))
+    model = load_checkpoint_model(tmp_path / "run")
+    assert model.config.action_history == 2
+    dataset = WindowDataset(open_source(data), "test", length=2, stride=2, action_history=2)
+    windows = dataset.collate([dataset[i] for i in range(len(dataset))])
+    assert windows.starts[1] == 2 and torch.equal(windows.past_actions[1], windows.actions[0])  # the previous window's
+    reference = rollout_windows(model, windows, seed=5, num_inference_steps=1)
+    windows.past_actions = torch.zeros_like(windows.past_actions)
+    assert not torch.equal(rollout_windows(model, windows, seed=5, num_inference_steps=1).flows[1], reference.flows[1])
+    metrics = evaluate(EvalConfig(ckpt=tmp_path / "run", data=data, out=tmp_path / "eval", window=2, batch_size=4,
+                                  num_inference_steps=1))
+    assert math.isfinite(metrics["psnr"])
+
+
 @pytest.fixture(scope="module")
 def evaluated(trained, tmp_path_factory):
     """The trained model evaluated on 3-step windows: (data, report folder, metrics)."""

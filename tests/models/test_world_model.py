@@ -3,6 +3,7 @@
 Tiny configs throughout; the training data are ray-cast push transitions with exact flow.
 """
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -16,6 +17,7 @@ from conftest import save_tiny_depth_anything  # noqa: E402
 
 from backbones.pushes import push_batches  # noqa: E402
 from pcflow.geometry.depth import fill_depth_holes, geometric_next_depth  # noqa: E402
+from pcflow.geometry.frames import RGBDFrame  # noqa: E402
 from pcflow.models import GeneratorConfig, WorldModel, train_world_model, world_model_config  # noqa: E402
 from pcflow.models.variants import VARIANTS  # noqa: E402
 
@@ -384,6 +386,39 @@ def test_action_bounds_reach_both_stages_and_round_trip(batches, tmp_path):
     torch.testing.assert_close(got.next_rgb, expected.next_rgb)
     with pytest.raises(ValueError, match="not in backbone_options"):
         tiny("flowdreamer", backbone_options={"action_low": low, "action_high": high})
+
+
+def test_action_history_reaches_both_stages_moves_along_a_rollout_and_round_trips(batches, tmp_path):
+    model = tiny("flowdreamer", action_history=1)
+    assert model.backbone.config.action_history == 1
+    generator = torch.Generator().manual_seed(0)
+    with_history = [dataclasses.replace(b, past_actions=torch.randn(b.batch_size, 1, 2, generator=generator))
+                    for b in batches]
+    with pytest.raises(ValueError, match="action_history=1"):
+        model.training_step(batches[0])  # no past actions loaded: refused, not silently zero
+    train_world_model(model, with_history, steps=2, lr=1e-3)
+    frame, actions = batches[0].frame[:2], torch.rand(2, 3, 2, generator=generator) * 2 - 1
+    past = torch.rand(2, 1, 2, generator=generator) * 2 - 1
+    rollout = model.rollout(frame, actions, seed=0, num_inference_steps=2, past_actions=past)
+    # step by step, each step's action moved into the history by hand: the same rollout
+    rng, history = torch.Generator().manual_seed(0), past
+    for t in range(3):
+        step = model.predict(frame, actions[:, t], generator=rng, num_inference_steps=2, past_actions=history)
+        assert torch.equal(step.next_rgb, rollout.rgb[:, t]) and torch.equal(step.flow, rollout.flows[:, t])
+        frame = RGBDFrame(step.next_rgb, step.next_depth, frame.intrinsics, frame.T_world_camera)
+        history = actions[:, t : t + 1]
+    frame = batches[0].frame[:2]
+    other = model.rollout(frame, actions, seed=0, num_inference_steps=2, past_actions=-past)
+    assert not torch.equal(other.flows[:, 0], rollout.flows[:, 0])  # stage 1 sees the history
+    assert not torch.equal(model.normalize_actions(actions[:, 0], past), model.normalize_actions(actions[:, 0], -past))
+    model.save_pretrained(tmp_path / "ckpt")
+    loaded = WorldModel.from_pretrained(tmp_path / "ckpt")
+    assert loaded.config.action_history == 1
+    assert torch.equal(loaded.rollout(frame, actions, seed=0, num_inference_steps=2, past_actions=past).rgb, rollout.rgb)
+    with pytest.raises(ValueError, match="past_actions"):
+        model.predict(frame, actions[:, 0], past_actions=past[:, :, :1])
+    with pytest.raises(ValueError, match="not in backbone_options"):
+        tiny("flowdreamer", backbone_options={"action_history": 1})
 
 
 def test_checkpoints_without_action_bounds_load_with_raw_actions(batches, tmp_path):

@@ -9,7 +9,19 @@ import torch
 import pcflow.sim  # noqa: F401  (before mujoco: it picks the headless GL backend)
 from pcflow.data.batch import TransitionBatch
 from pcflow.geometry.frames import RGBDFrame
-from pcflow.planning import FlowAdvection, Observation, PlanConfig, load_planning_model, render_goal, run_planning
+from pcflow.planning import (
+    COSTS,
+    PLANNERS,
+    FlowAdvection,
+    Observation,
+    PlanConfig,
+    PlanningController,
+    load_planning_model,
+    render_goal,
+    run_planning,
+)
+from pcflow.planning.runner import _run_episode
+from pcflow.progress import progress_bar
 
 pytest.importorskip("diffusers")
 pytest.importorskip("mujoco")
@@ -148,6 +160,49 @@ def test_flow_advection_moves_the_tracked_bodies(checkpoints):
     assert not torch.allclose(spread, torch.cdist(start[pusher], start[pusher]), atol=2e-5)
     with pytest.raises(ValueError, match="actions must have shape"):
         model.predict_batch(observation, actions[..., :1], goal.body_ids, frozenset({"bodies"}))
+
+
+def test_models_with_an_action_history_start_from_the_executed_actions_and_move_it_along():
+    import dataclasses
+
+    from backbones import make_backbone, train_backbone
+    from pcflow.sim import make_env
+
+    torch.manual_seed(0)
+    backbone = make_backbone("unet2d", "tiny", action_dim=2, action_history=1)
+    batch = transitions(0)
+    past = torch.randn(batch.batch_size, 1, 2, generator=torch.Generator().manual_seed(0))
+    train_backbone(backbone, [dataclasses.replace(batch, past_actions=past)], steps=3, lr=1e-3)
+    seen = []
+    backbone.register_forward_pre_hook(lambda _m, _args, kwargs: seen.append(kwargs["past_actions"].clone()),
+                                       with_kwargs=True)
+    env = make_env("push", seed=1000, image_size=SIZE, num_blocks=1)
+    try:
+        goal, frame, state = render_goal(env), env.render(), env.get_state()
+        model = FlowAdvection(backbone)
+        actions = np.random.default_rng(0).uniform(-0.03, 0.03, (3, 2, 2)).astype(np.float32)
+        executed = np.array([[0.01, -0.02], [0.03, 0.02]])
+        out = model.predict_batch(Observation(frame, state, executed), actions, goal.body_ids, frozenset({"bodies"}))
+        # step 1 sees the last executed action, step 2 the sequence's own first action
+        np.testing.assert_allclose(seen[0].numpy(), np.broadcast_to(executed[-1], (3, 1, 2)), rtol=1e-6)
+        np.testing.assert_array_equal(seen[1].numpy(), actions[:, :1])
+        seen.clear()
+        at_start = model.predict_batch(Observation(frame, state), actions, goal.body_ids, frozenset({"bodies"}))
+        assert torch.equal(seen[0], torch.zeros(3, 1, 2))  # nothing executed yet: at rest
+        assert not torch.equal(out.bodies, at_start.bodies)
+        # the runner hands every step's observation the actions executed before it
+        seen.clear()
+        config = PlanConfig(steps=2, image_size=SIZE)
+        controller = PlanningController(model, COSTS.build("flow", goal),
+                                        PLANNERS.config("mppi", "cpu", num_samples=4, horizon=2).build(
+                                            env.action_low, env.action_high), goal.body_ids)
+        controller.reset(0)
+        entry, _ = _run_episode(env, controller, config, 0, 0, False, goal, progress_bar(total=2, disable=True))
+    finally:
+        env.close()
+    first = torch.tensor(entry["actions"][0], dtype=torch.float32)
+    assert torch.equal(seen[0], torch.zeros_like(seen[0]))  # the first plan starts at rest
+    assert any(torch.allclose(p, first.expand_as(p)) for p in seen)  # later plans start after the executed action
 
 
 def to_world_points(observation) -> torch.Tensor:
