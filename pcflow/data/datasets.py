@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from pcflow._checks import check_int
 from pcflow.data.actions import previous_actions
 from pcflow.data.batch import TransitionBatch
 from pcflow.data.paper import PaperFormat, is_paper_format
@@ -147,8 +148,7 @@ class WindowDataset(Dataset):
 
     def __init__(self, source: EpisodeSource | str | Path, split: str, length: int, stride: int = 1,
                  action_history: int = 0):
-        if action_history < 0:
-            raise ValueError(f"action_history must be >= 0, got {action_history}")
+        action_history = check_int("action_history", action_history, minimum=0)
         if split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
         if length < 1:
@@ -185,6 +185,7 @@ class TransitionDataset(WindowDataset):
 
     def __init__(self, source: EpisodeSource | str | Path, split: str, action_history: int = 0):
         super().__init__(source, split, length=1, stride=1, action_history=action_history)
+
     @staticmethod
     def collate(windows: list[Window]) -> TransitionBatch:
         return collate_transitions(windows)

@@ -70,7 +70,7 @@ def test_action_history_is_the_episodes_own_oldest_first(data, fmt):
         rows = [dataset.index.index((eid, start + step)) for eid, start in zip(whole.episode_ids, whole.starts)]
         assert torch.equal(whole.transition(step).past_actions, batch.past_actions[rows])
     assert TransitionDataset(root / fmt, "train")[0].past_actions is None
-    with pytest.raises(ValueError, match="action_history must be >= 0"):
+    with pytest.raises(ValueError, match="action_history must be an integer >= 0"):
         TransitionDataset(root / fmt, "train", action_history=-1)
 
 
