@@ -357,7 +357,8 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
     wall = time.perf_counter() - start
 
     lines = [f"# Ablation: {_data_title(config.data)}, {config.steps} steps x batch "
-             f"{config.batch_size}, lr {config.lr:g}, model size {config.size}, seeds {list(config.seeds)}\n",
+             f"{config.batch_size}, lr {config.lr:g}, model size {config.size}, seeds {list(config.seeds)}"
+             f"{f', action history {config.action_history}' if config.action_history else ''}\n",
              f"Test split, {next(iter(records.values()))[0]['metrics']['windows']} rollout windows of {config.window} "
              f"steps from one context frame, {config.scheduler.upper()} {config.num_inference_steps} steps. "
              "Mean ± sample standard deviation over seeds. PSNR moving: on the pixels that change or move in each "
