@@ -1,4 +1,4 @@
-"""Next depth ``D_{t+1}`` for autoregressive rollouts.
+"""Next depth ``D_{t+1}`` for autoregressive rollouts, and the pixels a step's motion touches.
 
 Default, geometric (:func:`geometric_next_depth`): move frame t's points by the
 predicted flow and z-buffer them into the (static) camera. Forward splatting
@@ -20,6 +20,12 @@ same flow that conditions the image, so the rollout stays self-consistent.
 The paper instead runs a fine-tuned Depth Anything v2 on each decoded frame;
 :class:`pcflow.data.depth_model.DepthAnythingEstimator` is that model (weights
 from a local path only), which pcflow uses to give RGB-only recordings a depth.
+
+:func:`motion_footprint` is where a flow says the image can change: the
+pixels of the points that move, in frame t and where they land in frame t+1.
+Outside it a static camera sees the same surfaces, so a world model may copy
+frame t there (``WorldModelConfig.copy_static_threshold_m``) rather than let
+every predicted step add a little error that the next step keeps.
 """
 
 from __future__ import annotations
@@ -27,10 +33,11 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from pcflow._checks import check_int, check_positive, check_tensor
 from pcflow.geometry.frames import RGBDFrame
 from pcflow.geometry.points import PointCloud
 
-__all__ = ["fill_depth_holes", "geometric_next_depth"]
+__all__ = ["fill_depth_holes", "geometric_next_depth", "motion_footprint"]
 
 
 def fill_depth_holes(depth: torch.Tensor, previous: torch.Tensor, iterations: int = 2) -> torch.Tensor:
@@ -57,12 +64,46 @@ def geometric_next_depth(frame: RGBDFrame, points: PointCloud, flow: torch.Tenso
         flow: per-point flow, camera frame of t.
         fill_iterations: rounds of the max fill (0: none).
     """
-    moved = points.offset(flow)
-    # points pushed behind the camera cannot be seen; the z-buffer must not get them
-    in_front = moved.positions[:, 2] > 1e-6
-    if not bool(in_front.all()):
-        moved = moved.replace(positions=moved.positions[in_front], batch_idx=moved.batch_idx[in_front],
-                              pixel_idx=None if moved.pixel_idx is None else moved.pixel_idx[in_front],
-                              attributes={k: v[in_front] for k, v in moved.attributes.items()})
-    depth, _ = moved.render_depth(frame.intrinsics)
+    depth, _ = _moved_in_front(points, flow).render_depth(frame.intrinsics)
     return fill_depth_holes(depth.to(frame.depth), frame.depth, fill_iterations)
+
+
+def motion_footprint(points: PointCloud, flow: torch.Tensor, threshold_m: float, dilation: int = 2) -> torch.Tensor:
+    """The pixels one step's motion touches, ``(B, 1, H, W)`` bool.
+
+    The pixels of the points whose ``flow`` exceeds ``threshold_m`` in frame t (what leaves: the
+    background it uncovers) and those they are z-buffered onto in frame t+1 (where they arrive), in the
+    cloud's own camera, grown by ``dilation`` pixels (a ``2 * dilation + 1`` square max-pool) for the
+    edges and shadows next to them.
+
+    Args:
+        points: frame t's cloud in its camera frame, with ``pixel_idx`` (``RGBDFrame.to_points()``).
+        flow: ``(P, 3)`` per-point flow, metres, camera frame of t.
+        threshold_m: flow magnitude that counts as motion (> 0).
+        dilation: pixels the footprint is grown by (0: not grown).
+    """
+    check_tensor("flow", flow, (points.num_points, 3), floating=True)
+    threshold_m = check_positive("threshold_m", threshold_m)
+    dilation = check_int("dilation", dilation, minimum=0)
+    moving = flow.norm(dim=1) > threshold_m
+    source = _select_points(points, moving)
+    _, left = source.splat(torch.ones(source.num_points, 1, dtype=flow.dtype, device=flow.device))
+    _, arrived = _moved_in_front(source, flow[moving]).render_depth(points.intrinsics)
+    footprint = left | arrived
+    if dilation:
+        footprint = F.max_pool2d(footprint.float(), 2 * dilation + 1, stride=1, padding=dilation) > 0
+    return footprint
+
+
+def _select_points(points: PointCloud, keep: torch.Tensor) -> PointCloud:
+    """The points where ``keep`` ``(P,)`` is true (every cloud kept, possibly empty)."""
+    return points.replace(positions=points.positions[keep], batch_idx=points.batch_idx[keep],
+                          pixel_idx=None if points.pixel_idx is None else points.pixel_idx[keep],
+                          attributes={k: v[keep] for k, v in points.attributes.items()})
+
+
+def _moved_in_front(points: PointCloud, flow: torch.Tensor) -> PointCloud:
+    """``points`` moved by ``flow``, less those pushed behind the camera (a z-buffer must not get them)."""
+    moved = points.offset(flow)
+    in_front = moved.positions[:, 2] > 1e-6
+    return moved if bool(in_front.all()) else _select_points(moved, in_front)

@@ -81,6 +81,9 @@ class AblationConfig:
         scheduler: sampler of the evaluation.
         eval_batch_size: windows rolled out together.
         reversed_flow: also evaluate FlowDreamer with the negated flow fed to stage 2.
+        copy_static_mm: also evaluate every variant with flow copying frame t outside the pixels its
+            points moving more than this many millimetres touch (``pcflow eval --copy-static-mm``; the
+            rows "..., static copied"). A finished run gains that evaluation when the ablation is run again.
         threads: torch CPU threads (1 avoids oversubscribing a shared CPU; 0: torch's default).
         curve_points: learning-curve points per run (teacher-forced scores on ``val``).
         curve_transitions: ``val`` transitions each learning-curve point scores.
@@ -112,6 +115,7 @@ class AblationConfig:
     scheduler: Literal["pndm", "ddim"] = "ddim"
     eval_batch_size: int = 8
     reversed_flow: bool = True
+    copy_static_mm: float | None = None
     threads: int = 1
     curve_points: int = 10
     curve_transitions: int = 32
@@ -155,8 +159,23 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
     ``aggregate_only``)."""
     run = config.out / "runs" / f"{variant}_s{seed}"
     done = run / "ablation_run.json"
+
+    def eval_config(name: str, reverse: bool = False, copy_static_mm: float | None = None) -> EvalConfig:
+        return EvalConfig(ckpt=run, data=config.data, out=run / name, split="test", window=config.window,
+                          batch_size=config.eval_batch_size, seed=seed, num_inference_steps=config.num_inference_steps,
+                          scheduler=config.scheduler, reverse_flow=reverse, copy_static_mm=copy_static_mm, gifs=1,
+                          name=VARIANTS[variant].label, metrics=config.metrics)
+
+    def with_static_copied(record: dict[str, Any]) -> dict[str, Any]:
+        wanted = config.copy_static_mm is not None and VARIANTS[variant].uses_flow and not config.aggregate_only
+        if wanted and record.get("static_copied_mm") != config.copy_static_mm:
+            record["static_copied"] = evaluate(eval_config("eval_static_copied", copy_static_mm=config.copy_static_mm))
+            record["static_copied_mm"] = config.copy_static_mm
+            atomic_write_bytes(done, json.dumps(record, default=str).encode())
+        return record
+
     if done.is_file():
-        return json.loads(done.read_text())
+        return with_static_copied(json.loads(done.read_text()))
     if config.aggregate_only:
         return None
     curve, on_step = _learning_curve(config, seed)
@@ -170,20 +189,13 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
                                checkpoint_every=max(1, config.steps // 4), log_every=max(1, config.steps // 20),
                                tensorboard=False), step_callback=on_step)
     train_s = time.perf_counter() - start
-
-    def eval_config(name: str, reverse: bool) -> EvalConfig:
-        return EvalConfig(ckpt=run, data=config.data, out=run / name, split="test", window=config.window,
-                          batch_size=config.eval_batch_size, seed=seed, num_inference_steps=config.num_inference_steps,
-                          scheduler=config.scheduler, reverse_flow=reverse, gifs=1, name=VARIANTS[variant].label,
-                          metrics=config.metrics)
-
-    metrics = evaluate(eval_config("eval", False))
+    metrics = evaluate(eval_config("eval"))
     record = {"variant": variant, "seed": seed, "train_seconds": train_s, "steps": result.step,
               "samples_per_second": result.samples_per_second, "metrics": metrics, "curve": curve}
     if config.reversed_flow and variant == "flowdreamer":
         record["reversed"] = evaluate(eval_config("eval_reversed", True))
     atomic_write_bytes(done, json.dumps(record, default=str).encode())
-    return record
+    return with_static_copied(record)
 
 
 def _learning_curve(config: AblationConfig, seed: int):
@@ -301,18 +313,27 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
         raise ValueError(f"no finished run in {config.out / 'runs'}")
 
     table_rows, spreads, summary = [], {}, {}
-    for variant in (v for v in VARIANTS if v in records):
-        runs = [r["metrics"] for r in records[variant]]
+
+    def add_row(label: str, runs: list[dict[str, Any]]) -> dict[str, Any]:
         keys = ("psnr", "psnr_moving", "ssim", "ssim_moving", "flow_epe_cm", "flow_epe_moving_cm",
                 "zero_flow_epe_moving_cm", "flow_moving_ratio", "lpips", "fid", "fvd", "dinov2", "clip")
         stats = {k: _mean_std([m.get(k) for m in runs]) for k in keys}
-        name = f"{VARIANTS[variant].label} (n={len(runs)})"
+        name = f"{label} (n={len(runs)})"
         table_rows.append((name, {k: v[0] for k, v in stats.items()}))
         spreads[name] = {k: v[1] for k, v in stats.items() if v[1] is not None}
+        return {k: {"mean": v[0], "std": v[1]} for k, v in stats.items() if v[0] is not None}
+
+    for variant in (v for v in VARIANTS if v in records):
         summary[variant] = {"seeds": [r["seed"] for r in records[variant]],
-                            **{k: {"mean": v[0], "std": v[1]} for k, v in stats.items() if v[0] is not None},
+                            **add_row(VARIANTS[variant].label, [r["metrics"] for r in records[variant]]),
                             "samples_per_second": _mean_std([r["samples_per_second"] for r in records[variant]])[0],
                             "train_seconds": _mean_std([r["train_seconds"] for r in records[variant]])[0]}
+    for variant in (v for v in VARIANTS if v in records):
+        copied = [r for r in records[variant] if r.get("static_copied_mm") == config.copy_static_mm]
+        if config.copy_static_mm is not None and copied:
+            summary[f"{variant}_static_copied"] = {
+                "seeds": [r["seed"] for r in copied], "copy_static_mm": config.copy_static_mm,
+                **add_row(f"{VARIANTS[variant].label}, static copied", [r["static_copied"] for r in copied])}
 
     copy = copy_frame_baseline(config.data, config.window)
     table_rows.append((COPY_FRAME_NAME, {k: copy[k] for k in ("psnr", "psnr_moving", "ssim")}))

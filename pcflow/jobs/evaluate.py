@@ -42,6 +42,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from pcflow._checks import check_positive
 from pcflow.data.datasets import WindowDataset, open_source
 from pcflow.data.episode import Episode
 from pcflow.data.store import EpisodeStore, replace_job_store
@@ -107,6 +108,8 @@ class EvalConfig:
         num_inference_steps: sampler steps (None: the model's; the pixel presets': 2).
         scheduler: sampler (None: the model's; the pixel presets': DDIM).
         reverse_flow: feed stage 2 the negated flow (the paper's analysis).
+        copy_static_mm: copy frame t outside the pixels that points moving more than this many
+            millimetres touch (``WorldModelConfig.copy_static_threshold_m``; None: the checkpoint's setting).
         gifs: how many windows get a GIF and a PNG strip.
         gif_scale: nearest-neighbour upscaling of the GIF frames.
         device: ``auto`` = CUDA if available, else CPU.
@@ -125,6 +128,7 @@ class EvalConfig:
     num_inference_steps: int | None = None
     scheduler: Literal["pndm", "ddim"] | None = None
     reverse_flow: bool = False
+    copy_static_mm: float | None = None
     gifs: int = 2
     gif_scale: int = 4
     device: str = "auto"
@@ -139,10 +143,13 @@ class EvalConfig:
                 raise ValueError(f"{key} must be >= 1, got {getattr(self, key)}")
         if self.max_windows < 0 or self.gifs < 0:
             raise ValueError("max_windows and gifs must be >= 0")
+        if self.copy_static_mm is not None:
+            self.copy_static_mm = check_positive("copy_static_mm", self.copy_static_mm)
 
 
 def rollout_windows(model, windows, seed: int, num_inference_steps: int | None = None,
-                    scheduler: str | None = None, reverse_flow: bool = False):
+                    scheduler: str | None = None, reverse_flow: bool = False,
+                    copy_static_threshold_m: float | None = None):
     """Roll a :class:`~pcflow.data.datasets.WindowBatch` out from its first frame only.
 
     The model sees frame 0 (RGB, depth, camera), the ``L`` actions (and the window's
@@ -155,7 +162,7 @@ def rollout_windows(model, windows, seed: int, num_inference_steps: int | None =
     past = None if windows.past_actions is None else windows.past_actions.to(device)
     return model.rollout(windows.frame(0).to(device), windows.actions.to(device), seed=seed, flows=flows,
                          num_inference_steps=num_inference_steps, scheduler=scheduler, reverse_flow=reverse_flow,
-                         past_actions=past)
+                         past_actions=past, copy_static_threshold_m=copy_static_threshold_m)
 
 
 def _format(value: float | None, fmt: str, spread: float | None = None) -> str:
@@ -356,6 +363,9 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     if model is None:
         model = load_checkpoint_model(config.ckpt, device)
     model = model.to(device).eval()
+    copy_static = None if config.copy_static_mm is None else config.copy_static_mm / 1e3
+    if copy_static is not None and not model.spec.uses_flow:
+        raise ValueError(f"--copy-static-mm needs a model with flow; the {model.variant} model has none")
     dataset = WindowDataset(open_source(config.data), config.split, length=config.window, stride=config.window,
                             action_history=model.config.action_history)
     count = len(dataset) if not config.max_windows else min(config.max_windows, len(dataset))
@@ -376,7 +386,7 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
                                           unit="batch")):
         windows = dataset.collate([dataset[j] for j in range(begin, min(begin + config.batch_size, count))])
         rollout = rollout_windows(model, windows, config.seed + i, config.num_inference_steps, config.scheduler,
-                                  config.reverse_flow)
+                                  config.reverse_flow, copy_static)
         rollout = type(rollout)(*(x.cpu() for x in rollout))
         gt = windows.rgb[:, 1:]
         B = gt.shape[0]

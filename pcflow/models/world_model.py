@@ -48,11 +48,11 @@ import torch
 from torch import nn
 
 from backbones import make_backbone, point_errors, train_backbone
-from pcflow._checks import check_int, check_tensor
+from pcflow._checks import check_int, check_positive, check_tensor
 from pcflow.data.actions import check_action_bounds, network_actions, push_action
 from pcflow.data.batch import TransitionBatch
 from pcflow.errors import CheckpointError, file_message
-from pcflow.geometry.depth import geometric_next_depth
+from pcflow.geometry.depth import geometric_next_depth, motion_footprint
 from pcflow.geometry.frames import RGBDFrame
 from pcflow.geometry.points import PointCloud
 from pcflow.io import PRETRAINED_CONFIG, PRETRAINED_WEIGHTS, load_safetensors, read_pretrained, write_pretrained
@@ -97,6 +97,13 @@ class WorldModelConfig:
         action_history: ``k``, the earlier actions both stages also see (``past_actions``,
             oldest first; :mod:`pcflow.data.actions`). 0, the paper's set-up, for every
             built-in preset; checkpoints written before this option load with 0.
+        copy_static_threshold_m: outside the pixels the step's flow touches (the points moving by more
+            than this many metres, where they are and where they land:
+            :func:`~pcflow.geometry.depth.motion_footprint`), the next frame copies frame t instead of
+            stage 2's sample, so a rollout's static scene cannot drift. None (the paper's): stage 2 paints
+            every pixel. Variants with flow only; it acts at sampling time, so a trained checkpoint can
+            switch it on (``predict``/``rollout``'s argument of that name, ``pcflow eval --copy-static-mm``).
+        copy_static_dilation: pixels that footprint is grown by (its edges, shadows, a flow a little off).
     """
 
     variant: VariantName = "flowdreamer"
@@ -114,6 +121,8 @@ class WorldModelConfig:
     action_low: tuple[float, ...] | None = None
     action_high: tuple[float, ...] | None = None
     action_history: int = 0
+    copy_static_threshold_m: float | None = None
+    copy_static_dilation: int = 2
 
     def __post_init__(self) -> None:
         if isinstance(self.generator, dict):
@@ -129,6 +138,12 @@ class WorldModelConfig:
         if (self.backbone is None) == variant.has_backbone:
             need = "needs a backbone" if variant.has_backbone else "has no flow backbone (set backbone=None)"
             raise ValueError(f"variant {self.variant!r} {need}")
+        if self.copy_static_threshold_m is not None:
+            if not variant.uses_flow:
+                raise ValueError(f"variant {self.variant!r} has no flow to tell the static scene by: "
+                                 "leave copy_static_threshold_m None")
+            self.copy_static_threshold_m = check_positive("copy_static_threshold_m", self.copy_static_threshold_m)
+        self.copy_static_dilation = check_int("copy_static_dilation", self.copy_static_dilation, minimum=0)
         if not self.alpha >= 0:
             raise ValueError(f"alpha must be >= 0, got {self.alpha!r}")
         if self.scheduler not in SCHEDULERS:
@@ -439,7 +454,8 @@ class WorldModel(nn.Module):
     def predict(self, frame: RGBDFrame, actions: torch.Tensor, *, seed: int | None = None,
                 generator: torch.Generator | None = None, num_inference_steps: int | None = None,
                 scheduler: str | None = None, flow: torch.Tensor | None = None,
-                reverse_flow: bool = False, past_actions: torch.Tensor | None = None) -> Prediction:
+                reverse_flow: bool = False, past_actions: torch.Tensor | None = None,
+                copy_static_threshold_m: float | None = None) -> Prediction:
         """Predict frame t+1 for ``actions`` ``(B, A)``.
 
         Args:
@@ -452,20 +468,32 @@ class WorldModel(nn.Module):
                 prediction (required for ``gtflow``; e.g. ground-truth flow).
             reverse_flow: feed stage 2 ``-flow`` (the paper's analysis); the
                 next depth still follows the forward flow.
+            copy_static_threshold_m: override the config's (None: the config's); the footprint
+                follows the forward flow.
         """
         self._check(frame, actions, past_actions)
         self._flow_argument(frame, flow)
+        copy_static = self._copy_static(copy_static_threshold_m)
         rng = _rng(frame.device, seed, generator)
         was_training = self.training
         self.eval()
         try:
             return self._predict(frame, actions.to(frame.rgb), past_actions, rng,
                                  num_inference_steps or self.config.num_inference_steps,
-                                 scheduler or self.config.scheduler, flow, reverse_flow)
+                                 scheduler or self.config.scheduler, flow, reverse_flow, copy_static)
         finally:
             self.train(was_training)
 
-    def _predict(self, frame, actions, past_actions, rng, steps, scheduler, flow, reverse_flow) -> Prediction:
+    def _copy_static(self, threshold_m: float | None) -> float | None:
+        if threshold_m is None:
+            return self.config.copy_static_threshold_m
+        if not self.spec.uses_flow:
+            raise ValueError(f"the {self.variant} world model has no flow to tell the static scene by: "
+                             "pass copy_static_threshold_m=None")
+        return check_positive("copy_static_threshold_m", threshold_m)
+
+    def _predict(self, frame, actions, past_actions, rng, steps, scheduler, flow, reverse_flow,
+                 copy_static_threshold_m) -> Prediction:
         B, H, W = frame.batch_size, frame.height, frame.width
         points = frame.to_points(with_colors=False)
         if flow is not None:
@@ -482,6 +510,9 @@ class WorldModel(nn.Module):
         z_next = self.generator.sample(z_t, frame.depth, stage2_flow, self.normalize_actions(actions, past_actions), steps,
                                        scheduler, rng)
         next_rgb = latent.decode(z_next)
+        if copy_static_threshold_m is not None:
+            footprint = motion_footprint(points, point_flow, copy_static_threshold_m, self.config.copy_static_dilation)
+            next_rgb = torch.where(footprint, next_rgb, frame.rgb)
         estimator = self.__dict__["depth_estimator"]
         if estimator is not None:
             next_depth = estimator(next_rgb).to(frame.depth)
@@ -498,7 +529,8 @@ class WorldModel(nn.Module):
     def rollout(self, frame0: RGBDFrame, actions: torch.Tensor, *, seed: int | None = None,
                 generator: torch.Generator | None = None, flows: torch.Tensor | None = None,
                 num_inference_steps: int | None = None, scheduler: str | None = None,
-                reverse_flow: bool = False, past_actions: torch.Tensor | None = None) -> Rollout:
+                reverse_flow: bool = False, past_actions: torch.Tensor | None = None,
+                copy_static_threshold_m: float | None = None) -> Rollout:
         """Autoregressive rollout from one context frame for ``actions`` ``(B, T, A)``.
 
         Each predicted RGB and next depth become the next step's frame (same
@@ -506,6 +538,7 @@ class WorldModel(nn.Module):
         (required for ``gtflow``). One random stream drives all steps, so a
         seed fixes the whole rollout. ``past_actions`` ``(B, k, A)``: the actions
         before ``actions[:, 0]`` (None: zeros); each step's action then joins the history.
+        ``copy_static_threshold_m``: as :meth:`predict`, at every step.
         """
         if not isinstance(frame0, RGBDFrame):
             raise ValueError(f"frame0 must be an RGBDFrame, got {type(frame0).__name__}")
@@ -523,7 +556,7 @@ class WorldModel(nn.Module):
         for t in range(T):
             step = self.predict(frame, actions[:, t], generator=rng, flow=None if flows is None else flows[:, t],
                                 num_inference_steps=num_inference_steps, scheduler=scheduler, reverse_flow=reverse_flow,
-                                past_actions=history)
+                                past_actions=history, copy_static_threshold_m=copy_static_threshold_m)
             history = push_action(history, actions[:, t])
             rgb.append(step.next_rgb)
             out_flows.append(step.flow)

@@ -1,5 +1,6 @@
 """pcflow ablate: every variant trained and evaluated on one store, one table, resumable, a copy-frame reference."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -76,6 +77,15 @@ def test_ablation_tables_every_variant_and_resumes(store, tmp_path):
     again = ablate(config)  # finished runs are reused, not retrained
     assert weights.stat().st_mtime_ns == stamp
     assert json.dumps(again["summary"], sort_keys=True) == json.dumps(summary, sort_keys=True)
+    # asking for the static-copied rows later evaluates the finished runs again, without training them
+    copied = ablate(dataclasses.replace(config, copy_static_mm=1.0))
+    assert weights.stat().st_mtime_ns == stamp
+    assert set(copied["summary"]) == set(summary) | {"flowdreamer_static_copied"}  # Vanilla has no flow
+    assert json.dumps(copied["summary"]["flowdreamer"]) == json.dumps(summary["flowdreamer"])  # NaN != NaN
+    run = json.loads((tmp_path / "ablation" / "runs" / "flowdreamer_s0" / "ablation_run.json").read_text())
+    assert run["static_copied_mm"] == 1.0 and run["static_copied"]["psnr"] == \
+        copied["summary"]["flowdreamer_static_copied"]["psnr"]["mean"]
+    assert "| FlowDreamer, static copied (n=1) |" in (tmp_path / "ablation" / "results.md").read_text()
 
 
 def test_ablation_records_learning_curves_and_plots_them(store, tmp_path):

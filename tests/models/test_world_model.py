@@ -16,7 +16,7 @@ pytest.importorskip("diffusers")
 from conftest import save_tiny_depth_anything  # noqa: E402
 
 from backbones.pushes import push_batches  # noqa: E402
-from pcflow.geometry.depth import fill_depth_holes, geometric_next_depth  # noqa: E402
+from pcflow.geometry.depth import fill_depth_holes, geometric_next_depth, motion_footprint  # noqa: E402
 from pcflow.geometry.frames import RGBDFrame  # noqa: E402
 from pcflow.models import GeneratorConfig, WorldModel, train_world_model, world_model_config  # noqa: E402
 from pcflow.models.variants import VARIANTS  # noqa: E402
@@ -248,6 +248,73 @@ def test_hole_fill_takes_the_farther_neighbour():
     assert torch.equal(filled[..., 2], torch.full((1, 1, 3), 2.0))  # the background side of a disocclusion
     untouched = fill_depth_holes(torch.zeros(1, 1, 3, 3), previous=torch.full((1, 1, 3, 3), 4.0))
     assert torch.equal(untouched, torch.full((1, 1, 3, 3), 4.0))  # nothing landed: keep frame t
+
+
+def naive_footprint(points, flow, threshold_m, dilation, batch_size, H, W):
+    """Point by point: the pixel each moving point leaves and the one its moved position rounds to."""
+    K = points.intrinsics.K
+    marked = torch.zeros(batch_size, 1, H, W, dtype=torch.bool)
+    for i in torch.nonzero(flow.norm(dim=1) > threshold_m).squeeze(1).tolist():
+        b, pixel = int(points.batch_idx[i]), int(points.pixel_idx[i])
+        marked[b, 0, pixel // W, pixel % W] = True
+        x, y, z = (points.positions[i] + flow[i]).tolist()
+        if z > 1e-6:
+            u, v = round(float(K[0, 0]) * x / z + float(K[0, 2])), round(float(K[1, 1]) * y / z + float(K[1, 2]))
+            if 0 <= u < W and 0 <= v < H:
+                marked[b, 0, v, u] = True
+    grown = marked.clone()
+    for b, _, r, c in torch.nonzero(marked).tolist():
+        grown[b, 0, max(0, r - dilation):r + dilation + 1, max(0, c - dilation):c + dilation + 1] = True
+    return grown
+
+
+@pytest.mark.parametrize("dilation", [0, 1])
+def test_motion_footprint_matches_a_point_by_point_reference(batches, dilation):
+    batch = batches[0]
+    frame = batch.frame
+    points = frame.to_points(with_colors=False)
+    flow = batch.flow.reshape(frame.batch_size, 3, -1)[points.batch_idx, :, points.pixel_idx]
+    assert int((flow.norm(dim=1) > 1e-3).sum()) > 0, "the fixture must move something"
+    footprint = motion_footprint(points, flow, 1e-3, dilation)
+    expected = naive_footprint(points, flow, 1e-3, dilation, frame.batch_size, frame.height, frame.width)
+    assert torch.equal(footprint, expected)
+    assert not bool(motion_footprint(points, torch.zeros_like(flow), 1e-3).any())  # nothing moves: no pixel
+    with pytest.raises(ValueError, match="threshold_m"):
+        motion_footprint(points, flow, 0.0)
+
+
+def test_copy_static_keeps_frame_t_outside_the_footprint(batches):
+    model = tiny("flowdreamer")
+    batch = batches[0]
+    frame, actions = batch.frame, batch.actions
+    plain = model.predict(frame, actions, seed=3, flow=batch.flow)
+    copied = model.predict(frame, actions, seed=3, flow=batch.flow, copy_static_threshold_m=1e-3)
+    def footprint(frame_t):
+        points = frame_t.to_points(with_colors=False)
+        point_flow = (batch.flow * frame_t.valid_mask).reshape(4, 3, -1)[points.batch_idx, :, points.pixel_idx]
+        return motion_footprint(points, point_flow, 1e-3, model.config.copy_static_dilation).expand(-1, 3, -1, -1)
+
+    inside = footprint(frame)
+    assert 0 < float(inside.float().mean()) < 0.9
+    assert torch.equal(copied.next_rgb[~inside], frame.rgb[~inside])
+    assert torch.equal(copied.next_rgb[inside], plain.next_rgb[inside])
+    assert not torch.equal(plain.next_rgb[~inside], frame.rgb[~inside])  # stage 2 alone does repaint them
+    # a rollout keeps the context frame's static pixels to the end; the config switches it on as well
+    on = tiny("flowdreamer", copy_static_threshold_m=1e-3)
+    flows = batch.flow[:, None].expand(-1, 3, -1, -1, -1)
+    roll = on.rollout(frame, actions[:, None].expand(-1, 3, -1), seed=0, flows=flows)
+    ever = inside.clone()
+    for t in range(3):
+        if t:  # step t starts from the frame step t - 1 predicted, whose depth moved with the flow
+            ever |= footprint(RGBDFrame(roll.rgb[:, t - 1], roll.depths[:, t - 1], frame.intrinsics))
+        assert torch.equal(roll.rgb[:, t][~ever], frame.rgb[~ever])
+    assert not bool(ever.all())
+    with pytest.raises(ValueError, match="no flow"):
+        tiny("vanilla").predict(frame, actions, copy_static_threshold_m=1e-3)
+    with pytest.raises(ValueError, match="no flow"):
+        world_model_config("vanilla", "tiny", copy_static_threshold_m=1e-3)
+    with pytest.raises(ValueError, match="copy_static_threshold_m"):
+        model.predict(frame, actions, copy_static_threshold_m=-1.0)
 
 
 # ------------------------------------------------------------------ checkpoints
