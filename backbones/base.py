@@ -35,7 +35,7 @@ import torch
 from torch import nn
 
 from pcflow._checks import check_int, check_tensor
-from pcflow.data.actions import check_action_bounds, network_actions
+from pcflow.data.actions import check_action_bounds, network_actions, require_past_actions
 from pcflow.data.batch import TransitionBatch
 from pcflow.errors import CheckpointError, file_message
 from pcflow.geometry.frames import RGBDFrame
@@ -189,10 +189,7 @@ class FlowBackbone(nn.Module):
     def predict_transitions(self, batch: TransitionBatch, points: PointCloud | None = None) -> FlowPrediction:
         """:meth:`forward` on a batch's frame, actions and ``past_actions``; a backbone with an action
         history refuses a batch loaded without one (zeros would silently stand in for every history)."""
-        if self.config.action_history and batch.past_actions is None:
-            k = self.config.action_history
-            raise ValueError(f"this backbone sees the {k} actions before each one, but the batch has no "
-                             f"past_actions: load the data with TransitionDataset(..., action_history={k})")
+        require_past_actions(batch.past_actions, self.config.action_history, "backbone")
         return self(batch.frame, batch.actions, points, past_actions=batch.past_actions)
 
     def check_inputs(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud | None) -> PointCloud:

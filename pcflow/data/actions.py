@@ -44,7 +44,7 @@ import torch
 from pcflow._checks import check_tensor
 
 __all__ = ["ACTION_NORMALIZATION", "action_bounds", "check_action_bounds", "normalize_actions", "network_actions",
-           "previous_actions", "push_action"]
+           "previous_actions", "push_action", "require_past_actions"]
 
 ACTION_NORMALIZATION = ("bounds", "data", "none")
 
@@ -111,6 +111,14 @@ def previous_actions(actions: np.ndarray, start: int, k: int) -> np.ndarray:
     if len(seen):
         out[k - len(seen):] = seen
     return out
+
+
+def require_past_actions(past_actions: torch.Tensor | None, action_history: int, who: str) -> None:
+    """Refuse a training batch without ``past_actions`` for a network that sees ``action_history`` > 0 of
+    them: zeros would silently stand in for every history. ``who`` names the network in the message."""
+    if action_history and past_actions is None:
+        raise ValueError(f"this {who} sees the {action_history} actions before each one, but the batch has no "
+                         f"past_actions: load the data with TransitionDataset(..., action_history={action_history})")
 
 
 def push_action(history: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

@@ -49,7 +49,7 @@ from torch import nn
 
 from backbones import make_backbone, point_errors, train_backbone
 from pcflow._checks import check_int, check_positive, check_tensor
-from pcflow.data.actions import check_action_bounds, network_actions, push_action
+from pcflow.data.actions import check_action_bounds, network_actions, push_action, require_past_actions
 from pcflow.data.batch import TransitionBatch
 from pcflow.errors import CheckpointError, file_message
 from pcflow.geometry.depth import geometric_next_depth, motion_footprint
@@ -413,10 +413,7 @@ class WorldModel(nn.Module):
             raise ValueError(f"batch must be a TransitionBatch, got {type(batch).__name__}")
         frame = batch.frame
         self._check(frame, batch.actions, batch.past_actions)
-        if self.config.action_history and batch.past_actions is None:
-            k = self.config.action_history
-            raise ValueError(f"this world model sees the {k} actions before each one, but the batch has no "
-                             f"past_actions: load the data with TransitionDataset(..., action_history={k})")
+        require_past_actions(batch.past_actions, self.config.action_history, "world model")
         losses: dict[str, torch.Tensor] = {}
         if self.backbone is not None:
             prediction = self._stage1(frame, batch.actions, frame.to_points(with_colors=False), batch.past_actions)
