@@ -159,6 +159,9 @@ class DemoConfig:
         compare_vanilla: also train Vanilla (no flow stage) on the same data and budget, in a second
             process at the same time, for the "does the flow help" row.
         num_inference_steps: DDIM steps per predicted frame in the evaluation.
+        copy_static_mm: also evaluate FlowDreamer copying frame t outside the pixels its points moving
+            more than this many millimetres touch (``pcflow eval --copy-static-mm``; the row "FlowDreamer,
+            static copied"); None: not.
         geometry_only: run only the geometry demo (ray-cast RGB-D -> point clouds -> ground-truth scene
             flow -> splatting, checked physically against the next frame's depth; :func:`run_demo`).
     """
@@ -176,6 +179,7 @@ class DemoConfig:
     model_size: Literal["tiny", "small"] = "small"
     compare_vanilla: bool = True
     num_inference_steps: int = 2
+    copy_static_mm: float | None = 3.0
     geometry_only: bool = False
 
     def __post_init__(self) -> None:
@@ -218,18 +222,21 @@ def run_world_model_demo(config: DemoConfig) -> dict:
         trained = dict(zip(configs, pool.map(train, configs.values())))
     print("[3/4] evaluating: rollouts from one context frame on the test episodes", flush=True)
     window = min(15, episode_steps)
-    results = {variant: evaluate(EvalConfig(ckpt=run, data=data, out=run.parent / ("eval" if variant == "flowdreamer"
-                                                                                    else f"eval_{variant}"),
-                                            window=window, seed=seed, num_inference_steps=num_inference_steps,
-                                            scheduler="ddim", gifs=2 if variant == "flowdreamer" else 0))
-               for variant, run in variants.items()}
+    evaluations = {variant: (run, None) for variant, run in variants.items()}
+    if config.copy_static_mm is not None:
+        evaluations["flowdreamer_static_copied"] = (variants["flowdreamer"], config.copy_static_mm)
+    results = {name: evaluate(EvalConfig(ckpt=run, data=data, out=out / ("eval" if name == "flowdreamer" else f"eval_{name}"),
+                                         window=window, seed=seed, num_inference_steps=num_inference_steps,
+                                         scheduler="ddim", copy_static_mm=copy_static_mm,
+                                         gifs=2 if name == "flowdreamer" else 0))
+               for name, (run, copy_static_mm) in evaluations.items()}
     print("[4/4] geometry check: point clouds, ground-truth scene flow, splatting", flush=True)
     geometry = run_demo(out / "geometry", seed=seed, size=64, steps=3)
     wall = time.perf_counter() - start
     metrics, copy = results["flowdreamer"], results["flowdreamer"]["copy_frame"]
     report = {
         "task": task, "size": size, "episodes": episodes, "train_steps": train_steps, "batch_size": batch_size,
-        "model_size": model_size, "windows": metrics["windows"],
+        "model_size": model_size, "windows": metrics["windows"], "copy_static_mm": config.copy_static_mm,
         "train_samples_per_second": {v: r.samples_per_second for v, r in trained.items()},
         "stage1_first_step": {k: metrics[k] for k in ("flow_epe_moving_first_step_cm", "zero_flow_epe_moving_first_step_cm",
                                                      "flow_moving_ratio_first_step", "flow_epe_static_first_step_cm")},
@@ -245,15 +252,17 @@ def run_world_model_demo(config: DemoConfig) -> dict:
                   "eval/rollouts/": "predicted RGB-D + flow as an episode store (pcflow view)",
                   "run/log.csv": "training losses and moving-point flow errors", "geometry/": "the geometry demo",
                   "data/": "the collected store",
-                  **({"eval_vanilla/metrics.md": "Vanilla's table"} if compare_vanilla else {})},
+                  **({"eval_vanilla/metrics.md": "Vanilla's table"} if compare_vanilla else {}),
+                  **({"eval_flowdreamer_static_copied/metrics.md": "FlowDreamer's, frame t copied outside the "
+                      "predicted motion"} if config.copy_static_mm is not None else {})},
     }
     atomic_write_bytes(out / "report.json", json.dumps(report, indent=2).encode())
-    readme = _demo_readme(report, (out / "eval" / "metrics.md").read_text(), results, window, wall)
+    readme = _demo_readme(report, (out / "eval" / "metrics.md").read_text(), window, wall)
     atomic_write_bytes(out / "README.md", readme.encode())
     return report
 
 
-def _demo_readme(report: dict, metrics_md: str, results: dict, window: int, wall: float) -> str:
+def _demo_readme(report: dict, metrics_md: str, window: int, wall: float) -> str:
     """The demo's README.md: what stage 1 learnt on moving points, t+1 on the moving region, the tables."""
     stage1, t1 = report["stage1_first_step"], report["t+1"]
 
@@ -262,7 +271,8 @@ def _demo_readme(report: dict, metrics_md: str, results: dict, window: int, wall
 
     rows = [[name, dB(t1["psnr_moving"].get(key)), dB(t1["psnr"].get(key)),
              dB(report["window_mean"][key]["psnr_moving"]), dB(report["window_mean"][key]["psnr"])]
-            for key, name in (("flowdreamer", "FlowDreamer"), ("vanilla", "Vanilla"), ("copy_frame", "Copy frame t"))
+            for key, name in (("flowdreamer", "FlowDreamer"), ("flowdreamer_static_copied", "FlowDreamer, static copied"),
+                              ("vanilla", "Vanilla"), ("copy_frame", "Copy frame t"))
             if key in t1["psnr"]]
     table = markdown_table(["", "t+1 moving region", "t+1 full frame", "window, moving region", "window, full frame"],
                            rows)
@@ -270,7 +280,7 @@ def _demo_readme(report: dict, metrics_md: str, results: dict, window: int, wall
     lines = [
         "# pcflow demo report\n",
         f"{report['episodes']} {report['task']} episodes at {report['size']}x{report['size']}; "
-        f"{' and '.join(results)} ({report['model_size']}) trained {report['train_steps']} steps x batch "
+        f"{' and '.join(report['train_samples_per_second'])} ({report['model_size']}) trained {report['train_steps']} steps x batch "
         f"{report['batch_size']}; {report['windows']} test window(s) of {window} steps rolled out from one context "
         f"frame. Wall time {wall / 60:.1f} min.\n",
         "## Stage 1: does the predicted flow move what the action moves?\n",
@@ -284,6 +294,9 @@ def _demo_readme(report: dict, metrics_md: str, results: dict, window: int, wall
         "PSNR on the moving region (the pixels that change or move in each ground-truth step) and on the full "
         "frame, at t+1 and over the whole window:\n",
         table,
+        *([f"\"Static copied\": FlowDreamer's prediction kept only where its flow moves points by more than "
+           f"{report['copy_static_mm']:g} mm (where they are and where they land), frame t elsewhere.\n"]
+          if report["copy_static_mm"] is not None else []),
         "FlowDreamer's full table (`eval/metrics.md`):\n", metrics_md,
         "\nFiles:\n", *[f"- `{k}`: {v}" for k, v in report["files"].items()],
         "\nA demo budget: the models are far from converged; docs/results.md has the ablation.\n",
