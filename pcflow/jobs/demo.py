@@ -280,8 +280,8 @@ def _demo_readme(report: dict, metrics_md: str, window: int, wall: float) -> str
     lines = [
         "# pcflow demo report\n",
         f"{report['episodes']} {report['task']} episodes at {report['size']}x{report['size']}; "
-        f"{' and '.join(report['train_samples_per_second'])} ({report['model_size']}) trained {report['train_steps']} steps x batch "
-        f"{report['batch_size']}; {report['windows']} test window(s) of {window} steps rolled out from one context "
+        f"{' and '.join(report['train_samples_per_second'])} ({report['model_size']}) trained "
+        f"{report['train_steps']} steps x batch {report['batch_size']}; {report['windows']} test window(s) of {window} steps rolled out from one context "
         f"frame. Wall time {wall / 60:.1f} min.\n",
         "## Stage 1: does the predicted flow move what the action moves?\n",
         "On the test windows' first steps (true context frame), on the points whose ground-truth flow exceeds "
