@@ -281,8 +281,8 @@ def _demo_readme(report: dict, metrics_md: str, window: int, wall: float) -> str
         "# pcflow demo report\n",
         f"{report['episodes']} {report['task']} episodes at {report['size']}x{report['size']}; "
         f"{' and '.join(report['train_samples_per_second'])} ({report['model_size']}) trained "
-        f"{report['train_steps']} steps x batch {report['batch_size']}; {report['windows']} test window(s) of {window} steps rolled out from one context "
-        f"frame. Wall time {wall / 60:.1f} min.\n",
+        f"{report['train_steps']} steps x batch {report['batch_size']}; {report['windows']} test window(s) of "
+        f"{window} steps rolled out from one context frame. Wall time {wall / 60:.1f} min.\n",
         "## Stage 1: does the predicted flow move what the action moves?\n",
         "On the test windows' first steps (true context frame), on the points whose ground-truth flow exceeds "
         f"1 mm: end-point error **{10 * stage1['flow_epe_moving_first_step_cm']:.1f} mm** against "
