@@ -179,7 +179,7 @@ class DemoConfig:
     model_size: Literal["tiny", "small"] = "small"
     compare_vanilla: bool = True
     num_inference_steps: int = 2
-    copy_static_mm: float | None = 3.0
+    copy_static_mm: float | None = 10.0
     geometry_only: bool = False
 
     def __post_init__(self) -> None:
