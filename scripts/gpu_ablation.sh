@@ -25,4 +25,5 @@ case "${BUDGET:-gpu}" in
           --curve-points 1 --curve-transitions 2 --variants flowdreamer vanilla --seeds 0) ;;
   *) echo "BUDGET must be gpu or tiny, got ${BUDGET}" >&2; exit 2 ;;
 esac
-"$pcflow" ablate --out "$out" --data "$out/data" "${args[@]}" "$@"
+# the rows "..., static copied": frame t kept wherever the flow moves points by less than 10 mm
+"$pcflow" ablate --out "$out" --data "$out/data" --copy-static-mm 10 "${args[@]}" "$@"

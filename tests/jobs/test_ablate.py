@@ -115,5 +115,6 @@ def test_gpu_ablation_script_runs_on_cpu_with_the_tiny_budget(tmp_path):
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     summary = json.loads((tmp_path / "gpu" / "results.json").read_text())["summary"]
-    assert {"flowdreamer", "vanilla", "copy_context_frame"} <= set(summary)
-    assert "| FlowDreamer (n=1) |" in (tmp_path / "gpu" / "results.md").read_text()
+    assert {"flowdreamer", "vanilla", "flowdreamer_static_copied", "copy_context_frame"} <= set(summary)
+    table = (tmp_path / "gpu" / "results.md").read_text()
+    assert "| FlowDreamer (n=1) |" in table and "| FlowDreamer, static copied (n=1) |" in table
