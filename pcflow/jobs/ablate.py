@@ -30,6 +30,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from pcflow._checks import check_positive
 from pcflow.data.datasets import TransitionDataset
 from pcflow.data.store import EpisodeStore, is_store
 from pcflow.io import atomic_write_bytes
@@ -129,6 +130,8 @@ class AblationConfig:
             get_variant(variant)
         if not self.seeds:
             raise ValueError("at least one seed is needed")
+        if self.copy_static_mm is not None:  # checked before hours of training, not at the first evaluation
+            self.copy_static_mm = check_positive("copy_static_mm", self.copy_static_mm)
         if self.curve_points < 0 or self.curve_transitions < 1:
             raise ValueError(f"curve_points must be >= 0 and curve_transitions >= 1, got {self.curve_points} "
                              f"and {self.curve_transitions}")

@@ -77,6 +77,8 @@ def test_ablation_tables_every_variant_and_resumes(store, tmp_path):
     again = ablate(config)  # finished runs are reused, not retrained
     assert weights.stat().st_mtime_ns == stamp
     assert json.dumps(again["summary"], sort_keys=True) == json.dumps(summary, sort_keys=True)
+    with pytest.raises(ValueError, match="copy_static_mm"):
+        dataclasses.replace(config, copy_static_mm=0.0)
     # asking for the static-copied rows later evaluates the finished runs again, without training them
     copied = ablate(dataclasses.replace(config, copy_static_mm=1.0))
     assert weights.stat().st_mtime_ns == stamp
