@@ -23,6 +23,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from pcflow._checks import check_positive
 from pcflow.data.synthetic import look_at, move_about_origins, planar_pose, tabletop_scene
 from pcflow.geometry.camera import CameraIntrinsics, project_points
 from pcflow.geometry.flow import flow_to_rgb, rigid_body_flow
@@ -184,6 +185,8 @@ class DemoConfig:
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
+        if self.copy_static_mm is not None:  # checked before the training, not at the evaluation after it
+            self.copy_static_mm = check_positive("copy_static_mm", self.copy_static_mm)
 
 
 def run_world_model_demo(config: DemoConfig) -> dict:

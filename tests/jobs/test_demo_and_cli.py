@@ -39,6 +39,8 @@ def test_world_model_demo_reports_moving_metrics_beside_the_baselines(tmp_path):
 
     from pcflow.jobs.demo import DemoConfig, run_world_model_demo
 
+    with pytest.raises(ValueError, match="copy_static_mm"):
+        DemoConfig(copy_static_mm=-1.0)
     report = run_world_model_demo(DemoConfig(out=tmp_path / "demo", size=32, episodes=5, episode_steps=4, train_steps=2,
                                              batch_size=2, warmup_steps=0, model_size="tiny", num_inference_steps=1))
     assert set(report["t+1"]["psnr_moving"]) == {"flowdreamer", "flowdreamer_static_copied", "vanilla", "copy_frame"}
