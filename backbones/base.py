@@ -105,6 +105,9 @@ class BackboneConfig:
         moving_threshold_m: what ``"balanced"`` counts as moving, metres per step.
         action_history: ``k``, the earlier actions each prediction also sees (``past_actions``;
             see :mod:`pcflow.data.actions`): the network's action input is ``A * (k + 1)`` wide.
+        use_rgb: read the frame's colours (the paper). ``False`` predicts flow from geometry and
+            the action alone. In a rollout stage 1 reads stage 2's predicted RGB, and that is what
+            degrades its flow over the steps, not the predicted depth (docs/backbones.md).
     """
 
     #: the registered name (set by :func:`register_backbone`).
@@ -119,6 +122,7 @@ class BackboneConfig:
     loss: str = "mse"
     moving_threshold_m: float = 1e-3
     action_history: int = 0
+    use_rgb: bool = True
 
     def __post_init__(self) -> None:
         self.action_dim = check_int("action_dim", self.action_dim)

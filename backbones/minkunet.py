@@ -20,7 +20,7 @@ the output does not depend on the action; after one optimiser step it does.
 Input: the cloud voxelised by :meth:`pcflow.PointCloud.voxelize` (voxels
 ``floor(position / voxel_size)`` per cloud, the ``[batch, i, j, k]``
 coordinates MinkowskiEngine takes) with features xyz (metres) + RGB in
-``[-1, 1]``, averaged per voxel. Output: every input point gets its voxel's
+``[-1, 1]`` (xyz only when ``use_rgb=False``), averaged per voxel. Output: every input point gets its voxel's
 flow (:meth:`~pcflow.geometry.points.Voxelization.gather`), in the input's
 point order.
 
@@ -46,8 +46,6 @@ __all__ = ["FiLMNorm", "MinkUNet34BFlow", "MinkUNet34BFlowConfig", "import_minko
 LAYERS = (2, 3, 4, 6, 2, 2, 2, 2)
 PLANES = (32, 64, 128, 256, 256, 128, 64, 32)
 INIT_DIM = 32
-#: xyz + rgb
-IN_CHANNELS = 6
 
 
 def import_minkowski():
@@ -193,7 +191,7 @@ class MinkUNet34BFlow(FlowBackbone):
             return ME.MinkowskiConvolutionTranspose(cin, cout, kernel_size=2, stride=2, dimension=3)
 
         relu = ME.MinkowskiReLU()
-        self.stem = ConvNormReLU(conv(IN_CHANNELS, init, 5), init, E, eps, relu)
+        self.stem = ConvNormReLU(conv(6 if config.use_rgb else 3, init, 5), init, E, eps, relu)
         # Encoder: tensor strides 2, 4, 8, 16; each stride-2 conv keeps the width of its input.
         encoder_in = [init, P[0], P[1], P[2]]
         self.down = nn.ModuleList(ConvNormReLU(conv(c, c, 2, 2), c, E, eps, relu) for c in encoder_in)
@@ -216,12 +214,15 @@ class MinkUNet34BFlow(FlowBackbone):
                 nn.init.kaiming_normal_(module.kernel, mode="fan_out", nonlinearity="relu")
 
     def sparse_input(self, frame: RGBDFrame, points: PointCloud):
-        """The voxelised cloud as a ``ME.SparseTensor`` (features: per-voxel mean xyz + RGB) and its
-        :class:`~pcflow.geometry.points.Voxelization`."""
+        """The voxelised cloud as a ``ME.SparseTensor`` (features: per-voxel mean xyz, + RGB when
+        ``use_rgb``) and its :class:`~pcflow.geometry.points.Voxelization`."""
         ME = import_minkowski()
         B, H, W = frame.batch_size, frame.height, frame.width
-        colors = frame.rgb.reshape(B, 3, H * W)[points.batch_idx, :, points.pixel_idx]
-        features = torch.cat([points.positions, colors * 2 - 1], dim=1).float()
+        features = points.positions
+        if self.config.use_rgb:
+            colors = frame.rgb.reshape(B, 3, H * W)[points.batch_idx, :, points.pixel_idx]
+            features = torch.cat([features, colors * 2 - 1], dim=1)
+        features = features.float()
         voxels = points.voxelize(self.config.voxel_size)
         sparse = ME.SparseTensor(features=voxels.mean(features), coordinates=voxels.coords,
                                  minkowski_algorithm=ME.MinkowskiAlgorithm.SPEED_OPTIMIZED, device=features.device)

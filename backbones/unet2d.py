@@ -1,7 +1,8 @@
 """A conditional 2-D U-Net flow backbone on the image grid (FlowDreamer's stage 1).
 
 Architecture (after the official FlowDreamer code, docs/backbones.md): input RGB in
-``[-1, 1]`` + raw metric depth (+ optionally the camera-frame xyz point map),
+``[-1, 1]`` (unless ``use_rgb=False``) + raw metric depth (+ optionally the
+camera-frame xyz point map),
 a residual block per level (conv3x3, GroupNorm, SiLU; two convs and a skip),
 4 max-pool levels with widths ``base x (1, 2, 4, 8, 16)`` (128-256-512-1024-2048
 in the paper), a transposed-conv decoder that concatenates the encoder output of
@@ -150,7 +151,7 @@ class UNet2DFlow(FlowBackbone):
         c, E, g = config.base_channels, config.action_embed_dim, config.norm_groups
         widths = [c * m for m in LEVEL_MULTIPLIERS]
         self.action_mlp = nn.Sequential(nn.Linear(config.action_input_dim, E), nn.SiLU(), nn.Linear(E, E))
-        in_channels = 4 + (3 if config.use_xyz else 0)
+        in_channels = 1 + (3 if config.use_rgb else 0) + (3 if config.use_xyz else 0)
         self.down = nn.ModuleList()
         for w in widths:
             self.down.append(ResidualBlock(in_channels, w, E, g))
@@ -166,8 +167,9 @@ class UNet2DFlow(FlowBackbone):
         self.head = nn.Conv2d(widths[0], 3, 1)
 
     def network_input(self, frame: RGBDFrame) -> torch.Tensor:
-        """``(B, 4 or 7, H, W)``: RGB in [-1, 1], depth in metres (0 = invalid), optional xyz."""
-        parts = [frame.rgb * 2 - 1, frame.depth]
+        """``(B, C, H, W)``: RGB in [-1, 1] (``use_rgb``), depth in metres (0 = invalid), xyz (``use_xyz``);
+        ``C`` is 1 to 7."""
+        parts = ([frame.rgb * 2 - 1] if self.config.use_rgb else []) + [frame.depth]
         if self.config.use_xyz:
             B, H, W = frame.batch_size, frame.height, frame.width
             rays = torch.stack([pixel_rays(frame.camera(i), frame.device, frame.depth.dtype) for i in range(B)])

@@ -93,6 +93,7 @@ def main(
     lr_decay: str = "constant",
     loss: str = "balanced",
     action_normalization: str = "bounds",
+    use_rgb: bool = True,
     use_xyz: bool = False,
     base_channels: int | None = None,
     action_history: int = 0,
@@ -112,6 +113,7 @@ def main(
         lr_decay: after the linear warm-up, ``constant`` or ``cosine`` (to 0 at the last step).
         loss: ``balanced`` or ``mse`` (the backbone's ``loss`` option).
         action_normalization: ``bounds``, ``data`` or ``none`` (see :mod:`pcflow.data.actions`).
+        use_rgb: feed the backbone the frame's colours (``--no-use-rgb``: depth and the action only).
         use_xyz: also feed the backbone the camera-frame point map.
         base_channels: the U-Net's first width (None: the ``small`` world model's, 16).
         action_history: also feed the backbone this many earlier actions of the episode
@@ -144,13 +146,13 @@ def main(
     options = {**stage1.backbone_options, **({} if base_channels is None else {"base_channels": base_channels})}
     torch.manual_seed(seed)
     backbone = make_backbone(stage1.backbone, stage1.backbone_preset, action_dim=int(train_set[0].actions.shape[-1]),
-                             action_low=low, action_high=high, loss=loss, use_xyz=use_xyz,
+                             action_low=low, action_high=high, loss=loss, use_rgb=use_rgb, use_xyz=use_xyz,
                              action_history=action_history, **options)
     loader = DataLoader(train_set, batch_size=batch_size, shuffle=True, drop_last=True, collate_fn=train_set.collate,
                         generator=torch.Generator().manual_seed(seed))
     print(f"stage 1 on {data}: {len(train_set)} train / {len(test_set)} test transitions, {steps} steps x batch "
           f"{batch_size}, lr {lr:g} (warm-up {warmup_steps}, {lr_decay}), loss {loss}, actions {action_normalization}, "
-          f"use_xyz {use_xyz}, action history {action_history}, {backbone.num_parameters() / 1e6:.2f} M parameters, seed {seed}")
+          f"use_rgb {use_rgb}, use_xyz {use_xyz}, action history {action_history}, {backbone.num_parameters() / 1e6:.2f} M parameters, seed {seed}")
     print("| step | s | moving EPE mm (all) | / zero | pusher / zero | blocks / zero | static EPE mm |")
     print("|---:|---:|---:|---:|---:|---:|---:|")
     curve, start = [], time.perf_counter()
@@ -172,7 +174,7 @@ def main(
     result = {"options": {"data": str(data), "steps": steps, "batch_size": batch_size, "lr": lr,
                           "warmup_steps": warmup_steps, "lr_decay": lr_decay, "loss": loss,
                           "action_normalization": action_normalization,
-                          "use_xyz": use_xyz, "base_channels": options["base_channels"],
+                          "use_rgb": use_rgb, "use_xyz": use_xyz, "base_channels": options["base_channels"],
                           "action_history": action_history, "seed": seed,
                           "zero_flow_epe_moving_mm": 1e3 * final["all_zero_flow_epe_moving_m"]},
               "curve": curve}

@@ -72,6 +72,8 @@ class AblationConfig:
         lr: AdamW learning rate (above the paper's 1e-4 because a CPU budget is a few thousand steps).
         warmup_steps: linear learning-rate warm-up.
         action_history: the earlier actions both stages also see (``pcflow train --action-history``).
+        stage1_rgb, stage1_xyz: what stage 1 reads besides depth (``pcflow train --no-stage1-rgb``,
+            ``--stage1-xyz``).
         time_budget_s: also cap each run's training at this many seconds (0: steps only), to
             compare variants at equal wall-clock as well as at equal steps.
         context_noise_max, context_noise_sample: stage 2's context-frame noise augmentation
@@ -107,6 +109,8 @@ class AblationConfig:
     lr: float = 1e-3
     warmup_steps: int = 100
     action_history: int = 0
+    stage1_rgb: bool = True
+    stage1_xyz: bool = False
     time_budget_s: float = 0.0
     context_noise_max: float = 0.0
     context_noise_sample: float = 0.0
@@ -186,8 +190,8 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
     result = train(TrainConfig(data=config.data, out=run, preset=variant, size=config.size, steps=config.steps,
                                batch_size=config.batch_size, lr=config.lr, stage1_steps=config.stage1_steps, seed=seed,
                                warmup_steps=config.warmup_steps, time_budget_s=config.time_budget_s,
-                               action_history=config.action_history,
-                               context_noise_max=config.context_noise_max,
+                               action_history=config.action_history, stage1_rgb=config.stage1_rgb,
+                               stage1_xyz=config.stage1_xyz, context_noise_max=config.context_noise_max,
                                context_noise_sample=config.context_noise_sample,
                                checkpoint_every=max(1, config.steps // 4), log_every=max(1, config.steps // 20),
                                tensorboard=False), step_callback=on_step)

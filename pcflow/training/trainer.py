@@ -109,6 +109,10 @@ class TrainConfig:
             autoregressive rollouts from drifting (docs/world_model.md).
         context_noise_sample: the fixed context-noise level when sampling.
         stage1_steps: SepTrain's flow-only steps before the diffusion stage (0: same as ``steps``).
+        stage1_rgb: stage 1 reads the frame's colours (the paper). ``--no-stage1-rgb`` predicts flow from
+            depth and the action alone, so it does not degrade on stage 2's predicted RGB in a rollout.
+        stage1_xyz: the 2-D U-Net also reads the camera-frame xyz point map (MinkUNet34B always does:
+            there it changes nothing).
         seed: model initialisation, data order and diffusion noise.
         precision: ``auto`` = bf16 autocast on CUDA, fp32 elsewhere.
         device: ``auto`` = the local CUDA device of the rank if there is one, else CPU.
@@ -148,6 +152,8 @@ class TrainConfig:
     context_noise_max: float = 0.0
     context_noise_sample: float = 0.0
     stage1_steps: int = 0
+    stage1_rgb: bool = True
+    stage1_xyz: bool = False
     seed: int = 0
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     device: str = "auto"
@@ -510,7 +516,9 @@ def _build_model(config: TrainConfig, source, action_dim: int):
                                    generator={"context_noise_max": config.context_noise_max,
                                               "context_noise_sample": config.context_noise_sample})
     if wm_config.backbone is not None:
-        wm_config.backbone_options["loss"] = config.flow_loss
+        wm_config.backbone_options.update(loss=config.flow_loss, use_rgb=config.stage1_rgb)
+        if wm_config.backbone == "unet2d":
+            wm_config.backbone_options["use_xyz"] = config.stage1_xyz
     torch.manual_seed(config.seed)  # identical initial weights on every rank and every fresh run
     return WorldModel(wm_config)
 
