@@ -152,7 +152,8 @@ def main(
                         generator=torch.Generator().manual_seed(seed))
     print(f"stage 1 on {data}: {len(train_set)} train / {len(test_set)} test transitions, {steps} steps x batch "
           f"{batch_size}, lr {lr:g} (warm-up {warmup_steps}, {lr_decay}), loss {loss}, actions {action_normalization}, "
-          f"use_rgb {use_rgb}, use_xyz {use_xyz}, action history {action_history}, {backbone.num_parameters() / 1e6:.2f} M parameters, seed {seed}")
+          f"use_rgb {use_rgb}, use_xyz {use_xyz}, action history {action_history}, "
+          f"{backbone.num_parameters() / 1e6:.2f} M parameters, seed {seed}")
     print("| step | s | moving EPE mm (all) | / zero | pusher / zero | blocks / zero | static EPE mm |")
     print("|---:|---:|---:|---:|---:|---:|---:|")
     curve, start = [], time.perf_counter()

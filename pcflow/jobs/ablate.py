@@ -33,7 +33,7 @@ import numpy as np
 from pcflow._checks import check_positive
 from pcflow.data.datasets import TransitionDataset
 from pcflow.data.store import EpisodeStore, is_store
-from pcflow.io import atomic_write_bytes
+from pcflow.io import atomic_write_bytes, read_json
 from pcflow.jobs.collect import CollectConfig, collect
 from pcflow.jobs.evaluate import (
     COPY_FRAME_NAME,
@@ -45,7 +45,7 @@ from pcflow.jobs.evaluate import (
 )
 from pcflow.metrics import MOVING_THRESHOLD_M, FeatureMetricPaths, pearson_r
 from pcflow.models.variants import VARIANTS, VariantName, get_variant
-from pcflow.training.trainer import TrainConfig, train
+from pcflow.training.trainer import RUN_CONFIG, TrainConfig, changed_options, train
 
 __all__ = ["AblationConfig", "ablate"]
 
@@ -161,6 +161,11 @@ def _data_title(data: Path) -> str:
     return f"{collection.get('task')}, {size}x{size}" if size else str(collection.get("task"))
 
 
+#: TrainConfig options that do not change what a finished run learnt
+_REUSE_MAY_CHANGE = {"out", "max_steps_this_run", "progress", "tensorboard", "threads", "num_workers", "log_every",
+                     "checkpoint_every", "keep_checkpoints", "resume", "device"}
+
+
 def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | None:
     """Train and evaluate one (variant, seed); a finished run is read back instead (None: not finished and
     ``aggregate_only``)."""
@@ -181,20 +186,27 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
             atomic_write_bytes(done, json.dumps(record, default=str).encode())
         return record
 
-    if done.is_file():
-        return with_static_copied(json.loads(done.read_text()))
-    if config.aggregate_only:
-        return None
-    curve, on_step = _learning_curve(config, seed)
-    start = time.perf_counter()
-    result = train(TrainConfig(data=config.data, out=run, preset=variant, size=config.size, steps=config.steps,
+    train_config = TrainConfig(data=config.data, out=run, preset=variant, size=config.size, steps=config.steps,
                                batch_size=config.batch_size, lr=config.lr, stage1_steps=config.stage1_steps, seed=seed,
                                warmup_steps=config.warmup_steps, time_budget_s=config.time_budget_s,
                                action_history=config.action_history, stage1_rgb=config.stage1_rgb,
                                stage1_xyz=config.stage1_xyz, context_noise_max=config.context_noise_max,
                                context_noise_sample=config.context_noise_sample,
                                checkpoint_every=max(1, config.steps // 4), log_every=max(1, config.steps // 20),
-                               tensorboard=False), step_callback=on_step)
+                               tensorboard=False)
+    if done.is_file():
+        # a finished run is only reused for the options it was trained with, so a table never mislabels a run
+        trained_with = read_json(run / RUN_CONFIG, "re-run that variant and seed in a new --out")
+        details = changed_options(trained_with, train_config, _REUSE_MAY_CHANGE)
+        if details:
+            raise ValueError(f"{run} was trained with other options ({details}): "
+                             "pass the options it was trained with, or a new --out")
+        return with_static_copied(json.loads(done.read_text()))
+    if config.aggregate_only:
+        return None
+    curve, on_step = _learning_curve(config, seed)
+    start = time.perf_counter()
+    result = train(train_config, step_callback=on_step)
     train_s = time.perf_counter() - start
     metrics = evaluate(eval_config("eval"))
     record = {"variant": variant, "seed": seed, "train_seconds": train_s, "steps": result.step,

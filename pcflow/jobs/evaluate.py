@@ -64,7 +64,7 @@ from pcflow.progress import progress_bar
 from pcflow.training.checkpoints import load_checkpoint_model
 from viz import save_flow_legend
 
-__all__ = ["EvalConfig", "evaluate", "rollout_windows", "metrics_table", "METRIC_COLUMNS", "score_next_frame"]
+__all__ = ["EvalConfig", "evaluate", "flow_valid", "rollout_windows", "metrics_table", "METRIC_COLUMNS", "score_next_frame"]
 
 #: the paper's columns: (key in metrics.json, header, format)
 METRIC_COLUMNS = (
@@ -218,7 +218,7 @@ def _finite_or_none(value) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def _flow_valid(windows) -> torch.Tensor:
+def flow_valid(windows) -> torch.Tensor:
     """``(B, L, 1, H, W)`` bool: where each step's ground-truth flow is defined and frame t has depth."""
     return windows.flow_valid & (windows.depth[:, :-1] > 0)
 
@@ -228,7 +228,7 @@ def _moving_regions(windows) -> torch.Tensor:
     step ``k-1 -> k``."""
     rgb = windows.rgb
     regions = moving_region(rgb[:, :-1].flatten(0, 1), rgb[:, 1:].flatten(0, 1), windows.flow.flatten(0, 1),
-                            _flow_valid(windows).flatten(0, 1))
+                            flow_valid(windows).flatten(0, 1))
     return regions.view(windows.flow_valid.shape)
 
 
@@ -396,7 +396,7 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
         copy_batches.append(_copy_frame_metrics(windows, regions))
         region_fractions.append(regions.float().mean((2, 3, 4)))
         if has_stage1:
-            valid = _flow_valid(windows)
+            valid = flow_valid(windows)
             flow_errors.update(rollout.flows.flatten(0, 1), windows.flow.flatten(0, 1), valid.flatten(0, 1))
             first_step_errors.update(rollout.flows[:, 0], windows.flow[:, 0], valid[:, 0])
             window_flow = [FlowErrors().update(rollout.flows[b], windows.flow[b], valid[b]).summary() for b in range(B)]

@@ -100,7 +100,8 @@ class WorldModelConfig:
         copy_static_threshold_m: outside the pixels the step's flow touches (the points moving by more
             than this many metres, where they are and where they land:
             :func:`~pcflow.geometry.depth.motion_footprint`), the next frame copies frame t instead of
-            stage 2's sample, so a rollout's static scene cannot drift. None (the paper's): stage 2 paints
+            stage 2's sample, and the points below the threshold keep their depth, so a rollout's static
+            scene cannot drift. None (the paper's): stage 2 paints
             every pixel. Variants with flow only; it acts at sampling time, so a trained checkpoint can
             switch it on (``predict``/``rollout``'s argument of that name, ``pcflow eval --copy-static-mm``).
         copy_static_dilation: pixels that footprint is grown by (its edges, shadows, a flow a little off).
@@ -507,9 +508,13 @@ class WorldModel(nn.Module):
         z_next = self.generator.sample(z_t, frame.depth, stage2_flow, self.normalize_actions(actions, past_actions), steps,
                                        scheduler, rng)
         next_rgb = latent.decode(z_next)
+        footprint, depth_flow = None, point_flow
         if copy_static_threshold_m is not None:
             footprint = motion_footprint(points, point_flow, copy_static_threshold_m, self.config.copy_static_dilation)
             next_rgb = torch.where(footprint, next_rgb, frame.rgb)
+            # a point below the threshold is static in the depth too: small flow errors would otherwise
+            # scatter every object's points a little at each step of a rollout
+            depth_flow = point_flow * (point_flow.norm(dim=1, keepdim=True) > copy_static_threshold_m)
         estimator = self.__dict__["depth_estimator"]
         if estimator is not None:
             next_depth = estimator(next_rgb).to(frame.depth)
@@ -517,7 +522,9 @@ class WorldModel(nn.Module):
             # no motion model (vanilla): the scene is assumed static for depth
             next_depth = frame.depth.clone()
         else:
-            next_depth = geometric_next_depth(frame, points, point_flow, self.config.depth_fill_iterations)
+            next_depth = geometric_next_depth(frame, points, depth_flow, self.config.depth_fill_iterations)
+        if footprint is not None:
+            next_depth = torch.where(footprint, next_depth, frame.depth)
         if flow_image is None:
             flow_image = torch.zeros(B, 3, H, W, dtype=frame.rgb.dtype, device=frame.device)
         return Prediction(next_rgb, flow_image, next_depth)

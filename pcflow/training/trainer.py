@@ -352,20 +352,26 @@ _RESUME_MAY_CHANGE = {"out", "steps", "max_steps_this_run", "time_budget_s", "pr
 
 #: What runs recorded before these options existed did (they resume with them).
 _OPTIONS_BEFORE_THEY_EXISTED = {"flow_loss": "mse", "action_normalization": "none", "context_noise_max": 0.0,
-                                "context_noise_sample": 0.0, "lr_decay": "constant", "action_history": 0}
+                                "context_noise_sample": 0.0, "lr_decay": "constant", "action_history": 0,
+                                "stage1_rgb": True, "stage1_xyz": False}
+
+
+def changed_options(saved: dict, config: TrainConfig, may_change: set[str]) -> str:
+    """The options of ``config`` that differ from a run's recorded ``saved`` ones, outside ``may_change``, as
+    ``"lr: 0.001 -> 0.002, ..."`` ("" when none do)."""
+    current = json.loads(json.dumps(config.to_dict(), default=str))
+    # runs recorded before paths were stored absolute, or before an option existed
+    recorded = {**_OPTIONS_BEFORE_THEY_EXISTED, **_resolve_paths(saved)}
+    changed = sorted(k for k in set(recorded) | set(current)
+                     if k not in may_change and recorded.get(k) != current.get(k))
+    return ", ".join(f"{k}: {saved.get(k)!r} -> {current.get(k)!r}" for k in changed)
 
 
 def _check_resumable(saved: dict, config, checkpoint: Path) -> None:
     """Refuse to resume with options that would make the run differ from an uninterrupted one."""
-    current = json.loads(json.dumps(config.to_dict(), default=str))
-    # runs recorded before paths were stored absolute, or before an option existed
-    recorded = {**_OPTIONS_BEFORE_THEY_EXISTED, **_resolve_paths(saved)}
     # a cosine decay ends at ``steps``: a different total would change every remaining learning rate
-    may_change = _RESUME_MAY_CHANGE - ({"steps"} if current["lr_decay"] == "cosine" else set())
-    changed = sorted(k for k in set(recorded) | set(current)
-                     if k not in may_change and recorded.get(k) != current.get(k))
-    if changed:
-        details = ", ".join(f"{k}: {saved.get(k)!r} -> {current.get(k)!r}" for k in changed)
+    details = changed_options(saved, config, _RESUME_MAY_CHANGE - ({"steps"} if config.lr_decay == "cosine" else set()))
+    if details:
         raise ValueError(f"cannot resume {checkpoint} with different options ({details}); "
                          "use the original options or a new --out")
 

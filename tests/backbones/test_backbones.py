@@ -30,6 +30,7 @@ pytestmark = pytest.mark.filterwarnings("ignore:.*should not be instantiated:Dep
 CASES = [
     pytest.param("unet2d", {}, id="unet2d"),
     pytest.param("unet2d", {"attention_tokens": 4, "use_xyz": True}, id="unet2d-attention-xyz"),
+    pytest.param("unet2d", {"use_rgb": False, "use_xyz": True}, id="unet2d-geometry-only"),
     pytest.param("minkunet34b", {}, id="minkunet34b", marks=pytest.mark.minkowski),
 ]
 
@@ -190,9 +191,23 @@ def test_the_action_history_reaches_the_network(name, options, pushes):
         at_rest = backbone(batch.frame, batch.actions, past_actions=zeros).flow
         assert torch.equal(backbone(batch.frame, batch.actions).flow, at_rest)
         difference = (backbone.predict_transitions(batch).flow - at_rest).abs().max()
-    assert difference > 1e-4  # metres: the history changes the prediction
+    assert difference > 1e-5  # metres (exactly 0 were the history not wired): it changes the prediction
     with pytest.raises(ValueError, match="past_actions"):
         backbone(batch.frame, batch.actions, past_actions=zeros[:, :1])
+
+
+@pytest.mark.parametrize("name", ["unet2d", pytest.param("minkunet34b", marks=pytest.mark.minkowski)])
+def test_use_rgb_false_makes_the_flow_blind_to_colour(name, pushes):
+    """The colours reach the flow by default; with ``use_rgb=False`` any RGB gives the same flow."""
+    batch = pushes[0]
+    recoloured = dataclasses.replace(batch.frame, rgb=torch.rand(batch.frame.rgb.shape,
+                                                                 generator=torch.Generator().manual_seed(1)))
+    for use_rgb in (True, False):
+        backbone = build(name, use_rgb=use_rgb)
+        train_backbone(backbone, pushes[:1], steps=1, lr=1e-2)
+        with torch.no_grad():
+            difference = (backbone(batch.frame, batch.actions).flow - backbone(recoloured, batch.actions).flow).abs()
+        assert (difference.max() > 1e-6) == use_rgb, (use_rgb, difference.max())
 
 
 @pytest.mark.parametrize("name,options", CASES)

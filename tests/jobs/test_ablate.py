@@ -77,6 +77,11 @@ def test_ablation_tables_every_variant_and_resumes(store, tmp_path):
     again = ablate(config)  # finished runs are reused, not retrained
     assert weights.stat().st_mtime_ns == stamp
     assert json.dumps(again["summary"], sort_keys=True) == json.dumps(summary, sort_keys=True)
+    # a finished run is not passed off as one trained with other options
+    with pytest.raises(ValueError, match=r"flowdreamer_s0 was trained with other options \(stage1_rgb: True -> False"):
+        ablate(dataclasses.replace(config, stage1_rgb=False))
+    with pytest.raises(ValueError, match=r"lr: 0.001 -> 0.002"):
+        ablate(dataclasses.replace(config, lr=2e-3, aggregate_only=True))
     with pytest.raises(ValueError, match="copy_static_mm"):
         dataclasses.replace(config, copy_static_mm=0.0)
     # asking for the static-copied rows later evaluates the finished runs again, without training them

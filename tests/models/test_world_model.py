@@ -299,6 +299,13 @@ def test_copy_static_keeps_frame_t_outside_the_footprint(batches):
     assert torch.equal(copied.next_rgb[~inside], frame.rgb[~inside])
     assert torch.equal(copied.next_rgb[inside], plain.next_rgb[inside])
     assert not torch.equal(plain.next_rgb[~inside], frame.rgb[~inside])  # stage 2 alone does repaint them
+    assert torch.equal(copied.next_depth[~inside[:, :1]], frame.depth[~inside[:, :1]])
+    # a point below the threshold keeps its depth: 0.5 mm of flow on every static point moves none of them
+    static = batch.flow.norm(dim=1, keepdim=True) < 1e-9
+    jittered = batch.flow + 5e-4 * static
+    assert not torch.equal(model.predict(frame, actions, seed=3, flow=jittered).next_depth, plain.next_depth)
+    jittered_copied = model.predict(frame, actions, seed=3, flow=jittered, copy_static_threshold_m=1e-3)
+    assert torch.equal(jittered_copied.next_depth, copied.next_depth)
     # a rollout keeps the context frame's static pixels to the end; the config switches it on as well
     on = tiny("flowdreamer", copy_static_threshold_m=1e-3)
     flows = batch.flow[:, None].expand(-1, 3, -1, -1, -1)
@@ -308,6 +315,7 @@ def test_copy_static_keeps_frame_t_outside_the_footprint(batches):
         if t:  # step t starts from the frame step t - 1 predicted, whose depth moved with the flow
             ever |= footprint(RGBDFrame(roll.rgb[:, t - 1], roll.depths[:, t - 1], frame.intrinsics))
         assert torch.equal(roll.rgb[:, t][~ever], frame.rgb[~ever])
+        assert torch.equal(roll.depths[:, t][~ever[:, :1]], frame.depth[~ever[:, :1]])
     assert not bool(ever.all())
     with pytest.raises(ValueError, match="no flow"):
         tiny("vanilla").predict(frame, actions, copy_static_threshold_m=1e-3)

@@ -209,6 +209,10 @@ def test_the_model_keeps_the_data_action_bounds_and_logs_moving_point_errors(dat
     raw = train(tiny(data, tmp_path / "raw", steps=1, action_normalization="none", flow_loss="mse"))
     model = WorldModel.from_pretrained(raw.model_dir)
     assert model.config.action_low is None and model.backbone.config.loss == "mse"
+    assert model.backbone.config.use_rgb and not model.backbone.config.use_xyz
+    geometry = train(tiny(data, tmp_path / "geometry", steps=1, stage1_rgb=False, stage1_xyz=True))
+    model = WorldModel.from_pretrained(geometry.model_dir)
+    assert not model.backbone.config.use_rgb and model.backbone.config.use_xyz
 
 
 def test_a_run_recorded_before_the_new_options_resumes_with_their_old_behaviour(data, tmp_path):
@@ -217,7 +221,8 @@ def test_a_run_recorded_before_the_new_options_resumes_with_their_old_behaviour(
     train(config)
     state = run / "checkpoints" / "step_00000002" / "trainer_state.json"
     document = json.loads(state.read_text())
-    for key in ("flow_loss", "action_normalization", "context_noise_max", "context_noise_sample"):
+    for key in ("flow_loss", "action_normalization", "context_noise_max", "context_noise_sample", "stage1_rgb",
+                "stage1_xyz"):
         del document["config"][key]  # as a run written before these options existed
     state.write_text(json.dumps(document))
     with pytest.raises(ValueError, match="flow_loss"):
