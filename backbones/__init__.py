@@ -22,7 +22,13 @@ from backbones.base import (
     register_backbone,
 )
 from backbones.minkunet import MinkUNet34BFlow, MinkUNet34BFlowConfig
-from backbones.training import evaluate_backbone, train_backbone
+from backbones.training import (
+    evaluate_backbone,
+    evaluate_backbone_rollout,
+    own_rollout,
+    rollout_batches,
+    train_backbone,
+)
 from backbones.unet2d import UNet2DFlow, UNet2DFlowConfig
 
 __all__ = [
@@ -39,6 +45,9 @@ __all__ = [
     "backbone_config",
     "end_point_error",
     "evaluate_backbone",
+    "evaluate_backbone_rollout",
+    "own_rollout",
+    "rollout_batches",
     "load_backbone",
     "make_backbone",
     "point_errors",

@@ -106,8 +106,8 @@ class BackboneConfig:
         action_history: ``k``, the earlier actions each prediction also sees (``past_actions``;
             see :mod:`pcflow.data.actions`): the network's action input is ``A * (k + 1)`` wide.
         use_rgb: read the frame's colours (the paper). ``False`` predicts flow from geometry and
-            the action alone. In a rollout stage 1 reads stage 2's predicted RGB, and that is what
-            degrades its flow over the steps, not the predicted depth (docs/backbones.md).
+            the action alone, so stage 2's predicted RGB cannot mislead it in a rollout
+            (docs/backbones.md, "Colours or geometry only").
     """
 
     #: the registered name (set by :func:`register_backbone`).

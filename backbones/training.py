@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 
 import torch
 
 from backbones.base import FlowBackbone, point_errors
 from pcflow.data.batch import TransitionBatch
+from pcflow.data.datasets import WindowBatch
+from pcflow.geometry.depth import geometric_next_depth
+from pcflow.geometry.frames import RGBDFrame
 from pcflow.metrics import FlowErrors
 from pcflow.optim import optimise
 
-__all__ = ["evaluate_backbone", "train_backbone"]
+__all__ = ["evaluate_backbone", "evaluate_backbone_rollout", "own_rollout", "rollout_batches", "train_backbone"]
 
 
 def train_backbone(
@@ -84,3 +87,70 @@ def evaluate_backbone(backbone: FlowBackbone, batches: Iterable[TransitionBatch]
     if summary["points"] == 0:
         raise ValueError("no batch with valid ground-truth flow")
     return {**summary, "mse_scaled": squared / summary["points"], "zero_flow_mse_scaled": zero_squared / summary["points"]}
+
+
+@torch.no_grad()
+def own_rollout(backbone: FlowBackbone, windows: WindowBatch, last_step: int) -> list[TransitionBatch]:
+    """Steps ``0 .. last_step`` of the windows as transitions whose frame is stage 1's own rollout from the
+    true first frame.
+
+    Each next depth is the current one moved by the predicted flow
+    (:func:`~pcflow.geometry.depth.geometric_next_depth`, as a world model's rollout computes it); a
+    stage 1 alone predicts no colours, so it must not read them (``use_rgb=False``): the frames carry
+    the true RGB. Each transition's target is the ground-truth flow of its step at each pixel, where it
+    is known and the rolled-out frame has depth.
+    """
+    if backbone.config.use_rgb:
+        raise ValueError("a stage 1 rolled out alone has no predicted colours to read: build it with use_rgb=False")
+    if not 0 <= last_step < windows.length:
+        raise ValueError(f"last_step must lie in [0, {windows.length}) for windows of {windows.length} steps, "
+                         f"got {last_step}")
+    windows = windows.to(next(backbone.parameters()).device)
+    frame, out = windows.frame(0), []
+    for t in range(last_step + 1):
+        true = windows.transition(t)
+        out.append(TransitionBatch(frame, true.actions, true.flow, true.flow_valid & (frame.depth > 0),
+                                   true.next_frame, true.past_actions))
+        if t < last_step:
+            points = frame.to_points(with_colors=False)
+            flow = backbone(frame, true.actions, points, past_actions=true.past_actions).flow
+            frame = RGBDFrame(windows.rgb[:, t + 1], geometric_next_depth(frame, points, flow), frame.intrinsics,
+                              frame.T_world_camera)
+    return out
+
+
+def rollout_batches(backbone: FlowBackbone, windows: Iterable[WindowBatch], generator: torch.Generator
+                    ) -> Iterator[TransitionBatch]:
+    """Transitions for training stage 1 on its own rollouts (``train_backbone(backbone, rollout_batches(...))``).
+
+    For each window batch of ``L`` steps, a step ``k`` drawn from ``[0, L)`` (``generator``): the
+    transition whose frame is stage 1's own ``k``-step rollout (:func:`own_rollout`, with the weights of
+    that moment). ``L = 1`` is plain teacher forcing. ``windows`` is read once.
+    """
+    for batch in windows:
+        k = int(torch.randint(batch.length, (1,), generator=generator))
+        yield own_rollout(backbone, batch, k)[k]
+
+
+@torch.no_grad()
+def evaluate_backbone_rollout(backbone: FlowBackbone, windows: Iterable[WindowBatch],
+                              moving_threshold_m: float | None = None) -> list[dict[str, float]]:
+    """Stage 1 rolled out alone over each window (:func:`own_rollout`), scored at every step against the
+    ground-truth flow of that step at each pixel (where it is known and the true frame has depth).
+
+    Returns one :meth:`pcflow.metrics.FlowErrors.summary` per step, pooled over ``windows``.
+    """
+    was_training = backbone.training
+    backbone.eval()
+    threshold = backbone.config.moving_threshold_m if moving_threshold_m is None else moving_threshold_m
+    errors: list[FlowErrors] = []
+    for batch in windows:
+        steps = own_rollout(backbone, batch, batch.length - 1)
+        errors += [FlowErrors(threshold) for _ in range(len(steps) - len(errors))]
+        known = (batch.flow_valid & (batch.depth[:, :-1] > 0)).to(steps[0].flow.device)
+        for t, step in enumerate(steps):
+            errors[t].update(backbone.predict_transitions(step).image, step.flow, known[:, t])
+    backbone.train(was_training)
+    if not errors:
+        raise ValueError("no window to roll out")
+    return [e.summary() for e in errors]

@@ -7,6 +7,11 @@ rolls the model out once and, at every step, runs stage 1 again on the four
 mixes of predicted and ground-truth RGB and depth, scoring each against the
 ground-truth flow of that step (moving-point EPE over zero flow, the points whose
 true flow exceeds 1 mm). Step 1 reads the true context frame in all four.
+The rollout's own scores are also split by pixel: where its predicted depth is
+still within ``agree_mm`` of the true depth (the state is right there) and
+where it is not (an object is predicted somewhere else): a rollout's error
+that grows only where the state has drifted is compounding, not a stage 1
+that fails on predicted inputs.
 
 Run from the repository root::
 
@@ -40,11 +45,14 @@ MIXES = (("predicted RGB, predicted depth (the rollout)", "predicted", "predicte
          ("true RGB, predicted depth", "true", "predicted"),
          ("predicted RGB, true depth", "predicted", "true"),
          ("true RGB, true depth", "true", "true"))
+AGREES = "the rollout, where its depth is still the true one"
+DISAGREES = "the rollout, where its depth is not"
 
 
 @torch.no_grad()
 def main(ckpt: Path, data: Path, split: str = "test", window: int = 15, max_windows: int = 0, batch_size: int = 8,
-         seed: int = 0, copy_static_mm: float | None = None, threads: int = 1) -> dict[str, list[float]]:
+         seed: int = 0, copy_static_mm: float | None = None, agree_mm: float = 5.0,
+         threads: int = 1) -> dict[str, list[float]]:
     """Score stage 1 on each mix of predicted and true inputs (see the module docstring).
 
     Args:
@@ -56,6 +64,7 @@ def main(ckpt: Path, data: Path, split: str = "test", window: int = 15, max_wind
         batch_size: windows rolled out together.
         seed: sampling seed of the rollout (batch ``i`` uses ``seed + i``, as ``pcflow eval``).
         copy_static_mm: roll out with the static scene copied (``pcflow eval --copy-static-mm``).
+        agree_mm: a pixel's predicted depth within this of the true depth counts as a state still right there.
         threads: torch CPU threads.
 
     Returns:
@@ -68,7 +77,7 @@ def main(ckpt: Path, data: Path, split: str = "test", window: int = 15, max_wind
     dataset = WindowDataset(open_source(data), split, length=window, stride=window,
                             action_history=model.config.action_history)
     count = len(dataset) if not max_windows else min(max_windows, len(dataset))
-    errors = {label: [FlowErrors() for _ in range(window)] for label, _, _ in MIXES}
+    errors = {label: [FlowErrors() for _ in range(window)] for label in (*(m[0] for m in MIXES), AGREES, DISAGREES)}
     for i, begin in enumerate(progress_bar(range(0, count, batch_size), desc="stage 1 inputs", unit="batch")):
         windows = dataset.collate([dataset[j] for j in range(begin, min(begin + batch_size, count))])
         rollout = rollout_windows(model, windows, seed + i,
@@ -84,6 +93,10 @@ def main(ckpt: Path, data: Path, split: str = "test", window: int = 15, max_wind
                                   context.T_world_camera)
                 prediction = model.backbone(frame, windows.actions[:, t], past_actions=past)
                 errors[label][t].update(prediction.image, windows.flow[:, t], valid[:, t])
+                if label == MIXES[0][0]:  # the rollout, split by whether its state is still right at the pixel
+                    agrees = (sources["depth", "predicted"] - windows.depth[:, t]).abs() < agree_mm / 1e3
+                    for where, mask in ((AGREES, agrees), (DISAGREES, ~agrees)):
+                        errors[where][t].update(prediction.image, windows.flow[:, t], valid[:, t] & mask)
             if past is not None:
                 past = push_action(past, windows.actions[:, t])
     ratios = {label: [e.summary()["moving_ratio"] for e in per_step] for label, per_step in errors.items()}

@@ -12,6 +12,14 @@ Run from the repository root (defaults: about 15 minutes on 2 CPU cores)::
 
     python benchmarks/stage1_learning.py
     python benchmarks/stage1_learning.py --loss mse --action-normalization none   # the paper's set-up
+    python benchmarks/stage1_learning.py --no-use-rgb --use-xyz --unroll 4        # on its own rollouts
+
+A stage 1 that reads no colours (``--no-use-rgb``) can also be rolled out alone
+(:func:`backbones.own_rollout`: each next depth is the current one moved by its
+flow, as in a world model's rollout): every score then also gives the mean
+moving-point ratio over ``rollout_window``-step test rollouts, and
+``--unroll K`` trains it on its own rollouts of up to ``K`` steps
+(:func:`backbones.rollout_batches`; 1: on the true frames).
 
 The last line is ``moving-point EPE / zero flow: X`` (all moving test points).
 ``main(...)`` takes the options as keyword arguments and returns the curve.
@@ -19,6 +27,7 @@ The last line is ``moving-point EPE / zero flow: X`` (all moving test points).
 
 from __future__ import annotations
 
+import itertools
 import json
 import sys
 import time
@@ -31,9 +40,15 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torch.utils.data import DataLoader  # noqa: E402
 
-from backbones import make_backbone, point_errors, train_backbone  # noqa: E402
+from backbones import (  # noqa: E402
+    evaluate_backbone_rollout,
+    make_backbone,
+    point_errors,
+    rollout_batches,
+    train_backbone,
+)
 from pcflow.data.actions import action_bounds  # noqa: E402
-from pcflow.data.datasets import TransitionDataset, open_source  # noqa: E402
+from pcflow.data.datasets import TransitionDataset, WindowDataset, open_source  # noqa: E402
 from pcflow.metrics import FlowErrors  # noqa: E402
 from pcflow.models import world_model_config  # noqa: E402
 
@@ -97,6 +112,8 @@ def main(
     use_xyz: bool = False,
     base_channels: int | None = None,
     action_history: int = 0,
+    unroll: int = 1,
+    rollout_window: int = 15,
     eval_every: int = 250,
     max_test_transitions: int = 480,
     seed: int = 0,
@@ -118,6 +135,10 @@ def main(
         base_channels: the U-Net's first width (None: the ``small`` world model's, 16).
         action_history: also feed the backbone this many earlier actions of the episode
             (see :mod:`pcflow.data.actions`).
+        unroll: train on the model's own rollouts of up to this many steps (1: the true frames; more needs
+            ``--no-use-rgb``).
+        rollout_window: with ``--no-use-rgb``, also score stage 1 rolled out alone over test windows of this
+            many steps (0: not).
         eval_every: steps between scores on the test transitions.
         max_test_transitions: score at most this many test transitions (in order).
         seed: model initialisation and data order.
@@ -148,14 +169,31 @@ def main(
     backbone = make_backbone(stage1.backbone, stage1.backbone_preset, action_dim=int(train_set[0].actions.shape[-1]),
                              action_low=low, action_high=high, loss=loss, use_rgb=use_rgb, use_xyz=use_xyz,
                              action_history=action_history, **options)
-    loader = DataLoader(train_set, batch_size=batch_size, shuffle=True, drop_last=True, collate_fn=train_set.collate,
-                        generator=torch.Generator().manual_seed(seed))
+    if unroll > 1 and use_rgb:
+        raise ValueError("--unroll needs a stage 1 that reads no colours (--no-use-rgb): alone it predicts none")
+    rolled_out = rollout_window > 0 and not use_rgb
+    if rolled_out:
+        windows = WindowDataset(source, "test", length=rollout_window, stride=rollout_window,
+                                action_history=action_history)
+        test_windows = [windows.collate([windows[j] for j in range(i, min(i + 8, len(windows)))])
+                        for i in range(0, len(windows), 8)]
+    if unroll > 1:
+        train_windows = WindowDataset(source, "train", length=unroll, stride=1, action_history=action_history)
+        window_loader = DataLoader(train_windows, batch_size=batch_size, shuffle=True, drop_last=True,
+                                   collate_fn=train_windows.collate, generator=torch.Generator().manual_seed(seed))
+        # every epoch reshuffled, for as many steps as the run takes
+        loader = rollout_batches(backbone, itertools.chain.from_iterable(itertools.repeat(window_loader)),
+                                 torch.Generator().manual_seed(seed))
+    else:
+        loader = DataLoader(train_set, batch_size=batch_size, shuffle=True, drop_last=True,
+                            collate_fn=train_set.collate, generator=torch.Generator().manual_seed(seed))
     print(f"stage 1 on {data}: {len(train_set)} train / {len(test_set)} test transitions, {steps} steps x batch "
           f"{batch_size}, lr {lr:g} (warm-up {warmup_steps}, {lr_decay}), loss {loss}, actions {action_normalization}, "
-          f"use_rgb {use_rgb}, use_xyz {use_xyz}, action history {action_history}, "
+          f"use_rgb {use_rgb}, use_xyz {use_xyz}, action history {action_history}, unroll {unroll}, "
           f"{backbone.num_parameters() / 1e6:.2f} M parameters, seed {seed}")
-    print("| step | s | moving EPE mm (all) | / zero | pusher / zero | blocks / zero | static EPE mm |")
-    print("|---:|---:|---:|---:|---:|---:|---:|")
+    rollout_column = f" {rollout_window}-step rollout / zero |" if rolled_out else ""
+    print(f"| step | s | moving EPE mm (all) | / zero | pusher / zero | blocks / zero | static EPE mm |{rollout_column}")
+    print("|---:|---:|---:|---:|---:|---:|---:|" + ("---:|" if rolled_out else ""))
     curve, start = [], time.perf_counter()
 
     def record(step: int, _losses=None) -> None:
@@ -164,10 +202,15 @@ def main(
         scores = score(backbone, test_batches, groups)
         row = {"step": step, "seconds": time.perf_counter() - start, **{
             f"{name}_{key}": value for name, summary in scores.items() for key, value in summary.items()}}
+        if rolled_out:
+            row["rollout_moving_ratio_per_step"] = [s["moving_ratio"] for s in evaluate_backbone_rollout(backbone,
+                                                                                                        test_windows)]
+            row["rollout_moving_ratio"] = float(np.mean(row["rollout_moving_ratio_per_step"]))
         curve.append(row)
         print(f"| {step} | {row['seconds']:.0f} | {1e3 * row['all_epe_moving_m']:.2f} | {row['all_moving_ratio']:.3f} "
               f"| {row['pusher_moving_ratio']:.3f} | {row['blocks_moving_ratio']:.3f} | "
-              f"{1e3 * row['all_epe_static_m']:.3f} |", flush=True)
+              f"{1e3 * row['all_epe_static_m']:.3f} |" + (f" {row['rollout_moving_ratio']:.3f} |" if rolled_out else ""),
+              flush=True)
 
     record(0)
     train_backbone(backbone, loader, steps, lr=lr, seed=seed, warmup_steps=warmup_steps, lr_decay=lr_decay, on_step=record)
@@ -176,7 +219,8 @@ def main(
                           "warmup_steps": warmup_steps, "lr_decay": lr_decay, "loss": loss,
                           "action_normalization": action_normalization,
                           "use_rgb": use_rgb, "use_xyz": use_xyz, "base_channels": options["base_channels"],
-                          "action_history": action_history, "seed": seed,
+                          "action_history": action_history, "unroll": unroll, "rollout_window": rollout_window,
+                          "seed": seed,
                           "zero_flow_epe_moving_mm": 1e3 * final["all_zero_flow_epe_moving_m"]},
               "curve": curve}
     if out is not None:
@@ -186,6 +230,8 @@ def main(
         backbone.save_pretrained(save)
     print(f"pusher moving-point EPE / zero flow: {final['pusher_moving_ratio']:.3f}; "
           f"blocks: {final['blocks_moving_ratio']:.3f}")
+    if rolled_out:
+        print(f"over {rollout_window}-step rollouts of stage 1 alone: {final['rollout_moving_ratio']:.3f}")
     print(f"moving-point EPE / zero flow: {final['all_moving_ratio']:.3f}")
     return result
 

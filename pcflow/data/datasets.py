@@ -84,6 +84,11 @@ class WindowBatch:
     def length(self) -> int:
         return self.actions.shape[1]
 
+    def to(self, device) -> WindowBatch:
+        """The windows with every tensor on ``device``."""
+        return dataclasses.replace(self, **{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self)
+                                            if torch.is_tensor(getattr(self, f.name))})
+
     def frame(self, index: int) -> RGBDFrame:
         """Frame ``index`` (0 .. L) of every window."""
         return RGBDFrame(self.rgb[:, index], self.depth[:, index], self.intrinsics, self.T_world_camera[:, index])

@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Literal
 
@@ -189,6 +190,13 @@ class DemoConfig:
             self.copy_static_mm = check_positive("copy_static_mm", self.copy_static_mm)
 
 
+def _evaluate_with_threads(config: EvalConfig, threads: int) -> dict:
+    """:func:`evaluate` in a worker process with ``threads`` torch threads (0: torch's default)."""
+    if threads:
+        torch.set_num_threads(threads)
+    return evaluate(config)
+
+
 def run_world_model_demo(config: DemoConfig) -> dict:
     """Collect -> train -> evaluate -> report (see :class:`DemoConfig`), in ~8 minutes on 2 CPU cores.
 
@@ -205,7 +213,7 @@ def run_world_model_demo(config: DemoConfig) -> dict:
     num_inference_steps = config.num_inference_steps
     start = time.perf_counter()
     if threads:
-        torch.set_num_threads(threads)  # the evaluation here, after the training processes
+        torch.set_num_threads(threads)  # the geometry check here, after the worker processes
     # MuJoCo's push task when it is installed; the ray-cast tabletop (no simulator) otherwise
     task = "push" if "push" in known_tasks() else "raycast-tabletop"
     data = out / "data"
@@ -228,11 +236,13 @@ def run_world_model_demo(config: DemoConfig) -> dict:
     evaluations = {variant: (run, None) for variant, run in variants.items()}
     if config.copy_static_mm is not None:
         evaluations["flowdreamer_static_copied"] = (variants["flowdreamer"], config.copy_static_mm)
-    results = {name: evaluate(EvalConfig(ckpt=run, data=data, out=out / ("eval" if name == "flowdreamer" else f"eval_{name}"),
-                                         window=window, seed=seed, num_inference_steps=num_inference_steps,
-                                         scheduler="ddim", copy_static_mm=copy_static_mm,
-                                         gifs=2 if name == "flowdreamer" else 0))
-               for name, (run, copy_static_mm) in evaluations.items()}
+    eval_configs = [EvalConfig(ckpt=run, data=data, out=out / ("eval" if name == "flowdreamer" else f"eval_{name}"),
+                               window=window, seed=seed, num_inference_steps=num_inference_steps, scheduler="ddim",
+                               copy_static_mm=copy_static_mm, gifs=2 if name == "flowdreamer" else 0)
+                    for name, (run, copy_static_mm) in evaluations.items()]
+    # two at a time, one thread each, as the training
+    with ProcessPoolExecutor(max_workers=min(2, len(eval_configs)), mp_context=get_context("spawn")) as pool:
+        results = dict(zip(evaluations, pool.map(partial(_evaluate_with_threads, threads=threads), eval_configs)))
     print("[4/4] geometry check: point clouds, ground-truth scene flow, splatting", flush=True)
     geometry = run_demo(out / "geometry", seed=seed, size=64, steps=3)
     wall = time.perf_counter() - start
