@@ -9,10 +9,18 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 
 from pcflow import CameraIntrinsics, RGBDFrame  # noqa: E402
+from pcflow.jobs.collect import CollectConfig, collect  # noqa: E402
 
 # make test runs two xdist workers on two cores: one intra-op thread each, or
 # every torch call oversubscribes the machine
 torch.set_num_threads(1)
+
+
+def raycast_store(root, episodes: int, steps: int, split_fractions=(0.5, 0.25, 0.25), image_size: int = 32):
+    """``root`` with a ray-cast tabletop store (no MuJoCo needed) collected by one worker, seed 0."""
+    collect(CollectConfig(out=root, task="raycast-tabletop", episodes=episodes, steps=steps, seed=0, workers=1,
+                          image_size=image_size, split_fractions=split_fractions, progress=False))
+    return root
 
 
 @pytest.fixture

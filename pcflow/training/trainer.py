@@ -110,7 +110,8 @@ class TrainConfig:
         context_noise_sample: the fixed context-noise level when sampling.
         stage1_steps: SepTrain's flow-only steps before the diffusion stage (0: same as ``steps``).
         stage1_rgb: stage 1 reads the frame's colours (the paper). ``--no-stage1-rgb`` predicts flow from
-            depth and the action alone, so it does not degrade on stage 2's predicted RGB in a rollout.
+            depth and the action alone, so stage 2's predicted RGB cannot mislead it in a rollout (on push
+            it is still the worse world model: docs/results.md, "Stage 1 in a rollout").
         stage1_xyz: the 2-D U-Net also reads the camera-frame xyz point map (MinkUNet34B always does:
             there it changes nothing).
         seed: model initialisation, data order and diffusion noise.

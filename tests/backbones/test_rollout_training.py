@@ -3,20 +3,18 @@ step-by-step reference on a ray-cast store."""
 
 import pytest
 import torch
+from conftest import raycast_store
 
 from backbones import evaluate_backbone, evaluate_backbone_rollout, make_backbone, own_rollout, rollout_batches, train_backbone
 from pcflow.data.datasets import TransitionDataset, WindowDataset, open_source
 from pcflow.geometry.depth import geometric_next_depth
 from pcflow.geometry.frames import RGBDFrame
-from pcflow.jobs.collect import CollectConfig, collect
 
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
     root = tmp_path_factory.mktemp("rollout") / "store"
-    collect(CollectConfig(out=root, task="raycast-tabletop", episodes=4, steps=4, seed=0, workers=1, image_size=32,
-                          progress=False, split_fractions=(0.5, 0.25, 0.25)))
-    return root
+    return raycast_store(root, episodes=4, steps=4)
 
 
 def geometry_backbone(seed: int = 0):

@@ -3,21 +3,19 @@
 import numpy as np
 import pytest
 import torch
+from conftest import raycast_store
 
 from backbones import make_backbone
 from backbones.pushes import push_batches
 from pcflow.data.actions import action_bounds, check_action_bounds, normalize_actions
 from pcflow.data.datasets import open_source
 from pcflow.data.raycast import ACTION_HIGH, ACTION_LOW
-from pcflow.jobs.collect import CollectConfig, collect
 
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
     root = tmp_path_factory.mktemp("actions") / "store"
-    collect(CollectConfig(out=root, task="raycast-tabletop", episodes=4, steps=5, seed=0, workers=1, image_size=16,
-                          split_fractions=(0.5, 0.25, 0.25), progress=False))
-    return open_source(root)
+    return open_source(raycast_store(root, episodes=4, steps=5, image_size=16))
 
 
 def test_bounds_map_to_minus_one_and_one():

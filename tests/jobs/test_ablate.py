@@ -6,10 +6,10 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import raycast_store
 
 from pcflow.data.datasets import WindowDataset, open_source
 from pcflow.jobs.ablate import AblationConfig, ablate
-from pcflow.jobs.collect import CollectConfig, collect
 from pcflow.jobs.evaluate import copy_frame_baseline
 from pcflow.metrics import moving_region
 
@@ -17,9 +17,7 @@ from pcflow.metrics import moving_region
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
     root = tmp_path_factory.mktemp("ablate") / "store"
-    collect(CollectConfig(out=root, task="raycast-tabletop", episodes=6, steps=4, seed=0, workers=1, image_size=32,
-                          progress=False, split_fractions=(0.5, 0.17, 0.33)))
-    return root
+    return raycast_store(root, episodes=6, steps=4, split_fractions=(0.5, 0.17, 0.33))
 
 
 def test_copy_frame_baseline_is_the_repeated_context_frame(store):

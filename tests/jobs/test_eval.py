@@ -5,9 +5,9 @@ import math
 
 import pytest
 import torch
+from conftest import raycast_store
 
 from pcflow.data.datasets import WindowDataset, open_source
-from pcflow.jobs.collect import CollectConfig, collect
 from pcflow.jobs.evaluate import EvalConfig, copy_frame_baseline, evaluate, metrics_table, rollout_windows
 from pcflow.training.checkpoints import load_checkpoint_model
 from pcflow.training.trainer import TrainConfig, train
@@ -18,8 +18,7 @@ def trained(tmp_path_factory):
     """A ray-cast store (6 episodes x 6 steps, 32x32) and a FlowDreamer (tiny) trained 2 steps on it."""
     root = tmp_path_factory.mktemp("eval")
     data = root / "store"
-    collect(CollectConfig(out=data, task="raycast-tabletop", episodes=6, steps=6, seed=0, workers=1, image_size=32,
-                          split_fractions=(0.5, 0.25, 0.25)))
+    raycast_store(data, episodes=6, steps=6)
     train(TrainConfig(data=data, out=root / "run", preset="flowdreamer", size="tiny", steps=2, batch_size=2,
                       progress=False, tensorboard=False))
     return data, root / "run"

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import raycast_store
 from safetensors.torch import load_file, save_file
 
 from pcflow.data.datasets import TransitionDataset, open_source
-from pcflow.jobs.collect import CollectConfig, collect
 from pcflow.training.checkpoints import latest_checkpoint
 from pcflow.training.trainer import StepBatchSampler, TrainConfig, _build_model, train
 
@@ -24,9 +24,7 @@ REPO = Path(__file__).resolve().parents[2]
 def data(tmp_path_factory):
     """A tiny ray-cast store: 3 train episodes of 6 transitions at 32x32 (no MuJoCo needed)."""
     root = tmp_path_factory.mktemp("train_data") / "store"
-    collect(CollectConfig(out=root, task="raycast-tabletop", episodes=6, steps=6, seed=0, workers=1, image_size=32,
-                          split_fractions=(0.5, 0.25, 0.25)))
-    return root
+    return raycast_store(root, episodes=6, steps=6)
 
 
 def tiny(data, out, **overrides) -> TrainConfig:
