@@ -398,7 +398,9 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
 
     lines = [f"# Ablation: {_data_title(config.data)}, {config.steps} steps x batch "
              f"{config.batch_size}, lr {config.lr:g}, model size {config.size}, seeds {list(config.seeds)}"
-             f"{f', action history {config.action_history}' if config.action_history else ''}\n",
+             f"{f', action history {config.action_history}' if config.action_history else ''}"
+             f"{'' if config.stage1_rgb else ', stage 1 without colours'}"
+             f"{', stage 1 with the xyz map' if config.stage1_xyz else ''}\n",
              f"Test split, {next(iter(records.values()))[0]['metrics']['windows']} rollout windows of {config.window} "
              f"steps from one context frame, {config.scheduler.upper()} {config.num_inference_steps} steps. "
              "Mean ± sample standard deviation over seeds. PSNR moving: on the pixels that change or move in each "

@@ -97,8 +97,10 @@ def test_ablation_records_learning_curves_and_plots_them(store, tmp_path):
     torch.set_num_threads(1)
     config = AblationConfig(data=store, out=tmp_path / "ablation", variants=("gtflow",), seeds=(0,), steps=4,
                             window=3, num_inference_steps=1, eval_batch_size=4, size="tiny", curve_points=2,
-                            curve_transitions=3, reversed_flow=False)
+                            curve_transitions=3, reversed_flow=False, stage1_rgb=False, stage1_xyz=True)
     ablate(config)
+    # the title names a stage 1 that departs from the paper's
+    assert "stage 1 without colours, stage 1 with the xyz map" in (config.out / "results.md").read_text().splitlines()[0]
     record = json.loads((config.out / "runs" / "gtflow_s0" / "ablation_run.json").read_text())
     assert [row["step"] for row in record["curve"]] == [2, 4]
     for row in record["curve"]:
