@@ -6,7 +6,7 @@ from collections.abc import Callable, Iterable, Iterator
 
 import torch
 
-from backbones.base import FlowBackbone, point_errors
+from backbones.base import FlowBackbone, FlowPrediction, point_errors
 from pcflow.data.batch import TransitionBatch
 from pcflow.data.datasets import WindowBatch
 from pcflow.geometry.depth import geometric_next_depth
@@ -90,9 +90,10 @@ def evaluate_backbone(backbone: FlowBackbone, batches: Iterable[TransitionBatch]
 
 
 @torch.no_grad()
-def own_rollout(backbone: FlowBackbone, windows: WindowBatch, last_step: int) -> list[TransitionBatch]:
+def own_rollout(backbone: FlowBackbone, windows: WindowBatch, last_step: int
+                ) -> tuple[list[TransitionBatch], list[FlowPrediction]]:
     """Steps ``0 .. last_step`` of the windows as transitions whose frame is stage 1's own rollout from the
-    true first frame.
+    true first frame, and the predictions that rolled it out (steps ``0 .. last_step - 1``).
 
     Each next depth is the current one moved by the predicted flow
     (:func:`~pcflow.geometry.depth.geometric_next_depth`, as a world model's rollout computes it); a
@@ -106,17 +107,17 @@ def own_rollout(backbone: FlowBackbone, windows: WindowBatch, last_step: int) ->
         raise ValueError(f"last_step must lie in [0, {windows.length}) for windows of {windows.length} steps, "
                          f"got {last_step}")
     windows = windows.to(next(backbone.parameters()).device)
-    frame, out = windows.frame(0), []
+    frame, steps, predictions = windows.frame(0), [], []
     for t in range(last_step + 1):
         true = windows.transition(t)
-        out.append(TransitionBatch(frame, true.actions, true.flow, true.flow_valid & (frame.depth > 0),
-                                   true.next_frame, true.past_actions))
+        steps.append(TransitionBatch(frame, true.actions, true.flow, true.flow_valid & (frame.depth > 0),
+                                     true.next_frame, true.past_actions))
         if t < last_step:
-            points = frame.to_points(with_colors=False)
-            flow = backbone(frame, true.actions, points, past_actions=true.past_actions).flow
-            frame = RGBDFrame(windows.rgb[:, t + 1], geometric_next_depth(frame, points, flow), frame.intrinsics,
-                              frame.T_world_camera)
-    return out
+            prediction = backbone.predict_transitions(steps[-1])
+            predictions.append(prediction)
+            frame = RGBDFrame(windows.rgb[:, t + 1], geometric_next_depth(frame, prediction.points, prediction.flow),
+                              frame.intrinsics, frame.T_world_camera)
+    return steps, predictions
 
 
 def rollout_batches(backbone: FlowBackbone, windows: Iterable[WindowBatch], generator: torch.Generator
@@ -129,7 +130,7 @@ def rollout_batches(backbone: FlowBackbone, windows: Iterable[WindowBatch], gene
     """
     for batch in windows:
         k = int(torch.randint(batch.length, (1,), generator=generator))
-        yield own_rollout(backbone, batch, k)[k]
+        yield own_rollout(backbone, batch, k)[0][k]
 
 
 @torch.no_grad()
@@ -145,11 +146,12 @@ def evaluate_backbone_rollout(backbone: FlowBackbone, windows: Iterable[WindowBa
     threshold = backbone.config.moving_threshold_m if moving_threshold_m is None else moving_threshold_m
     errors: list[FlowErrors] = []
     for batch in windows:
-        steps = own_rollout(backbone, batch, batch.length - 1)
+        steps, predictions = own_rollout(backbone, batch, batch.length - 1)
+        predictions.append(backbone.predict_transitions(steps[-1]))  # the step the rollout ends on
         errors += [FlowErrors(threshold) for _ in range(len(steps) - len(errors))]
         known = (batch.flow_valid & (batch.depth[:, :-1] > 0)).to(steps[0].flow.device)
-        for t, step in enumerate(steps):
-            errors[t].update(backbone.predict_transitions(step).image, step.flow, known[:, t])
+        for t, (step, prediction) in enumerate(zip(steps, predictions)):
+            errors[t].update(prediction.image, step.flow, known[:, t])
     backbone.train(was_training)
     if not errors:
         raise ValueError("no window to roll out")

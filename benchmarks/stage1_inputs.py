@@ -77,6 +77,8 @@ def main(ckpt: Path, data: Path, split: str = "test", window: int = 15, max_wind
     dataset = WindowDataset(open_source(data), split, length=window, stride=window,
                             action_history=model.config.action_history)
     count = len(dataset) if not max_windows else min(max_windows, len(dataset))
+    if count == 0:
+        raise ValueError(f"no {split} episode of {data} has {window} steps: lower --window")
     errors = {label: [FlowErrors() for _ in range(window)] for label in (*(m[0] for m in MIXES), AGREES, DISAGREES)}
     for i, begin in enumerate(progress_bar(range(0, count, batch_size), desc="stage 1 inputs", unit="batch")):
         windows = dataset.collate([dataset[j] for j in range(begin, min(begin + batch_size, count))])
@@ -89,14 +91,16 @@ def main(ckpt: Path, data: Path, split: str = "test", window: int = 15, max_wind
                        ("rgb", "predicted"): windows.rgb[:, 0] if t == 0 else rollout.rgb[:, t - 1].clamp(0, 1),
                        ("depth", "predicted"): windows.depth[:, 0] if t == 0 else rollout.depths[:, t - 1]}
             for label, rgb, depth in MIXES:
-                frame = RGBDFrame(sources["rgb", rgb], sources["depth", depth], context.intrinsics,
-                                  context.T_world_camera)
-                prediction = model.backbone(frame, windows.actions[:, t], past_actions=past)
-                errors[label][t].update(prediction.image, windows.flow[:, t], valid[:, t])
-                if label == MIXES[0][0]:  # the rollout, split by whether its state is still right at the pixel
+                if label == MIXES[0][0]:  # the rollout's own flow, split by whether its state is still right there
+                    image = rollout.flows[:, t].to(windows.flow.device)
                     agrees = (sources["depth", "predicted"] - windows.depth[:, t]).abs() < agree_mm / 1e3
                     for where, mask in ((AGREES, agrees), (DISAGREES, ~agrees)):
-                        errors[where][t].update(prediction.image, windows.flow[:, t], valid[:, t] & mask)
+                        errors[where][t].update(image, windows.flow[:, t], valid[:, t] & mask)
+                else:
+                    frame = RGBDFrame(sources["rgb", rgb], sources["depth", depth], context.intrinsics,
+                                      context.T_world_camera)
+                    image = model.backbone(frame, windows.actions[:, t], past_actions=past).image
+                errors[label][t].update(image, windows.flow[:, t], valid[:, t])
             if past is not None:
                 past = push_action(past, windows.actions[:, t])
     ratios = {label: [e.summary()["moving_ratio"] for e in per_step] for label, per_step in errors.items()}

@@ -45,7 +45,7 @@ from pcflow.jobs.evaluate import (
 )
 from pcflow.metrics import MOVING_THRESHOLD_M, FeatureMetricPaths, pearson_r
 from pcflow.models.variants import VARIANTS, VariantName, get_variant
-from pcflow.training.trainer import RUN_CONFIG, TrainConfig, changed_options, train
+from pcflow.training.trainer import REUSE_MAY_CHANGE, RUN_CONFIG, TrainConfig, changed_options, train
 
 __all__ = ["AblationConfig", "ablate"]
 
@@ -161,11 +161,6 @@ def _data_title(data: Path) -> str:
     return f"{collection.get('task')}, {size}x{size}" if size else str(collection.get("task"))
 
 
-#: TrainConfig options that do not change what a finished run learnt
-_REUSE_MAY_CHANGE = {"out", "max_steps_this_run", "progress", "tensorboard", "threads", "num_workers", "log_every",
-                     "checkpoint_every", "keep_checkpoints", "resume", "device"}
-
-
 def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | None:
     """Train and evaluate one (variant, seed); a finished run is read back instead (None: not finished and
     ``aggregate_only``)."""
@@ -197,7 +192,7 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
     if done.is_file():
         # a finished run is only reused for the options it was trained with, so a table never mislabels a run
         trained_with = read_json(run / RUN_CONFIG, "re-run that variant and seed in a new --out")
-        details = changed_options(trained_with, train_config, _REUSE_MAY_CHANGE)
+        details = changed_options(trained_with, train_config, REUSE_MAY_CHANGE)
         if details:
             raise ValueError(f"{run} was trained with other options ({details}): "
                              "pass the options it was trained with, or a new --out")

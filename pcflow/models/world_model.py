@@ -101,9 +101,9 @@ class WorldModelConfig:
             than this many metres, where they are and where they land:
             :func:`~pcflow.geometry.depth.motion_footprint`), the next frame copies frame t instead of
             stage 2's sample, and the points below the threshold keep their depth, so a rollout's static
-            scene cannot drift. None (the paper's): stage 2 paints
-            every pixel. Variants with flow only; it acts at sampling time, so a trained checkpoint can
-            switch it on (``predict``/``rollout``'s argument of that name, ``pcflow eval --copy-static-mm``).
+            scene cannot drift. None (the paper's): stage 2 paints every pixel. Variants with flow only;
+            it acts at sampling time, so a trained checkpoint can switch it on (``predict``/``rollout``'s
+            argument of that name, ``pcflow eval --copy-static-mm``).
         copy_static_dilation: pixels that footprint is grown by (its edges, shadows, a flow a little off).
     """
 

@@ -350,6 +350,9 @@ def _save_checkpoint(out: Path, step: int, model, optimizer, scheduler, config: 
 _RESUME_MAY_CHANGE = {"out", "steps", "max_steps_this_run", "time_budget_s", "progress", "tensorboard", "threads", "num_workers",
                       "log_every", "checkpoint_every", "keep_checkpoints", "resume", "device"}
 
+#: Options a finished run may be asked for with other values and still be the run that was asked for
+#: (its length and time budget are what it learnt from, so they are compared).
+REUSE_MAY_CHANGE = _RESUME_MAY_CHANGE - {"steps", "time_budget_s"}
 
 #: What runs recorded before these options existed did (they resume with them).
 _OPTIONS_BEFORE_THEY_EXISTED = {"flow_loss": "mse", "action_normalization": "none", "context_noise_max": 0.0,
@@ -365,7 +368,7 @@ def changed_options(saved: dict, config: TrainConfig, may_change: set[str]) -> s
     recorded = {**_OPTIONS_BEFORE_THEY_EXISTED, **_resolve_paths(saved)}
     changed = sorted(k for k in set(recorded) | set(current)
                      if k not in may_change and recorded.get(k) != current.get(k))
-    return ", ".join(f"{k}: {saved.get(k)!r} -> {current.get(k)!r}" for k in changed)
+    return ", ".join(f"{k}: {recorded.get(k)!r} -> {current.get(k)!r}" for k in changed)
 
 
 def _check_resumable(saved: dict, config, checkpoint: Path) -> None:

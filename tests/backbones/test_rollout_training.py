@@ -32,8 +32,8 @@ def test_own_rollout_moves_the_depth_by_the_predicted_flow_step_by_step(store):
     backbone = geometry_backbone()
     train_backbone(backbone, [windows(store, 1).transition(0)], steps=2, lr=1e-2)  # a flow that is not zero
     batch = windows(store, 4)
-    steps = own_rollout(backbone, batch, 3)
-    assert len(steps) == 4
+    steps, predictions = own_rollout(backbone, batch, 3)
+    assert len(steps) == 4 and len(predictions) == 3
     frame = batch.frame(0)
     for t, step in enumerate(steps):
         assert torch.equal(step.frame.depth, frame.depth) and torch.equal(step.frame.rgb, batch.rgb[:, t])
@@ -41,7 +41,10 @@ def test_own_rollout_moves_the_depth_by_the_predicted_flow_step_by_step(store):
         assert torch.equal(step.flow_valid, batch.flow_valid[:, t] & (frame.depth > 0))
         with torch.no_grad():  # the reference: one step at a time
             points = frame.to_points(with_colors=False)
-            depth = geometric_next_depth(frame, points, backbone(frame, batch.actions[:, t], points).flow)
+            flow = backbone(frame, batch.actions[:, t], points).flow
+            depth = geometric_next_depth(frame, points, flow)
+        if t < 3:
+            assert torch.equal(predictions[t].flow, flow)
         frame = RGBDFrame(batch.rgb[:, t + 1], depth, frame.intrinsics, frame.T_world_camera)
         if t == 2:
             assert not torch.equal(depth, batch.depth[:, t + 1])  # the rolled-out depth is not the true one
