@@ -175,7 +175,10 @@ SMALL_UNET: dict[str, Any] = {
     "up_block_types": ["UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"],
     "norm_num_groups": 16,
     "cross_attention_dim": 128,
-    "attention_head_dim": 32,
+    # diffusers reads UNet2DConditionModel's ``attention_head_dim`` as the number of heads per level (its
+    # documented naming quirk): 32 gave 32 heads of one channel each at the finest level, 10x slower per
+    # attention call there. One head of 32 channels per level, as its 32-64-128 widths give.
+    "attention_head_dim": [1, 2, 4],
 }
 
 PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
@@ -326,7 +329,7 @@ GeneratorConfig.PRESETS = {
         "unet": {"block_out_channels": [16, 32], "layers_per_block": 1,
                  "down_block_types": ["CrossAttnDownBlock2D", "DownBlock2D"],
                  "up_block_types": ["UpBlock2D", "CrossAttnUpBlock2D"],
-                 "norm_num_groups": 8, "cross_attention_dim": 16, "attention_head_dim": 8},
+                 "norm_num_groups": 8, "cross_attention_dim": 16, "attention_head_dim": [1, 2]},  # heads: 16 channels each
         "condition_channels": (8, 16),
         "action_hidden": 32,
     },
