@@ -45,7 +45,8 @@ from pcflow.jobs.evaluate import (
 )
 from pcflow.metrics import MOVING_THRESHOLD_M, FeatureMetricPaths, pearson_r
 from pcflow.models.variants import VARIANTS, VariantName, get_variant
-from pcflow.training.trainer import REUSE_MAY_CHANGE, RUN_CONFIG, TrainConfig, changed_options, train
+from pcflow.training.trainer import (MODEL_DIR, REUSE_MAY_CHANGE, RUN_CONFIG, TrainConfig, changed_options,
+                                     model_changes, train)
 
 __all__ = ["AblationConfig", "ablate"]
 
@@ -192,10 +193,11 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
     if done.is_file():
         # a finished run is only reused for the options it was trained with, so a table never mislabels a run
         trained_with = read_json(run / RUN_CONFIG, "re-run that variant and seed in a new --out")
-        details = changed_options(trained_with, train_config, REUSE_MAY_CHANGE)
+        details = (changed_options(trained_with, train_config, REUSE_MAY_CHANGE)
+                   or model_changes(run / MODEL_DIR, train_config))
         if details:
-            raise ValueError(f"{run} was trained with other options ({details}): "
-                             "pass the options it was trained with, or a new --out")
+            raise ValueError(f"{run} was trained with other options, or another version of pcflow built another "
+                             f"model from them ({details}): pass the options it was trained with, or a new --out")
         return with_static_copied(json.loads(done.read_text()))
     if config.aggregate_only:
         return None

@@ -569,10 +569,14 @@ class WorldModel(nn.Module):
         return Rollout(torch.stack(rgb, 1), torch.stack(out_flows, 1), torch.stack(depths, 1))
 
     # ----------------------------------------------------------- checkpoints
+    def exported_config(self) -> WorldModelConfig:
+        """The config :meth:`save_pretrained` writes: the whole architecture, a pretrained folder's own configs
+        written in, so that no pretrained path is needed to rebuild it."""
+        return dataclasses.replace(self.config, generator=self.generator.export_config())
+
     def save_pretrained(self, path: str | Path) -> Path:
-        """Write ``config.json`` (architecture, no pretrained path needed to reload) and ``model.safetensors``."""
-        config = dataclasses.replace(self.config, generator=self.generator.export_config())
-        return write_pretrained(path, FORMAT, config.to_dict(), self)
+        """Write ``config.json`` (:meth:`exported_config`) and ``model.safetensors``."""
+        return write_pretrained(path, FORMAT, self.exported_config().to_dict(), self)
 
     @classmethod
     def from_pretrained(cls, path: str | Path, map_location: str | torch.device = "cpu") -> WorldModel:

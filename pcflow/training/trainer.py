@@ -360,15 +360,41 @@ _OPTIONS_BEFORE_THEY_EXISTED = {"flow_loss": "mse", "action_normalization": "non
                                 "stage1_rgb": True, "stage1_xyz": False}
 
 
+def config_changes(recorded: dict, current: dict, ignore: set[str] = frozenset()) -> str:
+    """The entries of ``current`` that differ from ``recorded``, nested dicts flattened to dotted keys and
+    ``ignore`` left out, as ``"lr: 0.001 -> 0.002, generator.unet.attention_head_dim: 32 -> [1, 2, 4]"``
+    ("" when none do). Both are compared as JSON (tuples as lists)."""
+    def flat(document: dict, prefix: str = "") -> dict:
+        out = {}
+        for key, value in document.items():
+            if isinstance(value, dict) and value:
+                out.update(flat(value, f"{prefix}{key}."))
+            else:
+                out[prefix + key] = value
+        return out
+
+    old, new = (flat(json.loads(json.dumps(d, default=str))) for d in (recorded, current))
+    changed = sorted(k for k in set(old) | set(new) if k not in ignore and old.get(k) != new.get(k))
+    return ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in changed)
+
+
 def changed_options(saved: dict, config: TrainConfig, may_change: set[str]) -> str:
     """The options of ``config`` that differ from a run's recorded ``saved`` ones, outside ``may_change``, as
     ``"lr: 0.001 -> 0.002, ..."`` ("" when none do)."""
-    current = json.loads(json.dumps(config.to_dict(), default=str))
     # runs recorded before paths were stored absolute, or before an option existed
-    recorded = {**_OPTIONS_BEFORE_THEY_EXISTED, **_resolve_paths(saved)}
-    changed = sorted(k for k in set(recorded) | set(current)
-                     if k not in may_change and recorded.get(k) != current.get(k))
-    return ", ".join(f"{k}: {recorded.get(k)!r} -> {current.get(k)!r}" for k in changed)
+    return config_changes({**_OPTIONS_BEFORE_THEY_EXISTED, **_resolve_paths(saved)}, config.to_dict(), may_change)
+
+
+def model_changes(model_dir: Path, config: TrainConfig) -> str:
+    """How the world model saved in ``model_dir`` (a run's ``model/`` or a checkpoint's) differs from the one
+    ``config`` builds with this version of pcflow ("" when it does not): a changed default changes a run as
+    much as a changed option does."""
+    from pcflow.models import WorldModel
+
+    saved = WorldModel.from_pretrained(model_dir)
+    with torch.random.fork_rng(devices=[]):  # building seeds the initial weights: leave the caller's stream alone
+        model = _build_model(config, open_source(config.data), saved.config.action_dim)
+    return config_changes(saved.config.to_dict(), model.exported_config().to_dict())
 
 
 def _check_resumable(saved: dict, config, checkpoint: Path) -> None:
@@ -396,6 +422,12 @@ def _load_checkpoint(path: Path, model, optimizer, scheduler) -> int:
             path / MODEL_DIR, f"was trained with action bounds {bounds}, but the data now gives "
             f"{(model.config.action_low, model.config.action_high)} (did the training split change?)",
             "resume on the data the run started with, or start a new --out"), path / MODEL_DIR)
+    details = config_changes(saved.config.to_dict(), model.exported_config().to_dict())
+    if details:
+        raise CheckpointError(file_message(
+            path / MODEL_DIR, f"holds another world model than this version of pcflow builds from the run's options "
+            f"({details})", "finish the run with the pcflow version that started it, or start a new --out"),
+            path / MODEL_DIR)
     model.load_weights(saved.state_dict(), source=str(path / MODEL_DIR))
     tensors = load_safetensors(path / STATE_TENSORS, _CHECKPOINT_FIX, error=CheckpointError)
     try:

@@ -76,10 +76,18 @@ def test_ablation_tables_every_variant_and_resumes(store, tmp_path):
     assert weights.stat().st_mtime_ns == stamp
     assert json.dumps(again["summary"], sort_keys=True) == json.dumps(summary, sort_keys=True)
     # a finished run is not passed off as one trained with other options
-    with pytest.raises(ValueError, match=r"flowdreamer_s0 was trained with other options \(stage1_rgb: True -> False"):
+    with pytest.raises(ValueError, match=r"flowdreamer_s0 was trained with other options.* \(stage1_rgb: True -> False"):
         ablate(dataclasses.replace(config, stage1_rgb=False))
     with pytest.raises(ValueError, match=r"lr: 0.001 -> 0.002"):
         ablate(dataclasses.replace(config, lr=2e-3, aggregate_only=True))
+    # nor one whose model this version builds otherwise from the same options (a changed default)
+    from pcflow.models.generator import GeneratorConfig
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setitem(GeneratorConfig.PRESETS["tiny"], "unet",
+                      {**GeneratorConfig.PRESETS["tiny"]["unet"], "attention_head_dim": [2, 4]})
+        with pytest.raises(ValueError, match=r"another version of pcflow built another model .*attention_head_dim"):
+            ablate(dataclasses.replace(config, aggregate_only=True))
     with pytest.raises(ValueError, match="copy_static_mm"):
         dataclasses.replace(config, copy_static_mm=0.0)
     # asking for the static-copied rows later evaluates the finished runs again, without training them

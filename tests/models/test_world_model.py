@@ -94,6 +94,18 @@ def test_clean_target_prediction_samples_what_the_unet_predicts(scheduler):
     assert error.mean((0, 2, 3)).abs().max() < 5e-3 and error.abs().max() < 0.06
 
 
+@pytest.mark.parametrize("size, head_channels", [("small", 32), ("tiny", 16)])
+def test_denoiser_attention_heads_have_the_intended_width(size, head_channels):
+    """diffusers reads ``attention_head_dim`` as a head count: every attention layer of the presets must
+    split its width into heads of ``head_channels`` (the former ``small`` value gave heads of 1 channel)."""
+    from diffusers.models.attention_processor import Attention
+
+    unet = WorldModel(world_model_config("flowdreamer", size)).generator.unet
+    layers = [m for m in unet.modules() if isinstance(m, Attention)]
+    assert len(layers) >= 4
+    assert {m.inner_dim // m.heads for m in layers} == {head_channels}
+
+
 def test_vanilla_generator_takes_depth_only(batches):
     model = tiny("vanilla")
     assert model.backbone is None and model.generator.condition_in_channels == 1

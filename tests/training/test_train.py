@@ -15,7 +15,8 @@ from safetensors.torch import load_file, save_file
 
 from pcflow.data.datasets import TransitionDataset, open_source
 from pcflow.training.checkpoints import latest_checkpoint
-from pcflow.training.trainer import StepBatchSampler, TrainConfig, _build_model, train
+from pcflow.errors import CheckpointError
+from pcflow.training.trainer import StepBatchSampler, TrainConfig, _build_model, config_changes, train
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -146,6 +147,31 @@ def test_resume_refuses_changed_options_and_fresh_runs_refuse_an_old_folder(data
         train(tiny(data, out, steps=2, resume=False))
     train(tiny(data, out, steps=3))  # the same options resume fine
     assert json.loads((latest_checkpoint(out) / "trainer_state.json").read_text())["step"] == 3
+
+
+def test_resume_refuses_a_checkpoint_of_a_model_this_version_builds_otherwise(data, tmp_path, monkeypatch):
+    """A changed default (here the tiny denoiser's attention heads, which leave every weight's shape as it
+    is) would otherwise load the old weights into another function without a word."""
+    from pcflow.models.generator import GeneratorConfig
+
+    out = tmp_path / "run"
+    train(tiny(data, out, steps=3, max_steps_this_run=1))
+    unet = GeneratorConfig.PRESETS["tiny"]["unet"]
+    monkeypatch.setitem(GeneratorConfig.PRESETS["tiny"], "unet", {**unet, "attention_head_dim": [2, 4]})
+    with pytest.raises(CheckpointError, match=r"another world model .*generator\.unet\.attention_head_dim: "
+                                              r"\[1, 2\] -> \[2, 4\]"):
+        train(tiny(data, out, steps=3))
+    monkeypatch.undo()
+    assert train(tiny(data, out, steps=3)).step == 3  # the version that started it finishes it
+
+
+def test_config_changes_flattens_nested_entries_and_compares_as_json():
+    recorded = {"lr": 1e-3, "generator": {"unet": {"heads": 32, "widths": [32, 64]}, "flow_scale": 100.0}, "seed": 0}
+    current = {"lr": 2e-3, "generator": {"unet": {"heads": [1, 2], "widths": (32, 64)}, "flow_scale": 100.0},
+               "seed": 1, "new": True}
+    assert config_changes(recorded, current, ignore={"seed"}) == \
+        "generator.unet.heads: 32 -> [1, 2], lr: 0.001 -> 0.002, new: None -> True"
+    assert config_changes(recorded, recorded) == ""
 
 
 def test_resume_accepts_another_spelling_of_the_data_path(data, tmp_path, monkeypatch):
