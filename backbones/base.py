@@ -108,6 +108,11 @@ class BackboneConfig:
         use_rgb: read the frame's colours (the paper). ``False`` predicts flow from geometry and
             the action alone, so stage 2's predicted RGB cannot mislead it in a rollout
             (docs/backbones.md, "Colours or geometry only").
+        rgb_noise_max: colour-noise augmentation (0: off, the paper): in training mode the colours
+            the network reads get Gaussian noise of a standard deviation drawn uniformly from
+            ``[0, rgb_noise_max]`` per sample (RGB in ``[0, 1]``, clamped), so that stage 1 does not
+            depend on colours as clean as the true frames' (a rollout feeds it stage 2's). It draws
+            from torch's global generator, which a training run seeds and checkpoints.
     """
 
     #: the registered name (set by :func:`register_backbone`).
@@ -123,6 +128,7 @@ class BackboneConfig:
     moving_threshold_m: float = 1e-3
     action_history: int = 0
     use_rgb: bool = True
+    rgb_noise_max: float = 0.0
 
     def __post_init__(self) -> None:
         self.action_dim = check_int("action_dim", self.action_dim)
@@ -134,6 +140,8 @@ class BackboneConfig:
             raise ValueError(f"loss must be one of {FLOW_LOSSES}, got {self.loss!r}")
         if not self.moving_threshold_m >= 0:
             raise ValueError(f"moving_threshold_m must be >= 0, got {self.moving_threshold_m!r}")
+        if not 0 <= self.rgb_noise_max < float("inf"):
+            raise ValueError(f"rgb_noise_max must be a finite number >= 0, got {self.rgb_noise_max!r}")
 
     def build(self) -> FlowBackbone:
         """A freshly initialised module (seed torch's RNG first for a reproducible init); each backbone's
@@ -183,12 +191,21 @@ class FlowBackbone(nn.Module):
             a :class:`FlowPrediction`, flow in metres.
         """
         points = self.check_inputs(frame, actions, points)
+        if self.training and self.config.use_rgb and self.config.rgb_noise_max > 0:
+            frame = self._noised_colours(frame)
         actions = network_actions(actions, past_actions, self.config.action_history, self.config.action_low,
                                   self.config.action_high)
         flow = self.predict_scaled(frame, actions, points) / self.config.flow_scale
         points = points.with_attributes(flow=flow)
         image, mask = points.splat("flow")
         return FlowPrediction(points=points, image=image, mask=mask)
+
+    def _noised_colours(self, frame: RGBDFrame) -> RGBDFrame:
+        """``frame`` with :attr:`BackboneConfig.rgb_noise_max`'s colour noise (a level per sample)."""
+        rgb = frame.rgb
+        level = torch.rand(rgb.shape[0], 1, 1, 1, device=rgb.device, dtype=rgb.dtype) * self.config.rgb_noise_max
+        noised = (rgb + level * torch.randn_like(rgb)).clamp(0.0, 1.0)
+        return dataclasses.replace(frame, rgb=noised)
 
     def predict_transitions(self, batch: TransitionBatch, points: PointCloud | None = None) -> FlowPrediction:
         """:meth:`forward` on a batch's frame, actions and ``past_actions``; a backbone with an action

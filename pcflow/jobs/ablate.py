@@ -75,6 +75,7 @@ class AblationConfig:
         action_history: the earlier actions both stages also see (``pcflow train --action-history``).
         stage1_rgb, stage1_xyz: what stage 1 reads besides depth (``pcflow train --no-stage1-rgb``,
             ``--stage1-xyz``).
+        stage1_rgb_noise: stage 1's colour-noise augmentation (``pcflow train --stage1-rgb-noise``).
         time_budget_s: also cap each run's training at this many seconds (0: steps only), to
             compare variants at equal wall-clock as well as at equal steps.
         context_noise_max, context_noise_sample: stage 2's context-frame noise augmentation
@@ -112,6 +113,7 @@ class AblationConfig:
     action_history: int = 0
     stage1_rgb: bool = True
     stage1_xyz: bool = False
+    stage1_rgb_noise: float = 0.0
     time_budget_s: float = 0.0
     context_noise_max: float = 0.0
     context_noise_sample: float = 0.0
@@ -186,7 +188,8 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
                                batch_size=config.batch_size, lr=config.lr, stage1_steps=config.stage1_steps, seed=seed,
                                warmup_steps=config.warmup_steps, time_budget_s=config.time_budget_s,
                                action_history=config.action_history, stage1_rgb=config.stage1_rgb,
-                               stage1_xyz=config.stage1_xyz, context_noise_max=config.context_noise_max,
+                               stage1_xyz=config.stage1_xyz, stage1_rgb_noise=config.stage1_rgb_noise,
+                               context_noise_max=config.context_noise_max,
                                context_noise_sample=config.context_noise_sample,
                                checkpoint_every=max(1, config.steps // 4), log_every=max(1, config.steps // 20),
                                tensorboard=False)
@@ -397,7 +400,9 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
              f"{config.batch_size}, lr {config.lr:g}, model size {config.size}, seeds {list(config.seeds)}"
              f"{f', action history {config.action_history}' if config.action_history else ''}"
              f"{'' if config.stage1_rgb else ', stage 1 without colours'}"
-             f"{', stage 1 with the xyz map' if config.stage1_xyz else ''}\n",
+             f"{', stage 1 with the xyz map' if config.stage1_xyz else ''}"
+             f"{f', stage 1 colour noise {config.stage1_rgb_noise:g}' if config.stage1_rgb_noise else ''}"
+             f"{f', context noise {config.context_noise_max:g} (sampled at {config.context_noise_sample:g})' if config.context_noise_max else ''}\n",
              f"Test split, {next(iter(records.values()))[0]['metrics']['windows']} rollout windows of {config.window} "
              f"steps from one context frame, {config.scheduler.upper()} {config.num_inference_steps} steps. "
              "Mean ± sample standard deviation over seeds. PSNR moving: on the pixels that change or move in each "

@@ -574,6 +574,16 @@ class WorldModel(nn.Module):
         written in, so that no pretrained path is needed to rebuild it."""
         return dataclasses.replace(self.config, generator=self.generator.export_config())
 
+    def architecture(self) -> dict[str, Any]:
+        """What decides the function this model computes, every default filled in: :meth:`exported_config`
+        with the backbone's whole config in place of its preset and overrides. Two models with equal
+        architectures and equal weights compute the same thing; a field added to a config later appears
+        in both with its default, so it does not tell a model saved before from one built today."""
+        architecture = self.exported_config().to_dict()
+        del architecture["backbone_preset"], architecture["backbone_options"]
+        architecture["backbone_config"] = None if self.backbone is None else self.backbone.config.to_dict()
+        return architecture
+
     def save_pretrained(self, path: str | Path) -> Path:
         """Write ``config.json`` (:meth:`exported_config`) and ``model.safetensors``."""
         return write_pretrained(path, FORMAT, self.exported_config().to_dict(), self)

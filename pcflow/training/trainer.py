@@ -114,6 +114,9 @@ class TrainConfig:
             it is still the worse world model: docs/results.md, "Stage 1 in a rollout").
         stage1_xyz: the 2-D U-Net also reads the camera-frame xyz point map (MinkUNet34B always does:
             there it changes nothing).
+        stage1_rgb_noise: colour-noise augmentation of stage 1's input in training (the largest noise
+            standard deviation, RGB in [0, 1]; 0: off, the paper), so that it does not need colours as
+            clean as the true frames' (``BackboneConfig.rgb_noise_max``; ignored with ``--no-stage1-rgb``).
         seed: model initialisation, data order and diffusion noise.
         precision: ``auto`` = bf16 autocast on CUDA, fp32 elsewhere.
         device: ``auto`` = the local CUDA device of the rank if there is one, else CPU.
@@ -155,6 +158,7 @@ class TrainConfig:
     stage1_steps: int = 0
     stage1_rgb: bool = True
     stage1_xyz: bool = False
+    stage1_rgb_noise: float = 0.0
     seed: int = 0
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     device: str = "auto"
@@ -357,7 +361,7 @@ REUSE_MAY_CHANGE = _RESUME_MAY_CHANGE - {"steps", "time_budget_s"}
 #: What runs recorded before these options existed did (they resume with them).
 _OPTIONS_BEFORE_THEY_EXISTED = {"flow_loss": "mse", "action_normalization": "none", "context_noise_max": 0.0,
                                 "context_noise_sample": 0.0, "lr_decay": "constant", "action_history": 0,
-                                "stage1_rgb": True, "stage1_xyz": False}
+                                "stage1_rgb": True, "stage1_xyz": False, "stage1_rgb_noise": 0.0}
 
 
 def config_changes(recorded: dict, current: dict, ignore: set[str] = frozenset()) -> str:
@@ -394,7 +398,7 @@ def model_changes(model_dir: Path, config: TrainConfig) -> str:
     saved = WorldModel.from_pretrained(model_dir)
     with torch.random.fork_rng(devices=[]):  # building seeds the initial weights: leave the caller's stream alone
         model = _build_model(config, open_source(config.data), saved.config.action_dim)
-    return config_changes(saved.config.to_dict(), model.exported_config().to_dict())
+    return config_changes(saved.architecture(), model.architecture())
 
 
 def _check_resumable(saved: dict, config, checkpoint: Path) -> None:
@@ -422,7 +426,7 @@ def _load_checkpoint(path: Path, model, optimizer, scheduler) -> int:
             path / MODEL_DIR, f"was trained with action bounds {bounds}, but the data now gives "
             f"{(model.config.action_low, model.config.action_high)} (did the training split change?)",
             "resume on the data the run started with, or start a new --out"), path / MODEL_DIR)
-    details = config_changes(saved.config.to_dict(), model.exported_config().to_dict())
+    details = config_changes(saved.architecture(), model.architecture())
     if details:
         raise CheckpointError(file_message(
             path / MODEL_DIR, f"holds another world model than this version of pcflow builds from the run's options "
@@ -558,7 +562,8 @@ def _build_model(config: TrainConfig, source, action_dim: int):
                                    generator={"context_noise_max": config.context_noise_max,
                                               "context_noise_sample": config.context_noise_sample})
     if wm_config.backbone is not None:
-        wm_config.backbone_options.update(loss=config.flow_loss, use_rgb=config.stage1_rgb)
+        wm_config.backbone_options.update(loss=config.flow_loss, use_rgb=config.stage1_rgb,
+                                          rgb_noise_max=config.stage1_rgb_noise)
         if wm_config.backbone == "unet2d":
             wm_config.backbone_options["use_xyz"] = config.stage1_xyz
     torch.manual_seed(config.seed)  # identical initial weights on every rank and every fresh run

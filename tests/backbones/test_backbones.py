@@ -210,6 +210,46 @@ def test_use_rgb_false_makes_the_flow_blind_to_colour(name, pushes):
         assert (difference.max() > 1e-6) == use_rgb, (use_rgb, difference.max())
 
 
+@pytest.mark.parametrize("name", ["unet2d", pytest.param("minkunet34b", marks=pytest.mark.minkowski)])
+def test_colour_noise_reaches_the_network_in_training_only_and_is_seeded(name, pushes):
+    batch = pushes[0]
+    clean = build(name)
+    train_backbone(clean, pushes[:1], steps=1, lr=1e-2)  # FiLM starts at zero: make the flow depend on the input
+    noisy = build(name, rgb_noise_max=0.2)
+    noisy.load_state_dict(clean.state_dict())
+
+    def flow(backbone, seed):
+        torch.manual_seed(seed)
+        with torch.no_grad():
+            return backbone(batch.frame, batch.actions).flow
+
+    clean.eval(), noisy.eval()
+    assert torch.equal(flow(noisy, 0), flow(clean, 0))  # sampling and evaluation read the colours as they are
+    clean.train(), noisy.train()
+    assert torch.equal(flow(noisy, 5), flow(noisy, 5))
+    assert not torch.allclose(flow(noisy, 5), flow(noisy, 6))
+    assert not torch.allclose(flow(noisy, 5), flow(clean, 5))
+
+
+def test_colour_noise_levels_stay_within_the_bound_and_the_colour_range(pushes):
+    """What the 2-D U-Net's first convolution reads: RGB + per-sample noise of std <= rgb_noise_max, in [0, 1]."""
+    batch = push_batches(num_batches=1, batch_size=64, image_size=32, seed=3)[0]
+    backbone = build("unet2d", rgb_noise_max=0.1).train()
+    first = next(m for m in backbone.modules() if isinstance(m, torch.nn.Conv2d))
+    assert first.in_channels == 4  # RGB + depth
+    seen = []
+    first.register_forward_pre_hook(lambda module, args: seen.append(args[0].detach()))
+    torch.manual_seed(0)
+    with torch.no_grad():
+        backbone(batch.frame, batch.actions)
+    rgb = (seen[0][:, :3] + 1) / 2
+    assert float(rgb.min()) >= 0.0 and float(rgb.max()) <= 1.0
+    inside = (batch.frame.rgb > 0.05) & (batch.frame.rgb < 0.95)  # away from the clamp
+    stds = torch.stack([(rgb[i] - batch.frame.rgb[i])[inside[i]].std() for i in range(rgb.shape[0])])
+    assert float(stds.max()) <= 0.1 * 1.05 and float(stds.min()) < 0.02  # levels drawn from [0, 0.1]
+    assert 0.035 < float(stds.mean()) < 0.065  # uniform levels: mean 0.05
+
+
 @pytest.mark.parametrize("name,options", CASES)
 def test_state_dict_round_trips(name, options, pushes):
     batch = pushes[0]

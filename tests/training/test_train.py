@@ -237,6 +237,8 @@ def test_the_model_keeps_the_data_action_bounds_and_logs_moving_point_errors(dat
     geometry = train(tiny(data, tmp_path / "geometry", steps=1, stage1_rgb=False, stage1_xyz=True))
     model = WorldModel.from_pretrained(geometry.model_dir)
     assert not model.backbone.config.use_rgb and model.backbone.config.use_xyz
+    noised = train(tiny(data, tmp_path / "noised", steps=1, stage1_rgb_noise=0.1))
+    assert WorldModel.from_pretrained(noised.model_dir).backbone.config.rgb_noise_max == 0.1
 
 
 def test_a_run_recorded_before_the_new_options_resumes_with_their_old_behaviour(data, tmp_path):
@@ -246,9 +248,14 @@ def test_a_run_recorded_before_the_new_options_resumes_with_their_old_behaviour(
     state = run / "checkpoints" / "step_00000002" / "trainer_state.json"
     document = json.loads(state.read_text())
     for key in ("flow_loss", "action_normalization", "context_noise_max", "context_noise_sample", "stage1_rgb",
-                "stage1_xyz"):
+                "stage1_xyz", "stage1_rgb_noise"):
         del document["config"][key]  # as a run written before these options existed
     state.write_text(json.dumps(document))
+    model_config = state.parent / "model" / "config.json"
+    saved = json.loads(model_config.read_text())
+    for key in ("use_rgb", "rgb_noise_max"):  # and a model saved before the backbone had these fields
+        del saved["config"]["backbone_options"][key]
+    model_config.write_text(json.dumps(saved))
     with pytest.raises(ValueError, match="flow_loss"):
         train(tiny(data, run, steps=4))  # today's defaults are not what that run trained with
     assert train(tiny(data, run, steps=4, flow_loss="mse", action_normalization="none")).step == 4
