@@ -50,7 +50,7 @@ from pcflow.data.datasets import TransitionDataset, open_source
 from pcflow.errors import CheckpointError, OutputFolderError, PcflowError, file_message
 from pcflow.io import atomic_write_bytes, check_output_dir, load_safetensors, read_json
 from pcflow.models.variants import VariantName
-from pcflow.optim import LR_DECAYS, lr_schedule
+from pcflow.optim import LR_DECAYS, adamw, lr_schedule
 from pcflow.progress import progress_bar
 from pcflow.training.checkpoints import (
     CHECKPOINT_FILES,
@@ -624,7 +624,7 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
                           f"and the {model.variant} world model learns from flow: convert the recording with "
                           "pcflow convert --estimate-flow, or train --preset vanilla", config.data)
     parameters = model.trainable_parameters()
-    optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
+    optimizer = adamw(parameters, lr=config.lr, weight_decay=config.weight_decay)
     scheduler = lr_schedule(optimizer, config.warmup_steps, config.steps, config.lr_decay)
     start = _load_checkpoint(checkpoint, model, optimizer, scheduler) if checkpoint is not None else 0
     if world_size > 1:

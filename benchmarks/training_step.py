@@ -1,4 +1,6 @@
-"""Benchmark: the default denoiser's attention heads, one of 32 channels per level against 32 of one channel.
+"""Benchmark: two costs of a world-model training step, each against what it replaced, in one process.
+
+1. The default denoiser's attention heads, one of 32 channels per level against 32 of one channel.
 
 diffusers' ``UNet2DConditionModel`` reads ``attention_head_dim`` as the
 number of heads per level (a naming quirk it keeps for old configs). The
@@ -10,9 +12,13 @@ synthetic push batch, a FlowDreamer training step (forward and backward of
 ``WorldModel.training_step``) and ``predict`` with 2 DDIM steps, for both
 layouts, and prints their ratio.
 
+2. The optimiser step: AdamW with torch's fused kernel (``pcflow.optim.adamw``, the
+default since 2026-12-18) against its per-tensor loop, on the same model's
+parameters with random gradients.
+
 Run from the repository root::
 
-    .venv/bin/python benchmarks/attention_heads.py --threads 1
+    .venv/bin/python benchmarks/training_step.py --threads 1
 
 ``main(...)`` takes the options as keyword arguments and returns the results.
 """
@@ -46,7 +52,7 @@ def _median_seconds(fn, repeats: int) -> float:
 
 def main(batch_size: int = 8, image_size: int = 64, repeats: int = 5, threads: int | None = None,
          seed: int = 0) -> dict:
-    """Time both head layouts and print a markdown table; returns the seconds per call and the ratios.
+    """Time both head layouts and both optimisers and print markdown tables; returns the seconds and ratios.
 
     Args:
         batch_size: samples per training step (the ablation's 8).
@@ -58,6 +64,7 @@ def main(batch_size: int = 8, image_size: int = 64, repeats: int = 5, threads: i
     from backbones.pushes import push_batches
     from pcflow.models import WorldModel, world_model_config
     from pcflow.models.generator import SMALL_UNET
+    from pcflow.optim import adamw
 
     if threads is not None:
         torch.set_num_threads(threads)
@@ -82,13 +89,24 @@ def main(batch_size: int = 8, image_size: int = 64, repeats: int = 5, threads: i
         model.eval()
         seconds[name]["predict_s"] = _median_seconds(predict, repeats)
     ratios = {k: seconds["legacy"][k] / seconds["default"][k] for k in seconds["default"]}
+    parameters = [p for p in model.parameters() if p.requires_grad]
+    for p in parameters:
+        p.grad = torch.randn_like(p)
+    optimisers = {"fused": adamw(parameters, lr=1e-3),
+                  "per-tensor": torch.optim.AdamW(parameters, lr=1e-3, foreach=False)}
+    optimiser_s = {name: _median_seconds(optimiser.step, 4 * repeats) for name, optimiser in optimisers.items()}
     print(f"FlowDreamer small, {image_size}x{image_size}, batch {batch_size}, {torch.get_num_threads()} threads")
     print("| | heads per level | training step (s) | predict, 2 DDIM steps (s) |")
     print("|---|---|---:|---:|")
     for name, heads in layouts.items():
         print(f"| {name} | {heads} | {seconds[name]['train_step_s']:.3f} | {seconds[name]['predict_s']:.3f} |")
     print(f"| legacy / default | | {ratios['train_step_s']:.2f}x | {ratios['predict_s']:.2f}x |")
-    return {"seconds": seconds, "ratios": ratios, "threads": torch.get_num_threads()}
+    print(f"\nAdamW step over {len(parameters)} tensors ({sum(p.numel() for p in parameters) / 1e6:.1f} M parameters):")
+    print("| | ms per step |\n|---|---:|")
+    for name, value in optimiser_s.items():
+        print(f"| {name} | {1e3 * value:.1f} |")
+    print(f"| per-tensor / fused | {optimiser_s['per-tensor'] / optimiser_s['fused']:.1f}x |")
+    return {"seconds": seconds, "ratios": ratios, "optimiser_s": optimiser_s, "threads": torch.get_num_threads()}
 
 
 if __name__ == "__main__":
