@@ -66,9 +66,9 @@ def lr_schedule(optimizer: torch.optim.Optimizer, warmup_steps: int, steps: int 
 def adamw(parameters: Iterable[torch.nn.Parameter], lr: float, weight_decay: float = 1e-2) -> torch.optim.AdamW:
     """AdamW, with torch's fused kernel when every parameter lives on a CPU or CUDA device.
 
-    The default per-tensor loop costs 46 ms per step on the small world model's 450 tensors on
-    one CPU thread, the fused kernel 7.7 ms (6 % of a training step); the update is the same
-    up to rounding.
+    On the small world model's 450 tensors and one CPU thread the per-tensor loop took 35 ms per
+    step and the fused kernel 9 ms, against ~450 ms for the step's forward and backward
+    (``benchmarks/training_step.py``); the update is the same up to rounding.
     """
     parameters = list(parameters)
     fused = bool(parameters) and all(p.device.type in ("cpu", "cuda") and p.dtype.is_floating_point
