@@ -76,11 +76,11 @@ def main(batch_size: int = 8, image_size: int = 64, repeats: int = 5, threads: i
         model = WorldModel(world_model_config("flowdreamer", "small", action_dim=batch.actions.shape[-1],
                                               generator={"unet": {**SMALL_UNET, "attention_head_dim": heads}}))
 
-        def train_step():
+        def train_step(model=model):
             model.zero_grad(set_to_none=True)
             model.training_step(batch, torch.Generator().manual_seed(seed))["loss"].backward()
 
-        def predict():
+        def predict(model=model):
             with torch.no_grad():
                 model.predict(batch.frame, batch.actions, seed=seed, num_inference_steps=2, scheduler="ddim")
 

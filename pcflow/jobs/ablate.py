@@ -45,8 +45,7 @@ from pcflow.jobs.evaluate import (
 )
 from pcflow.metrics import MOVING_THRESHOLD_M, FeatureMetricPaths, pearson_r
 from pcflow.models.variants import VARIANTS, VariantName, get_variant
-from pcflow.training.trainer import (MODEL_DIR, REUSE_MAY_CHANGE, RUN_CONFIG, TrainConfig, changed_options,
-                                     model_changes, train)
+from pcflow.training.trainer import MODEL_DIR, REUSE_MAY_CHANGE, RUN_CONFIG, TrainConfig, changed_options, model_changes, train
 
 __all__ = ["AblationConfig", "ablate"]
 
@@ -402,7 +401,8 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
              f"{'' if config.stage1_rgb else ', stage 1 without colours'}"
              f"{', stage 1 with the xyz map' if config.stage1_xyz else ''}"
              f"{f', stage 1 colour noise {config.stage1_rgb_noise:g}' if config.stage1_rgb_noise else ''}"
-             f"{f', context noise {config.context_noise_max:g} (sampled at {config.context_noise_sample:g})' if config.context_noise_max else ''}\n",
+             f"{f', context noise {config.context_noise_max:g}' if config.context_noise_max else ''}"
+             f"{f' (sampled at {config.context_noise_sample:g})' if config.context_noise_max else ''}\n",
              f"Test split, {next(iter(records.values()))[0]['metrics']['windows']} rollout windows of {config.window} "
              f"steps from one context frame, {config.scheduler.upper()} {config.num_inference_steps} steps. "
              "Mean ± sample standard deviation over seeds. PSNR moving: on the pixels that change or move in each "

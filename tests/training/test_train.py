@@ -14,8 +14,8 @@ from conftest import raycast_store
 from safetensors.torch import load_file, save_file
 
 from pcflow.data.datasets import TransitionDataset, open_source
-from pcflow.training.checkpoints import latest_checkpoint
 from pcflow.errors import CheckpointError
+from pcflow.training.checkpoints import latest_checkpoint
 from pcflow.training.trainer import StepBatchSampler, TrainConfig, _build_model, config_changes, train
 
 REPO = Path(__file__).resolve().parents[2]
