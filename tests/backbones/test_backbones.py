@@ -62,6 +62,9 @@ def test_registry_errors_name_the_problem():
         backbone_config("unet2d", preset="huge")
     with pytest.raises(ValueError, match="single token|one token"):
         backbone_config("unet2d", attention_tokens=1)
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="rgb_noise_max must be a finite number >= 0"):
+            backbone_config("unet2d", rgb_noise_max=bad)
     config = backbone_config("unet2d", preset="tiny", action_dim=5)
     assert config.to_dict()["name"] == "unet2d" and config.action_dim == 5 and config.flow_scale == 100.0
 
