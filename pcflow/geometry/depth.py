@@ -36,8 +36,9 @@ import torch.nn.functional as F
 from pcflow._checks import check_int, check_positive, check_tensor
 from pcflow.geometry.frames import RGBDFrame
 from pcflow.geometry.points import PointCloud
+from pcflow.geometry.splat import splat_zbuffer
 
-__all__ = ["fill_depth_holes", "geometric_next_depth", "motion_footprint"]
+__all__ = ["carry_colors", "fill_depth_holes", "geometric_next_depth", "motion_footprint"]
 
 
 def fill_depth_holes(depth: torch.Tensor, previous: torch.Tensor, iterations: int = 2) -> torch.Tensor:
@@ -66,6 +67,28 @@ def geometric_next_depth(frame: RGBDFrame, points: PointCloud, flow: torch.Tenso
     """
     depth, _ = _moved_in_front(points, flow).render_depth(frame.intrinsics)
     return fill_depth_holes(depth.to(frame.depth), frame.depth, fill_iterations)
+
+
+def carry_colors(points: PointCloud, flow: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:
+    """The colours of ``points`` carried to frame t+1 by per-point ``flow``, ``(B, 3, H, W)``.
+
+    The points are moved and z-buffered exactly as :func:`geometric_next_depth` moves them, so each
+    pixel takes the colour of the point whose depth it takes; a pixel nothing lands on (a
+    disocclusion, a pixel without depth) takes ``fallback``'s colour.
+
+    Args:
+        points: frame t's cloud in its camera frame with ``colors`` (``RGBDFrame.to_points()``).
+        flow: ``(P, 3)`` per-point flow, metres, camera frame of t.
+        fallback: ``(B, 3, H, W)`` the colours of the pixels no point lands on.
+    """
+    if "colors" not in points.attributes:
+        raise ValueError("carry_colors needs a cloud with colors (RGBDFrame.to_points(with_colors=True))")
+    check_tensor("flow", flow, (points.num_points, 3), floating=True)
+    check_tensor("fallback", fallback, (points.batch_size, 3, *points.image_size), floating=True)
+    moved = _moved_in_front(points, flow)
+    colors, hit, _ = splat_zbuffer(moved.positions, moved.attributes["colors"].to(fallback), moved.batch_idx,
+                                   moved.batch_size, points.intrinsics)
+    return torch.where(hit, colors, fallback)
 
 
 def motion_footprint(points: PointCloud, flow: torch.Tensor, threshold_m: float, dilation: int = 2) -> torch.Tensor:

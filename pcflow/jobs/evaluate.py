@@ -110,6 +110,8 @@ class EvalConfig:
         reverse_flow: feed stage 2 the negated flow (the paper's analysis).
         copy_static_mm: copy frame t outside the pixels that points moving more than this many
             millimetres touch (``WorldModelConfig.copy_static_threshold_m``; None: the checkpoint's setting).
+        carry_stage1_colors: stage 1 reads the context frame's colours carried along by its flow instead of
+            stage 2's frames (``WorldModelConfig.carry_stage1_colors``; None: the checkpoint's setting).
         gifs: how many windows get a GIF and a PNG strip.
         gif_scale: nearest-neighbour upscaling of the GIF frames.
         device: ``auto`` = CUDA if available, else CPU.
@@ -129,6 +131,7 @@ class EvalConfig:
     scheduler: Literal["pndm", "ddim"] | None = None
     reverse_flow: bool = False
     copy_static_mm: float | None = None
+    carry_stage1_colors: bool | None = None
     gifs: int = 2
     gif_scale: int = 4
     device: str = "auto"
@@ -149,7 +152,7 @@ class EvalConfig:
 
 def rollout_windows(model, windows, seed: int, num_inference_steps: int | None = None,
                     scheduler: str | None = None, reverse_flow: bool = False,
-                    copy_static_threshold_m: float | None = None):
+                    copy_static_threshold_m: float | None = None, carry_stage1_colors: bool | None = None):
     """Roll a :class:`~pcflow.data.datasets.WindowBatch` out from its first frame only.
 
     The model sees frame 0 (RGB, depth, camera), the ``L`` actions (and the window's
@@ -162,7 +165,8 @@ def rollout_windows(model, windows, seed: int, num_inference_steps: int | None =
     past = None if windows.past_actions is None else windows.past_actions.to(device)
     return model.rollout(windows.frame(0).to(device), windows.actions.to(device), seed=seed, flows=flows,
                          num_inference_steps=num_inference_steps, scheduler=scheduler, reverse_flow=reverse_flow,
-                         past_actions=past, copy_static_threshold_m=copy_static_threshold_m)
+                         past_actions=past, copy_static_threshold_m=copy_static_threshold_m,
+                         carry_stage1_colors=carry_stage1_colors)
 
 
 def _format(value: float | None, fmt: str, spread: float | None = None) -> str:
@@ -366,6 +370,8 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     copy_static = None if config.copy_static_mm is None else config.copy_static_mm / 1e3
     if copy_static is not None and not model.spec.uses_flow:
         raise ValueError(f"--copy-static-mm needs a model with flow; the {model.variant} model has none")
+    if config.carry_stage1_colors and model.backbone is None:
+        raise ValueError(f"--carry-stage1-colors needs a model with a stage 1; the {model.variant} model has none")
     dataset = WindowDataset(open_source(config.data), config.split, length=config.window, stride=config.window,
                             action_history=model.config.action_history)
     count = len(dataset) if not config.max_windows else min(config.max_windows, len(dataset))
@@ -386,7 +392,7 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
                                           unit="batch")):
         windows = dataset.collate([dataset[j] for j in range(begin, min(begin + config.batch_size, count))])
         rollout = rollout_windows(model, windows, config.seed + i, config.num_inference_steps, config.scheduler,
-                                  config.reverse_flow, copy_static)
+                                  config.reverse_flow, copy_static, config.carry_stage1_colors)
         rollout = type(rollout)(*(x.cpu() for x in rollout))
         gt = windows.rgb[:, 1:]
         B = gt.shape[0]

@@ -52,7 +52,7 @@ from pcflow._checks import check_int, check_positive, check_tensor
 from pcflow.data.actions import check_action_bounds, network_actions, push_action, require_past_actions
 from pcflow.data.batch import TransitionBatch
 from pcflow.errors import CheckpointError, file_message
-from pcflow.geometry.depth import geometric_next_depth, motion_footprint
+from pcflow.geometry.depth import carry_colors, geometric_next_depth, motion_footprint
 from pcflow.geometry.frames import RGBDFrame
 from pcflow.geometry.points import PointCloud
 from pcflow.io import PRETRAINED_CONFIG, PRETRAINED_WEIGHTS, load_safetensors, read_pretrained, write_pretrained
@@ -105,6 +105,11 @@ class WorldModelConfig:
             it acts at sampling time, so a trained checkpoint can switch it on (``predict``/``rollout``'s
             argument of that name, ``pcflow eval --copy-static-mm``).
         copy_static_dilation: pixels that footprint is grown by (its edges, shadows, a flow a little off).
+        carry_stage1_colors: in a rollout, stage 1 reads the context frame's colours carried along by its
+            own flow, z-buffered as the next depth is (:func:`~pcflow.geometry.depth.carry_colors`; stage 2's
+            sample where no point lands), instead of stage 2's sample (False, the paper's). Stage 2 always
+            reads its own sample. Variants with a stage 1 only; it acts at sampling time (``rollout``'s
+            argument of that name, ``pcflow eval --carry-stage1-colors``).
     """
 
     variant: VariantName = "flowdreamer"
@@ -124,6 +129,7 @@ class WorldModelConfig:
     action_history: int = 0
     copy_static_threshold_m: float | None = None
     copy_static_dilation: int = 2
+    carry_stage1_colors: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.generator, dict):
@@ -145,6 +151,11 @@ class WorldModelConfig:
                                  "leave copy_static_threshold_m None")
             self.copy_static_threshold_m = check_positive("copy_static_threshold_m", self.copy_static_threshold_m)
         self.copy_static_dilation = check_int("copy_static_dilation", self.copy_static_dilation, minimum=0)
+        if not isinstance(self.carry_stage1_colors, bool):
+            raise ValueError(f"carry_stage1_colors must be a bool, got {self.carry_stage1_colors!r}")
+        if self.carry_stage1_colors and not variant.has_backbone:
+            raise ValueError(f"variant {self.variant!r} has no stage 1 to carry colours for: "
+                             "leave carry_stage1_colors False")
         if not self.alpha >= 0:
             raise ValueError(f"alpha must be >= 0, got {self.alpha!r}")
         if self.scheduler not in SCHEDULERS:
@@ -305,6 +316,11 @@ class Rollout(NamedTuple):
     depths: torch.Tensor
 
 
+def _static_zeroed(point_flow: torch.Tensor, threshold_m: float) -> torch.Tensor:
+    """``point_flow`` ``(P, 3)`` with the points that move by no more than ``threshold_m`` held still."""
+    return point_flow * (point_flow.norm(dim=1, keepdim=True) > threshold_m)
+
+
 def _rng(device: torch.device, seed: int | None, generator: torch.Generator | None) -> torch.Generator | None:
     if seed is not None and generator is not None:
         raise ValueError("pass seed or generator, not both")
@@ -453,7 +469,7 @@ class WorldModel(nn.Module):
                 generator: torch.Generator | None = None, num_inference_steps: int | None = None,
                 scheduler: str | None = None, flow: torch.Tensor | None = None,
                 reverse_flow: bool = False, past_actions: torch.Tensor | None = None,
-                copy_static_threshold_m: float | None = None) -> Prediction:
+                copy_static_threshold_m: float | None = None, stage1_rgb: torch.Tensor | None = None) -> Prediction:
         """Predict frame t+1 for ``actions`` ``(B, A)``.
 
         Args:
@@ -468,15 +484,22 @@ class WorldModel(nn.Module):
                 next depth still follows the forward flow.
             copy_static_threshold_m: override the config's (None: the config's); the footprint
                 follows the forward flow.
+            stage1_rgb: ``(B, 3, H, W)`` the colours stage 1 reads instead of ``frame.rgb`` (stage 2 reads
+                ``frame.rgb``), e.g. colours carried along a rollout (``carry_stage1_colors``).
         """
         self._check(frame, actions, past_actions)
         self._flow_argument(frame, flow)
+        if stage1_rgb is not None:
+            check_tensor("stage1_rgb", stage1_rgb, tuple(frame.rgb.shape), floating=True)
+            frame_for_stage1 = RGBDFrame(stage1_rgb.to(frame.rgb), frame.depth, frame.intrinsics, frame.T_world_camera)
+        else:
+            frame_for_stage1 = frame
         copy_static = self._copy_static(copy_static_threshold_m)
         rng = _rng(frame.device, seed, generator)
         was_training = self.training
         self.eval()
         try:
-            return self._predict(frame, actions.to(frame.rgb), past_actions, rng,
+            return self._predict(frame, frame_for_stage1, actions.to(frame.rgb), past_actions, rng,
                                  num_inference_steps or self.config.num_inference_steps,
                                  scheduler or self.config.scheduler, flow, reverse_flow, copy_static)
         finally:
@@ -490,7 +513,7 @@ class WorldModel(nn.Module):
                              "pass copy_static_threshold_m=None")
         return check_positive("copy_static_threshold_m", threshold_m)
 
-    def _predict(self, frame, actions, past_actions, rng, steps, scheduler, flow, reverse_flow,
+    def _predict(self, frame, frame_for_stage1, actions, past_actions, rng, steps, scheduler, flow, reverse_flow,
                  copy_static_threshold_m) -> Prediction:
         B, H, W = frame.batch_size, frame.height, frame.width
         points = frame.to_points(with_colors=False)
@@ -498,7 +521,7 @@ class WorldModel(nn.Module):
             flow_image = flow * frame.valid_mask
             point_flow = flow.reshape(B, 3, H * W)[points.batch_idx, :, points.pixel_idx]
         elif self.backbone is not None:
-            prediction = self.backbone(frame, actions, points, past_actions=past_actions)
+            prediction = self.backbone(frame_for_stage1, actions, points, past_actions=past_actions)
             flow_image, point_flow = prediction.image, prediction.flow
         else:
             flow_image, point_flow = None, None
@@ -514,7 +537,7 @@ class WorldModel(nn.Module):
             next_rgb = torch.where(footprint, next_rgb, frame.rgb)
             # a point below the threshold is static in the depth too: small flow errors would otherwise
             # scatter every object's points a little at each step of a rollout
-            depth_flow = point_flow * (point_flow.norm(dim=1, keepdim=True) > copy_static_threshold_m)
+            depth_flow = _static_zeroed(point_flow, copy_static_threshold_m)
         estimator = self.__dict__["depth_estimator"]
         if estimator is not None:
             next_depth = estimator(next_rgb).to(frame.depth)
@@ -534,7 +557,7 @@ class WorldModel(nn.Module):
                 generator: torch.Generator | None = None, flows: torch.Tensor | None = None,
                 num_inference_steps: int | None = None, scheduler: str | None = None,
                 reverse_flow: bool = False, past_actions: torch.Tensor | None = None,
-                copy_static_threshold_m: float | None = None) -> Rollout:
+                copy_static_threshold_m: float | None = None, carry_stage1_colors: bool | None = None) -> Rollout:
         """Autoregressive rollout from one context frame for ``actions`` ``(B, T, A)``.
 
         Each predicted RGB and next depth become the next step's frame (same
@@ -542,7 +565,8 @@ class WorldModel(nn.Module):
         (required for ``gtflow``). One random stream drives all steps, so a
         seed fixes the whole rollout. ``past_actions`` ``(B, k, A)``: the actions
         before ``actions[:, 0]`` (None: zeros); each step's action then joins the history.
-        ``copy_static_threshold_m``: as :meth:`predict`, at every step.
+        ``copy_static_threshold_m``: as :meth:`predict`, at every step. ``carry_stage1_colors``: override the
+        config's (None: the config's), see :class:`WorldModelConfig`.
         """
         if not isinstance(frame0, RGBDFrame):
             raise ValueError(f"frame0 must be an RGBDFrame, got {type(frame0).__name__}")
@@ -550,6 +574,8 @@ class WorldModel(nn.Module):
         T = actions.shape[1]
         if flows is not None:
             check_tensor("flows", flows, (frame0.batch_size, T, 3, frame0.height, frame0.width), floating=True)
+        carry = self._carry_stage1_colors(carry_stage1_colors, flows)
+        copy_static = self._copy_static(copy_static_threshold_m)
         rng = _rng(frame0.device, seed, generator)
         B, A, k = frame0.batch_size, self.config.action_dim, self.config.action_history
         history = torch.zeros(B, k, A, dtype=actions.dtype, device=actions.device)
@@ -557,16 +583,32 @@ class WorldModel(nn.Module):
             check_tensor("past_actions", past_actions, (B, k, A), floating=True)
             history = past_actions.to(actions)
         frame, rgb, out_flows, depths = frame0, [], [], []
+        stage1_rgb = frame0.rgb if carry else None
         for t in range(T):
             step = self.predict(frame, actions[:, t], generator=rng, flow=None if flows is None else flows[:, t],
                                 num_inference_steps=num_inference_steps, scheduler=scheduler, reverse_flow=reverse_flow,
-                                past_actions=history, copy_static_threshold_m=copy_static_threshold_m)
+                                past_actions=history, copy_static_threshold_m=copy_static_threshold_m,
+                                stage1_rgb=stage1_rgb)
             history = push_action(history, actions[:, t])
+            if carry:
+                points = RGBDFrame(stage1_rgb, frame.depth, frame.intrinsics, frame.T_world_camera).to_points()
+                point_flow = step.flow.reshape(B, 3, -1)[points.batch_idx, :, points.pixel_idx]
+                if copy_static is not None:
+                    point_flow = _static_zeroed(point_flow, copy_static)
+                stage1_rgb = carry_colors(points, point_flow, step.next_rgb)
             rgb.append(step.next_rgb)
             out_flows.append(step.flow)
             depths.append(step.next_depth)
             frame = RGBDFrame(step.next_rgb, step.next_depth, frame.intrinsics, frame.T_world_camera)
         return Rollout(torch.stack(rgb, 1), torch.stack(out_flows, 1), torch.stack(depths, 1))
+
+    def _carry_stage1_colors(self, carry: bool | None, flows: torch.Tensor | None) -> bool:
+        if carry is None:
+            return self.config.carry_stage1_colors and flows is None
+        if carry and (self.backbone is None or flows is not None):
+            raise ValueError(f"carry_stage1_colors needs stage 1 to predict the flow; the {self.variant} model "
+                             + ("has no stage 1" if self.backbone is None else "was given flows"))
+        return bool(carry)
 
     # ----------------------------------------------------------- checkpoints
     def exported_config(self) -> WorldModelConfig:
