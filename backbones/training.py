@@ -9,7 +9,7 @@ import torch
 from backbones.base import FlowBackbone, FlowPrediction, point_errors
 from pcflow.data.batch import TransitionBatch
 from pcflow.data.datasets import WindowBatch
-from pcflow.geometry.depth import geometric_next_depth
+from pcflow.geometry.depth import carry_colors, geometric_next_depth
 from pcflow.geometry.frames import RGBDFrame
 from pcflow.metrics import FlowErrors
 from pcflow.optim import optimise
@@ -95,14 +95,14 @@ def own_rollout(backbone: FlowBackbone, windows: WindowBatch, last_step: int
     """Steps ``0 .. last_step`` of the windows as transitions whose frame is stage 1's own rollout from the
     true first frame, and the predictions that rolled it out (steps ``0 .. last_step - 1``).
 
-    Each next depth is the current one moved by the predicted flow
-    (:func:`~pcflow.geometry.depth.geometric_next_depth`, as a world model's rollout computes it); a
-    stage 1 alone predicts no colours, so it must not read them (``use_rgb=False``): the frames carry
-    the true RGB. Each transition's target is the ground-truth flow of its step at each pixel, where it
-    is known and the rolled-out frame has depth.
+    Each next frame is the current one's points moved by the predicted flow, as a world model's rollout
+    moves them with ``carry_stage1_colors``: the depth z-buffered and hole-filled
+    (:func:`~pcflow.geometry.depth.geometric_next_depth`), the colours carried with the points
+    (:func:`~pcflow.geometry.depth.carry_colors`). Where no point lands, the true next frame's colours
+    stand in for what stage 2 would paint there. Each transition's target is the ground-truth flow of its
+    step at each pixel, where it is known and the rolled-out frame has depth. The rollout runs without
+    gradients, with the backbone's weights and mode of that moment.
     """
-    if backbone.config.use_rgb:
-        raise ValueError("a stage 1 rolled out alone has no predicted colours to read: build it with use_rgb=False")
     if not 0 <= last_step < windows.length:
         raise ValueError(f"last_step must lie in [0, {windows.length}) for windows of {windows.length} steps, "
                          f"got {last_step}")
@@ -113,9 +113,12 @@ def own_rollout(backbone: FlowBackbone, windows: WindowBatch, last_step: int
         steps.append(TransitionBatch(frame, true.actions, true.flow, true.flow_valid & (frame.depth > 0),
                                      true.next_frame, true.past_actions))
         if t < last_step:
-            prediction = backbone.predict_transitions(steps[-1])
+            with torch.no_grad():  # the rollout makes inputs; no gradient runs back through it
+                prediction = backbone.predict_transitions(steps[-1])
             predictions.append(prediction)
-            frame = RGBDFrame(windows.rgb[:, t + 1], geometric_next_depth(frame, prediction.points, prediction.flow),
+            points = frame.to_points()
+            frame = RGBDFrame(carry_colors(points, prediction.flow, windows.rgb[:, t + 1]),
+                              geometric_next_depth(frame, prediction.points, prediction.flow),
                               frame.intrinsics, frame.T_world_camera)
     return steps, predictions
 

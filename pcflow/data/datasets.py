@@ -84,6 +84,22 @@ class WindowBatch:
     def length(self) -> int:
         return self.actions.shape[1]
 
+    @property
+    def batch_size(self) -> int:
+        return self.actions.shape[0]
+
+    def __getitem__(self, index: slice) -> WindowBatch:
+        """The windows of a slice (stays batched)."""
+        if not isinstance(index, slice):
+            raise ValueError(f"windows are indexed by a slice, got {type(index).__name__}")
+        picked = range(self.batch_size)[index]
+        return dataclasses.replace(
+            self, **{f.name: getattr(self, f.name)[index] for f in dataclasses.fields(self)
+                     if torch.is_tensor(getattr(self, f.name))},
+            intrinsics=self.intrinsics if isinstance(self.intrinsics, CameraIntrinsics)
+            else tuple(self.intrinsics[i] for i in picked),
+            episode_ids=[self.episode_ids[i] for i in picked], starts=[self.starts[i] for i in picked])
+
     def to(self, device) -> WindowBatch:
         """The windows with every tensor on ``device``."""
         return dataclasses.replace(self, **{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self)

@@ -75,6 +75,10 @@ class AblationConfig:
         stage1_rgb, stage1_xyz: what stage 1 reads besides depth (``pcflow train --no-stage1-rgb``,
             ``--stage1-xyz``).
         stage1_rgb_noise: stage 1's colour-noise augmentation (``pcflow train --stage1-rgb-noise``).
+        stage1_unroll: train a jointly trained stage 1 on its own rollouts of up to this many steps too
+            (``pcflow train --stage1-unroll``; 1: teacher forcing, the paper). Variants without one train as usual.
+        carry_stage1_colors: evaluate with stage 1 reading the colours carried along its own flow
+            (``pcflow eval --carry-stage1-colors``; variants with a stage 1).
         time_budget_s: also cap each run's training at this many seconds (0: steps only), to
             compare variants at equal wall-clock as well as at equal steps.
         context_noise_max, context_noise_sample: stage 2's context-frame noise augmentation
@@ -113,6 +117,8 @@ class AblationConfig:
     stage1_rgb: bool = True
     stage1_xyz: bool = False
     stage1_rgb_noise: float = 0.0
+    stage1_unroll: int = 1
+    carry_stage1_colors: bool = False
     time_budget_s: float = 0.0
     context_noise_max: float = 0.0
     context_noise_sample: float = 0.0
@@ -169,17 +175,28 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
     run = config.out / "runs" / f"{variant}_s{seed}"
     done = run / "ablation_run.json"
 
+    carry = config.carry_stage1_colors and VARIANTS[variant].has_backbone
+
     def eval_config(name: str, reverse: bool = False, copy_static_mm: float | None = None) -> EvalConfig:
         return EvalConfig(ckpt=run, data=config.data, out=run / name, split="test", window=config.window,
                           batch_size=config.eval_batch_size, seed=seed, num_inference_steps=config.num_inference_steps,
-                          scheduler=config.scheduler, reverse_flow=reverse, copy_static_mm=copy_static_mm, gifs=1,
-                          name=VARIANTS[variant].label, metrics=config.metrics)
+                          scheduler=config.scheduler, reverse_flow=reverse, copy_static_mm=copy_static_mm,
+                          carry_stage1_colors=carry, gifs=1, name=VARIANTS[variant].label, metrics=config.metrics)
 
-    def with_static_copied(record: dict[str, Any]) -> dict[str, Any]:
+    def evaluated(record: dict[str, Any]) -> dict[str, Any]:
+        """``record`` with the evaluations this configuration asks for (a finished run gains them)."""
+        changed = False
+        if record.get("carried_colors", False) != carry and not config.aggregate_only:
+            record["metrics"] = evaluate(eval_config("eval"))
+            if "reversed" in record:
+                record["reversed"] = evaluate(eval_config("eval_reversed", True))
+            record.pop("static_copied_mm", None)
+            record["carried_colors"], changed = carry, True
         wanted = config.copy_static_mm is not None and VARIANTS[variant].uses_flow and not config.aggregate_only
         if wanted and record.get("static_copied_mm") != config.copy_static_mm:
             record["static_copied"] = evaluate(eval_config("eval_static_copied", copy_static_mm=config.copy_static_mm))
-            record["static_copied_mm"] = config.copy_static_mm
+            record["static_copied_mm"], changed = config.copy_static_mm, True
+        if changed:
             atomic_write_bytes(done, json.dumps(record, default=str).encode())
         return record
 
@@ -188,6 +205,7 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
                                warmup_steps=config.warmup_steps, time_budget_s=config.time_budget_s,
                                action_history=config.action_history, stage1_rgb=config.stage1_rgb,
                                stage1_xyz=config.stage1_xyz, stage1_rgb_noise=config.stage1_rgb_noise,
+                               stage1_unroll=config.stage1_unroll if VARIANTS[variant].joint else 1,
                                context_noise_max=config.context_noise_max,
                                context_noise_sample=config.context_noise_sample,
                                checkpoint_every=max(1, config.steps // 4), log_every=max(1, config.steps // 20),
@@ -200,7 +218,7 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
         if details:
             raise ValueError(f"{run} was trained with other options, or another version of pcflow built another "
                              f"model from them ({details}): pass the options it was trained with, or a new --out")
-        return with_static_copied(json.loads(done.read_text()))
+        return evaluated(json.loads(done.read_text()))
     if config.aggregate_only:
         return None
     curve, on_step = _learning_curve(config, seed)
@@ -209,11 +227,12 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
     train_s = time.perf_counter() - start
     metrics = evaluate(eval_config("eval"))
     record = {"variant": variant, "seed": seed, "train_seconds": train_s, "steps": result.step,
-              "samples_per_second": result.samples_per_second, "metrics": metrics, "curve": curve}
+              "samples_per_second": result.samples_per_second, "metrics": metrics, "curve": curve,
+              "carried_colors": carry}
     if config.reversed_flow and variant == "flowdreamer":
         record["reversed"] = evaluate(eval_config("eval_reversed", True))
     atomic_write_bytes(done, json.dumps(record, default=str).encode())
-    return with_static_copied(record)
+    return evaluated(record)
 
 
 def _learning_curve(config: AblationConfig, seed: int):
@@ -401,6 +420,8 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
              f"{'' if config.stage1_rgb else ', stage 1 without colours'}"
              f"{', stage 1 with the xyz map' if config.stage1_xyz else ''}"
              f"{f', stage 1 colour noise {config.stage1_rgb_noise:g}' if config.stage1_rgb_noise else ''}"
+             f"{f', stage 1 trained on its own rollouts of up to {config.stage1_unroll} steps' if config.stage1_unroll > 1 else ''}"
+             f"{', stage 1 reading carried colours in the rollouts' if config.carry_stage1_colors else ''}"
              f"{f', context noise {config.context_noise_max:g}' if config.context_noise_max else ''}"
              f"{f' (sampled at {config.context_noise_sample:g})' if config.context_noise_max else ''}\n",
              f"Test split, {next(iter(records.values()))[0]['metrics']['windows']} rollout windows of {config.window} "

@@ -47,10 +47,11 @@ from typing import Any, Literal, NamedTuple
 import torch
 from torch import nn
 
-from backbones import make_backbone, point_errors, train_backbone
+from backbones import make_backbone, own_rollout, point_errors, train_backbone
 from pcflow._checks import check_int, check_positive, check_tensor
 from pcflow.data.actions import check_action_bounds, network_actions, push_action, require_past_actions
 from pcflow.data.batch import TransitionBatch
+from pcflow.data.datasets import WindowBatch
 from pcflow.errors import CheckpointError, file_message
 from pcflow.geometry.depth import carry_colors, geometric_next_depth, motion_footprint
 from pcflow.geometry.frames import RGBDFrame
@@ -415,8 +416,9 @@ class WorldModel(nn.Module):
         return self.backbone(frame, actions, points, past_actions=past_actions)
 
     # ------------------------------------------------------------- training
-    def training_step(self, batch: TransitionBatch, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """Teacher-forced single-step losses on ``batch``.
+    def training_step(self, batch: TransitionBatch | WindowBatch,
+                      generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Single-step losses on ``batch``.
 
         Returns ``{"loss": total (differentiable), "diffusion": L_diff}`` plus,
         for the variants with a backbone, ``"flow": L_flow`` (stage 1's loss in
@@ -425,9 +427,35 @@ class WorldModel(nn.Module):
         points and that of predicting no motion (NaN when nothing moves). For
         SepTrain ``flow`` is reported but not in ``loss`` (stage 1 is frozen).
         ``generator`` seeds the diffusion noise and timesteps.
+
+        A :class:`TransitionBatch` is teacher-forced (the paper). A :class:`WindowBatch` of ``K`` steps
+        (a jointly trained stage 1 only) also trains stage 1 on its own rollouts: a step ``k`` is drawn
+        from ``[0, K)`` (``generator``), the losses above are those of the true transition ``k``, and
+        ``L_flow`` is the mean of stage 1's loss on true frame ``k`` and on its own ``k``-step rollout
+        from frame 0 (:func:`backbones.own_rollout`, the frames a world-model rollout with
+        ``carry_stage1_colors`` gives it; the logged moving-point errors stay those on the true frame).
         """
+        if isinstance(batch, WindowBatch):
+            return self._unrolled_training_step(batch, generator)
         if not isinstance(batch, TransitionBatch):
-            raise ValueError(f"batch must be a TransitionBatch, got {type(batch).__name__}")
+            raise ValueError(f"batch must be a TransitionBatch or a WindowBatch, got {type(batch).__name__}")
+        return self._training_step(batch, generator)
+
+    def _unrolled_training_step(self, windows: WindowBatch, generator: torch.Generator | None):
+        if self.backbone is None or not self.spec.joint:
+            raise ValueError(f"training on stage 1's own rollouts needs a jointly trained stage 1; the {self.variant} "
+                             "world model has none: pass a TransitionBatch")
+        device = generator.device if generator is not None else "cpu"
+        k = int(torch.randint(windows.length, (1,), generator=generator, device=device))
+        losses = self._training_step(windows.transition(k), generator)
+        if k:
+            unrolled = own_rollout(self.backbone, windows, k)[0][k]
+            prediction = self.backbone.predict_transitions(unrolled)
+            losses["flow"] = 0.5 * (losses["flow"] + self.backbone.loss(prediction, unrolled))
+            losses["loss"] = losses["diffusion"] + self.config.alpha * losses["flow"]
+        return losses
+
+    def _training_step(self, batch: TransitionBatch, generator: torch.Generator | None) -> dict[str, torch.Tensor]:
         frame = batch.frame
         self._check(frame, batch.actions, batch.past_actions)
         require_past_actions(batch.past_actions, self.config.action_history, "world model")

@@ -46,10 +46,10 @@ from torch.utils.data import DataLoader, Sampler
 from pcflow._checks import check_int
 from pcflow.data.actions import action_bounds
 from pcflow.data.batch import TransitionBatch
-from pcflow.data.datasets import TransitionDataset, open_source
+from pcflow.data.datasets import TransitionDataset, WindowBatch, WindowDataset, open_source
 from pcflow.errors import CheckpointError, OutputFolderError, PcflowError, file_message
 from pcflow.io import atomic_write_bytes, check_output_dir, load_safetensors, read_json
-from pcflow.models.variants import VariantName
+from pcflow.models.variants import VariantName, get_variant
 from pcflow.optim import LR_DECAYS, adamw, lr_schedule
 from pcflow.progress import progress_bar
 from pcflow.training.checkpoints import (
@@ -117,6 +117,11 @@ class TrainConfig:
         stage1_rgb_noise: colour-noise augmentation of stage 1's input in training (the largest noise
             standard deviation, RGB in [0, 1]; 0: off, the paper), so that it does not need colours as
             clean as the true frames' (``BackboneConfig.rgb_noise_max``; ignored with ``--no-stage1-rgb``).
+        stage1_unroll: ``K`` > 1 trains a jointly trained stage 1 on its own rollouts too: each batch is
+            of ``K``-step windows, a step ``k < K`` is drawn, and stage 1's loss is the mean of its loss on
+            true frame ``k`` and on its own ``k``-step rollout (``WorldModel.training_step``). 1: teacher
+            forcing only (the paper). Pair it with ``pcflow eval --carry-stage1-colors``, the rollout it
+            trains for.
         seed: model initialisation, data order and diffusion noise.
         precision: ``auto`` = bf16 autocast on CUDA, fp32 elsewhere.
         device: ``auto`` = the local CUDA device of the rank if there is one, else CPU.
@@ -159,6 +164,7 @@ class TrainConfig:
     stage1_rgb: bool = True
     stage1_xyz: bool = False
     stage1_rgb_noise: float = 0.0
+    stage1_unroll: int = 1
     seed: int = 0
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     device: str = "auto"
@@ -178,6 +184,10 @@ class TrainConfig:
         for name in ("steps", "batch_size", "grad_accum", "log_every", "checkpoint_every", "keep_checkpoints"):
             setattr(self, name, check_int(name, getattr(self, name)))
         self.action_history = check_int("action_history", self.action_history, minimum=0)
+        self.stage1_unroll = check_int("stage1_unroll", self.stage1_unroll)
+        if self.stage1_unroll > 1 and not get_variant(self.preset).joint:
+            raise ValueError(f"stage1_unroll trains a jointly trained stage 1 on its own rollouts; the {self.preset} "
+                             "preset has none: leave it 1")
         if self.batch_size % self.grad_accum:
             raise ValueError(f"batch_size ({self.batch_size}) must be divisible by grad_accum ({self.grad_accum})")
         if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip_norm < 0 or self.warmup_steps < 0:
@@ -361,7 +371,8 @@ REUSE_MAY_CHANGE = _RESUME_MAY_CHANGE - {"steps", "time_budget_s"}
 #: What runs recorded before these options existed did (they resume with them).
 _OPTIONS_BEFORE_THEY_EXISTED = {"flow_loss": "mse", "action_normalization": "none", "context_noise_max": 0.0,
                                 "context_noise_sample": 0.0, "lr_decay": "constant", "action_history": 0,
-                                "stage1_rgb": True, "stage1_xyz": False, "stage1_rgb_noise": 0.0}
+                                "stage1_rgb": True, "stage1_xyz": False, "stage1_rgb_noise": 0.0,
+                                "stage1_unroll": 1}
 
 
 def config_changes(recorded: dict, current: dict, ignore: set[str] = frozenset()) -> str:
@@ -612,6 +623,9 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
     checkpoint = _check_resume_state(out, config)
     source = open_source(config.data)
     dataset = TransitionDataset(source, "train", action_history=config.action_history)
+    if config.stage1_unroll > 1:
+        dataset = WindowDataset(source, "train", length=config.stage1_unroll, stride=1,
+                                action_history=config.action_history)
     if len(dataset) == 0:
         raise PcflowError(f"--data {config.data} has no training transitions ({len(source.episode_ids('train'))} "
                           "train episodes): collect more episodes, or give the train split a share "
@@ -680,7 +694,7 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
                 logger.log({"step": step, **sums, "lr": scheduler.get_last_lr()[0], "samples_per_s": rate,
                             "elapsed_s": time.perf_counter() - t0})
             if step_callback is not None and rank == 0:
-                step_callback(step, model, batch, sums)
+                step_callback(step, model, batch.transition(0) if isinstance(batch, WindowBatch) else batch, sums)
             out_of_time = _out_of_time(config.time_budget_s, t0, world_size, device)
             if step % config.checkpoint_every == 0 or step == end or out_of_time:
                 if rank == 0:
