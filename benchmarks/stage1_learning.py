@@ -14,12 +14,12 @@ Run from the repository root (defaults: about 15 minutes on 2 CPU cores)::
     python benchmarks/stage1_learning.py --loss mse --action-normalization none   # the paper's set-up
     python benchmarks/stage1_learning.py --no-use-rgb --use-xyz --unroll 4        # on its own rollouts
 
-A stage 1 that reads no colours (``--no-use-rgb``) can also be rolled out alone
-(:func:`backbones.own_rollout`: each next depth is the current one moved by its
-flow, as in a world model's rollout): every score then also gives the mean
-moving-point ratio over ``rollout_window``-step test rollouts, and
-``--unroll K`` trains it on its own rollouts of up to ``K`` steps
-(:func:`backbones.rollout_batches`; 1: on the true frames).
+Stage 1 is also rolled out alone (:func:`backbones.own_rollout`: its flow moves
+the depth and carries the colours, as in a world model's rollout with
+``carry_stage1_colors``): every score also gives the mean moving-point ratio
+over ``rollout_window``-step test rollouts, and ``--unroll K`` trains it on its
+own rollouts of up to ``K`` steps (:func:`backbones.rollout_batches`; 1: on the
+true frames).
 
 The last line is ``moving-point EPE / zero flow: X`` (all moving test points).
 ``main(...)`` takes the options as keyword arguments and returns the curve.
@@ -135,10 +135,8 @@ def main(
         base_channels: the U-Net's first width (None: the ``small`` world model's, 16).
         action_history: also feed the backbone this many earlier actions of the episode
             (see :mod:`pcflow.data.actions`).
-        unroll: train on the model's own rollouts of up to this many steps (1: the true frames; more needs
-            ``--no-use-rgb``).
-        rollout_window: with ``--no-use-rgb``, also score stage 1 rolled out alone over test windows of this
-            many steps (0: not).
+        unroll: train on the model's own rollouts of up to this many steps (1: the true frames).
+        rollout_window: also score stage 1 rolled out alone over test windows of this many steps (0: not).
         eval_every: steps between scores on the test transitions.
         max_test_transitions: score at most this many test transitions (in order).
         seed: model initialisation and data order.
@@ -169,9 +167,7 @@ def main(
     backbone = make_backbone(stage1.backbone, stage1.backbone_preset, action_dim=int(train_set[0].actions.shape[-1]),
                              action_low=low, action_high=high, loss=loss, use_rgb=use_rgb, use_xyz=use_xyz,
                              action_history=action_history, **options)
-    if unroll > 1 and use_rgb:
-        raise ValueError("--unroll needs a stage 1 that reads no colours (--no-use-rgb): alone it predicts none")
-    rolled_out = rollout_window > 0 and not use_rgb
+    rolled_out = rollout_window > 0
     if rolled_out:
         windows = WindowDataset(source, "test", length=rollout_window, stride=rollout_window,
                                 action_history=action_history)

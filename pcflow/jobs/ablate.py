@@ -420,7 +420,7 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
              f"{'' if config.stage1_rgb else ', stage 1 without colours'}"
              f"{', stage 1 with the xyz map' if config.stage1_xyz else ''}"
              f"{f', stage 1 colour noise {config.stage1_rgb_noise:g}' if config.stage1_rgb_noise else ''}"
-             f"{f', stage 1 trained on its own rollouts of up to {config.stage1_unroll} steps' if config.stage1_unroll > 1 else ''}"
+             f"{f', stage 1 also trained on its {config.stage1_unroll}-step rollouts' if config.stage1_unroll > 1 else ''}"
              f"{', stage 1 reading carried colours in the rollouts' if config.carry_stage1_colors else ''}"
              f"{f', context noise {config.context_noise_max:g}' if config.context_noise_max else ''}"
              f"{f' (sampled at {config.context_noise_sample:g})' if config.context_noise_max else ''}\n",

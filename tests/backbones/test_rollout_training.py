@@ -7,7 +7,7 @@ from conftest import raycast_store
 
 from backbones import evaluate_backbone, evaluate_backbone_rollout, make_backbone, own_rollout, rollout_batches, train_backbone
 from pcflow.data.datasets import TransitionDataset, WindowDataset, open_source
-from pcflow.geometry.depth import geometric_next_depth
+from pcflow.geometry.depth import carry_colors, geometric_next_depth
 from pcflow.geometry.frames import RGBDFrame
 
 
@@ -28,7 +28,7 @@ def windows(store, length: int, split: str = "train"):
     return dataset.collate([dataset[i] for i in range(len(dataset))])
 
 
-def test_own_rollout_moves_the_depth_by_the_predicted_flow_step_by_step(store):
+def test_own_rollout_moves_depth_and_colours_by_the_predicted_flow_step_by_step(store):
     backbone = geometry_backbone()
     train_backbone(backbone, [windows(store, 1).transition(0)], steps=2, lr=1e-2)  # a flow that is not zero
     batch = windows(store, 4)
@@ -36,20 +36,27 @@ def test_own_rollout_moves_the_depth_by_the_predicted_flow_step_by_step(store):
     assert len(steps) == 4 and len(predictions) == 3
     frame = batch.frame(0)
     for t, step in enumerate(steps):
-        assert torch.equal(step.frame.depth, frame.depth) and torch.equal(step.frame.rgb, batch.rgb[:, t])
+        assert torch.equal(step.frame.depth, frame.depth) and torch.equal(step.frame.rgb, frame.rgb)
         assert torch.equal(step.flow, batch.flow[:, t]) and torch.equal(step.actions, batch.actions[:, t])
         assert torch.equal(step.flow_valid, batch.flow_valid[:, t] & (frame.depth > 0))
         with torch.no_grad():  # the reference: one step at a time
             points = frame.to_points(with_colors=False)
             flow = backbone(frame, batch.actions[:, t], points).flow
             depth = geometric_next_depth(frame, points, flow)
+            # the colours go with the points; the true next frame shows where none lands
+            rgb = carry_colors(frame.to_points(), flow, batch.rgb[:, t + 1])
         if t < 3:
             assert torch.equal(predictions[t].flow, flow)
-        frame = RGBDFrame(batch.rgb[:, t + 1], depth, frame.intrinsics, frame.T_world_camera)
+        frame = RGBDFrame(rgb, depth, frame.intrinsics, frame.T_world_camera)
         if t == 2:
             assert not torch.equal(depth, batch.depth[:, t + 1])  # the rolled-out depth is not the true one
-    with pytest.raises(ValueError, match="use_rgb=False"):
-        own_rollout(make_backbone("unet2d", "tiny", action_dim=3), batch, 1)
+            assert not torch.equal(rgb, batch.rgb[:, t + 1])  # nor its colours
+    # a stage 1 that reads colours rolls out on the carried ones
+    torch.manual_seed(0)
+    colour = make_backbone("unet2d", "tiny", action_dim=3)
+    steps, predictions = own_rollout(colour, batch, 1)
+    carried = carry_colors(batch.frame(0).to_points(), predictions[0].flow, batch.rgb[:, 1])
+    assert torch.equal(steps[1].frame.rgb, carried)
     with pytest.raises(ValueError, match="last_step"):
         own_rollout(backbone, batch, 4)
 

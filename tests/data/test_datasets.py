@@ -91,6 +91,14 @@ def test_windows(data):
         batch.transition(2)
     with pytest.raises(ValueError, match="length"):
         WindowDataset(root / "store", "train", length=0)
+    # a slice of a batch is the batch of those windows (the trainer's micro-batches)
+    three = dataset.collate([dataset[0], dataset[3], dataset[5]])
+    tail, expected = three[1:], dataset.collate([dataset[3], dataset[5]])
+    assert tail.batch_size == 2 and tail.episode_ids == expected.episode_ids and tail.starts == expected.starts
+    for name in ("rgb", "depth", "flow", "flow_valid", "actions", "T_world_camera"):
+        assert torch.equal(getattr(tail, name), getattr(expected, name)), name
+    with pytest.raises(ValueError, match="slice"):
+        three[0]
 
 
 @pytest.mark.parametrize("fmt", ["store", "paper"])

@@ -99,6 +99,18 @@ def test_ablation_tables_every_variant_and_resumes(store, tmp_path):
     assert run["static_copied_mm"] == 1.0 and run["static_copied"]["psnr"] == \
         copied["summary"]["flowdreamer_static_copied"]["psnr"]["mean"]
     assert "| FlowDreamer, static copied (n=1) |" in (tmp_path / "ablation" / "results.md").read_text()
+    # carried colours re-evaluate FlowDreamer (all its rows), not Vanilla, which has no stage 1
+    vanilla_run = tmp_path / "ablation" / "runs" / "vanilla_s0" / "ablation_run.json"
+    vanilla_before = vanilla_run.read_text()
+    carried = ablate(dataclasses.replace(config, copy_static_mm=1.0, carry_stage1_colors=True))
+    assert weights.stat().st_mtime_ns == stamp and vanilla_run.read_text() == vanilla_before
+    run = json.loads((tmp_path / "ablation" / "runs" / "flowdreamer_s0" / "ablation_run.json").read_text())
+    assert run["carried_colors"] and run["metrics"]["config"]["carry_stage1_colors"]
+    assert run["static_copied"]["config"]["carry_stage1_colors"] and run["reversed"]["config"]["carry_stage1_colors"]
+    assert carried["summary"]["flowdreamer"]["flow_epe_cm"] != summary["flowdreamer"]["flow_epe_cm"]
+    assert carried["summary"]["flowdreamer"]["flow_moving_ratio"]["mean"] != \
+        summary["flowdreamer"]["flow_moving_ratio"]["mean"]
+    assert "stage 1 reading carried colours" in (tmp_path / "ablation" / "results.md").read_text().splitlines()[0]
 
 
 def test_ablation_records_learning_curves_and_plots_them(store, tmp_path):

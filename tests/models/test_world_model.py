@@ -16,7 +16,8 @@ pytest.importorskip("diffusers")
 from conftest import save_tiny_depth_anything  # noqa: E402
 
 from backbones.pushes import push_batches  # noqa: E402
-from pcflow.geometry.depth import fill_depth_holes, geometric_next_depth, motion_footprint  # noqa: E402
+from pcflow.data.datasets import WindowBatch  # noqa: E402
+from pcflow.geometry.depth import carry_colors, fill_depth_holes, geometric_next_depth, motion_footprint  # noqa: E402
 from pcflow.geometry.frames import RGBDFrame  # noqa: E402
 from pcflow.models import GeneratorConfig, WorldModel, train_world_model, world_model_config  # noqa: E402
 from pcflow.models.variants import VARIANTS  # noqa: E402
@@ -293,6 +294,107 @@ def test_motion_footprint_matches_a_point_by_point_reference(batches, dilation):
     assert not bool(motion_footprint(points, torch.zeros_like(flow), 1e-3).any())  # nothing moves: no pixel
     with pytest.raises(ValueError, match="threshold_m"):
         motion_footprint(points, flow, 0.0)
+
+
+def naive_carried_colors(points, flow, fallback):
+    """Point by point: each moved point's colour lands on the pixel its projection rounds to, the nearest
+    point winning (the first one on a tie); the rest is ``fallback``."""
+    K, (B, _, H, W) = points.intrinsics.K, fallback.shape
+    out, nearest = fallback.clone(), torch.full((B, H, W), float("inf"))
+    for i in range(points.num_points):
+        x, y, z = (points.positions[i] + flow[i]).tolist()
+        if z <= 1e-6:
+            continue
+        u, v = round(float(K[0, 0]) * x / z + float(K[0, 2])), round(float(K[1, 1]) * y / z + float(K[1, 2]))
+        b = int(points.batch_idx[i])
+        if 0 <= u < W and 0 <= v < H and z < nearest[b, v, u]:
+            nearest[b, v, u] = z
+            out[b, :, v, u] = points.attributes["colors"][i]
+    return out
+
+
+def test_carried_colors_match_a_point_by_point_reference(batches):
+    batch = batches[0]
+    frame = batch.frame
+    points = frame.to_points()
+    flow = batch.flow.reshape(frame.batch_size, 3, -1)[points.batch_idx, :, points.pixel_idx]
+    flow = flow + 0.004 * torch.randn(flow.shape, generator=torch.Generator().manual_seed(0))  # crowds and holes
+    fallback = torch.full_like(frame.rgb, 0.5)
+    carried = carry_colors(points, flow, fallback)
+    expected = naive_carried_colors(points, flow, fallback)
+    torch.testing.assert_close(carried, expected, rtol=0, atol=0)
+    assert bool((carried == 0.5).all(1).any()) and not torch.equal(carried, frame.rgb)  # holes, and motion
+    assert torch.equal(carry_colors(points, torch.zeros_like(flow), fallback), frame.rgb)  # nothing moves
+    with pytest.raises(ValueError, match="colors"):
+        carry_colors(frame.to_points(with_colors=False), flow, fallback)
+    with pytest.raises(ValueError, match="fallback"):
+        carry_colors(points, flow, fallback[:, :, :-1])
+
+
+def test_stage1_reads_the_carried_colours_and_stage2_its_own_sample(batches):
+    model = tiny("flowdreamer")
+    frame = batches[0].frame
+    actions = torch.rand(4, 3, 2, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    carried = model.rollout(frame, actions, seed=0, num_inference_steps=1, carry_stage1_colors=True)
+    # the reference, step by step with one random stream: stage 1 reads the colours its own flow carried
+    rng, current, stage1_rgb = torch.Generator().manual_seed(0), frame, frame.rgb
+    for t in range(3):
+        step = model.predict(current, actions[:, t], generator=rng, num_inference_steps=1, stage1_rgb=stage1_rgb)
+        assert torch.equal(carried.rgb[:, t], step.next_rgb) and torch.equal(carried.flows[:, t], step.flow)
+        points = RGBDFrame(stage1_rgb, current.depth, frame.intrinsics).to_points()
+        point_flow = step.flow.reshape(4, 3, -1)[points.batch_idx, :, points.pixel_idx]
+        stage1_rgb = carry_colors(points, point_flow, step.next_rgb)
+        current = RGBDFrame(step.next_rgb, step.next_depth, frame.intrinsics)
+    assert not torch.equal(stage1_rgb, current.rgb)  # stage 1 and stage 2 read different colours
+    plain = model.rollout(frame, actions, seed=0, num_inference_steps=1)
+    assert torch.equal(plain.flows[:, 0], carried.flows[:, 0]) and not torch.equal(plain.flows[:, 1], carried.flows[:, 1])
+    on = tiny("flowdreamer", carry_stage1_colors=True)
+    assert torch.equal(on.rollout(frame, actions, seed=0, num_inference_steps=1).flows, carried.flows)
+    assert torch.equal(on.rollout(frame, actions, seed=0, num_inference_steps=1, carry_stage1_colors=False).flows,
+                       plain.flows)
+    with pytest.raises(ValueError, match="no stage 1"):
+        world_model_config("gtflow", "tiny", carry_stage1_colors=True)
+    with pytest.raises(ValueError, match="no stage 1"):
+        tiny("vanilla").rollout(frame, actions, carry_stage1_colors=True)
+    flows = batches[0].flow[:, None].expand(-1, 3, -1, -1, -1)
+    with pytest.raises(ValueError, match="was given flows"):
+        model.rollout(frame, actions, flows=flows, carry_stage1_colors=True)
+    with pytest.raises(ValueError, match="stage1_rgb"):
+        model.predict(frame, actions[:, 0], stage1_rgb=frame.rgb[:, :, :-1])
+
+
+def windows_of(batches, length: int) -> WindowBatch:
+    """Push batches stacked as the steps of windows (not one motion: the training step needs only the shapes)."""
+    frames = [b.frame for b in batches[:length]] + [batches[length - 1].next_frame]
+    return WindowBatch(rgb=torch.stack([f.rgb for f in frames], 1), depth=torch.stack([f.depth for f in frames], 1),
+                       flow=torch.stack([b.flow for b in batches[:length]], 1),
+                       flow_valid=torch.stack([b.flow_valid for b in batches[:length]], 1),
+                       actions=torch.stack([b.actions for b in batches[:length]], 1),
+                       T_world_camera=torch.eye(4).expand(4, length + 1, 4, 4), intrinsics=frames[0].intrinsics,
+                       episode_ids=[str(i) for i in range(4)], starts=[0] * 4)
+
+
+def test_an_unrolled_training_step_also_trains_stage1_on_its_own_rollout(batches):
+    from backbones import own_rollout
+
+    model = tiny("flowdreamer").train()
+    windows = windows_of(batches, 3)
+    seed = next(s for s in range(20) if int(torch.randint(3, (1,), generator=torch.Generator().manual_seed(s))) == 2)
+    losses = model.training_step(windows, generator=torch.Generator().manual_seed(seed))
+    # the reference: the true transition 2 after the same draw, and stage 1 on its own 2-step rollout
+    generator = torch.Generator().manual_seed(seed)
+    torch.randint(3, (1,), generator=generator)
+    true = model.training_step(windows.transition(2), generator=generator)
+    unrolled = own_rollout(model.backbone, windows, 2)[0][2]
+    assert not torch.equal(unrolled.frame.depth, windows.depth[:, 2])  # its own frame, not the true one
+    rollout_loss = model.backbone.loss(model.backbone.predict_transitions(unrolled), unrolled)
+    torch.testing.assert_close(losses["diffusion"], true["diffusion"])
+    torch.testing.assert_close(losses["flow"], 0.5 * (true["flow"] + rollout_loss))
+    torch.testing.assert_close(losses["loss"], true["diffusion"] + model.config.alpha * losses["flow"])
+    losses["loss"].backward()
+    assert all(p.grad is not None for p in model.backbone.parameters() if p.requires_grad)
+    with pytest.raises(ValueError, match="jointly trained stage 1"):
+        tiny("vanilla").training_step(windows)
 
 
 def test_copy_static_keeps_frame_t_outside_the_footprint(batches):

@@ -1,5 +1,6 @@
 """pcflow.training.trainer: exact resume after a kill, DDP (2 gloo processes) == one process with the combined batch."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -93,6 +94,21 @@ def test_resume_after_kill_equals_uninterrupted_run(data, tmp_path):
         torch.testing.assert_close(got[key], expected[key], rtol=0, atol=1e-6, msg=key)
     rows = (killed.out / "log.csv").read_text().strip().splitlines()
     assert [int(r.split(",")[0]) for r in rows[1:]] == [1, 2, 3, 4]
+
+
+def test_stage1_unroll_trains_on_windows_in_micro_batches_and_resumes_exactly(data, tmp_path):
+    reference = train(tiny(data, tmp_path / "reference", batch_size=4, grad_accum=2, stage1_unroll=3))
+    assert reference.finished and all(torch.isfinite(torch.tensor(list(h.values()))).all() for h in reference.history)
+    teacher_forced = train(tiny(data, tmp_path / "teacher_forced", batch_size=4, grad_accum=2))
+    assert [h["flow"] for h in reference.history] != [h["flow"] for h in teacher_forced.history]
+    resumed = tiny(data, tmp_path / "resumed", batch_size=4, grad_accum=2, stage1_unroll=3)
+    train(dataclasses.replace(resumed, max_steps_this_run=2))
+    train(resumed)
+    expected, got = weights(reference.out), weights(resumed.out)
+    for key in expected:
+        torch.testing.assert_close(got[key], expected[key], rtol=0, atol=1e-6, msg=key)
+    with pytest.raises(ValueError, match="jointly trained stage 1"):
+        tiny(data, tmp_path / "vanilla", preset="vanilla", stage1_unroll=2)
 
 
 def test_resume_restores_the_optimiser(data, tmp_path):
