@@ -25,5 +25,7 @@ case "${BUDGET:-gpu}" in
           --curve-points 1 --curve-transitions 2 --variants flowdreamer vanilla --seeds 0) ;;
   *) echo "BUDGET must be gpu or tiny, got ${BUDGET}" >&2; exit 2 ;;
 esac
-# the rows "..., static copied": frame t kept wherever the flow moves points by less than 10 mm
-"$pcflow" ablate --out "$out" --data "$out/data" --copy-static-mm 10 "${args[@]}" "$@"
+# the rows "..., static copied": frame t kept wherever the flow moves points by less than 10 mm; stage 1
+# trained on its own 4-step rollouts too and reading the colours its flow carries (docs/world_model.md)
+"$pcflow" ablate --out "$out" --data "$out/data" --copy-static-mm 10 --stage1-unroll 4 --carry-stage1-colors \
+    "${args[@]}" "$@"

@@ -145,3 +145,4 @@ def test_gpu_ablation_script_runs_on_cpu_with_the_tiny_budget(tmp_path):
     assert {"flowdreamer", "vanilla", "flowdreamer_static_copied", "copy_context_frame"} <= set(summary)
     table = (tmp_path / "gpu" / "results.md").read_text()
     assert "| FlowDreamer (n=1) |" in table and "| FlowDreamer, static copied (n=1) |" in table
+    assert "stage 1 also trained on its 4-step rollouts, stage 1 reading carried colours" in table.splitlines()[0]
