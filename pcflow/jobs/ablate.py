@@ -78,7 +78,8 @@ class AblationConfig:
         stage1_unroll: train a jointly trained stage 1 on its own rollouts of up to this many steps too
             (``pcflow train --stage1-unroll``; 1: teacher forcing, the paper). Variants without one train as usual.
         carry_stage1_colors: evaluate with stage 1 reading the colours carried along its own flow
-            (``pcflow eval --carry-stage1-colors``; variants with a stage 1).
+            (``pcflow eval --carry-stage1-colors``; variants with a stage 1; always on for a stage 1
+            trained with ``stage1_unroll`` > 1).
         time_budget_s: also cap each run's training at this many seconds (0: steps only), to
             compare variants at equal wall-clock as well as at equal steps.
         context_noise_max, context_noise_sample: stage 2's context-frame noise augmentation
@@ -175,7 +176,9 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
     run = config.out / "runs" / f"{variant}_s{seed}"
     done = run / "ablation_run.json"
 
-    carry = config.carry_stage1_colors and VARIANTS[variant].has_backbone
+    # a stage 1 trained on its own rollouts is evaluated on the rollout it was trained for
+    carry = VARIANTS[variant].has_backbone and (config.carry_stage1_colors
+                                                or (config.stage1_unroll > 1 and VARIANTS[variant].joint))
 
     def eval_config(name: str, reverse: bool = False, copy_static_mm: float | None = None) -> EvalConfig:
         return EvalConfig(ckpt=run, data=config.data, out=run / name, split="test", window=config.window,
@@ -414,6 +417,7 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
                                           for k in ("psnr", "psnr_moving", "ssim")}))
     wall = time.perf_counter() - start
 
+    carried = any(r.get("carried_colors") for runs in records.values() for r in runs)
     lines = [f"# Ablation: {_data_title(config.data)}, {config.steps} steps x batch "
              f"{config.batch_size}, lr {config.lr:g}, model size {config.size}, seeds {list(config.seeds)}"
              f"{f', action history {config.action_history}' if config.action_history else ''}"
@@ -421,7 +425,7 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
              f"{', stage 1 with the xyz map' if config.stage1_xyz else ''}"
              f"{f', stage 1 colour noise {config.stage1_rgb_noise:g}' if config.stage1_rgb_noise else ''}"
              f"{f', stage 1 also trained on its {config.stage1_unroll}-step rollouts' if config.stage1_unroll > 1 else ''}"
-             f"{', stage 1 reading carried colours in the rollouts' if config.carry_stage1_colors else ''}"
+             f"{', stage 1 reading carried colours in the rollouts' if carried else ''}"
              f"{f', context noise {config.context_noise_max:g}' if config.context_noise_max else ''}"
              f"{f' (sampled at {config.context_noise_sample:g})' if config.context_noise_max else ''}\n",
              f"Test split, {next(iter(records.values()))[0]['metrics']['windows']} rollout windows of {config.window} "

@@ -120,8 +120,8 @@ class TrainConfig:
         stage1_unroll: ``K`` > 1 trains a jointly trained stage 1 on its own rollouts too: each batch is
             of ``K``-step windows, a step ``k < K`` is drawn, and stage 1's loss is the mean of its loss on
             true frame ``k`` and on its own ``k``-step rollout (``WorldModel.training_step``). 1: teacher
-            forcing only (the paper). Pair it with ``pcflow eval --carry-stage1-colors``, the rollout it
-            trains for.
+            forcing only (the paper). The saved model then rolls out the way it was trained for, with
+            ``carry_stage1_colors`` on (``pcflow eval --carry-stage1-colors False`` turns it off).
         seed: model initialisation, data order and diffusion noise.
         precision: ``auto`` = bf16 autocast on CUDA, fp32 elsewhere.
         device: ``auto`` = the local CUDA device of the rank if there is one, else CPU.
@@ -577,6 +577,8 @@ def _build_model(config: TrainConfig, source, action_dim: int):
                                           rgb_noise_max=config.stage1_rgb_noise)
         if wm_config.backbone == "unet2d":
             wm_config.backbone_options["use_xyz"] = config.stage1_xyz
+        # the model rolls out the way its stage 1 was trained to
+        wm_config.carry_stage1_colors = config.stage1_unroll > 1
     torch.manual_seed(config.seed)  # identical initial weights on every rank and every fresh run
     return WorldModel(wm_config)
 

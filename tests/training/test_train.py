@@ -99,6 +99,9 @@ def test_resume_after_kill_equals_uninterrupted_run(data, tmp_path):
 def test_stage1_unroll_trains_on_windows_in_micro_batches_and_resumes_exactly(data, tmp_path):
     reference = train(tiny(data, tmp_path / "reference", batch_size=4, grad_accum=2, stage1_unroll=3))
     assert reference.finished and all(torch.isfinite(torch.tensor(list(h.values()))).all() for h in reference.history)
+    from pcflow.models import WorldModel
+
+    assert WorldModel.from_pretrained(reference.model_dir).config.carry_stage1_colors  # the rollout it trained for
     teacher_forced = train(tiny(data, tmp_path / "teacher_forced", batch_size=4, grad_accum=2))
     assert [h["flow"] for h in reference.history] != [h["flow"] for h in teacher_forced.history]
     resumed = tiny(data, tmp_path / "resumed", batch_size=4, grad_accum=2, stage1_unroll=3)
