@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +13,8 @@ from pcflow.data.datasets import WindowDataset, open_source
 from pcflow.jobs.ablate import AblationConfig, ablate
 from pcflow.jobs.evaluate import copy_frame_baseline
 from pcflow.metrics import moving_region
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -127,18 +130,28 @@ def test_ablation_records_learning_curves_and_plots_them(store, tmp_path):
         assert row["copy_frame_psnr"] > row["copy_frame_psnr_moving"]  # copying errs only where things move
         assert np.isfinite(row["psnr_moving"]) and np.isfinite(row["loss"])
     assert (config.out / "learning_curves.png").stat().st_size > 1000
+    # the per-step plot of eval reports, matched by glob
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("plot_rollout_steps", REPO / "scripts" / "plot_rollout_steps.py")
+    plot = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(plot)
+    reports = f"GT flow={config.out}/runs/gtflow_s*/eval/metrics.json"
+    assert plot.main((reports,), out=tmp_path / "steps.png").stat().st_size > 1000
+    with pytest.raises(SystemExit, match="no metrics.json"):
+        plot.main((f"none={tmp_path}/missing_*/metrics.json",), out=tmp_path / "none.png")
+    with pytest.raises(SystemExit, match="LABEL=GLOB"):
+        plot.main(("no label",), out=tmp_path / "bad.png")
 
 
 def test_gpu_ablation_script_runs_on_cpu_with_the_tiny_budget(tmp_path):
     import os
     import subprocess
     import sys
-    from pathlib import Path
 
-    repo = Path(__file__).resolve().parents[2]
     env = {**os.environ, "BUDGET": "tiny", "PCFLOW": str(Path(sys.executable).with_name("pcflow")),
            "OMP_NUM_THREADS": "1"}
-    result = subprocess.run(["bash", str(repo / "scripts" / "gpu_ablation.sh"), str(tmp_path / "gpu")], env=env,
+    result = subprocess.run(["bash", str(REPO / "scripts" / "gpu_ablation.sh"), str(tmp_path / "gpu")], env=env,
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     summary = json.loads((tmp_path / "gpu" / "results.json").read_text())["summary"]
