@@ -193,7 +193,8 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
             record["metrics"] = evaluate(eval_config("eval"))
             if "reversed" in record:
                 record["reversed"] = evaluate(eval_config("eval_reversed", True))
-            record.pop("static_copied_mm", None)
+            for stale in ("static_copied", "static_copied_mm"):  # evaluated with the other colours
+                record.pop(stale, None)
             record["carried_colors"], changed = carry, True
         wanted = config.copy_static_mm is not None and VARIANTS[variant].uses_flow and not config.aggregate_only
         if wanted and record.get("static_copied_mm") != config.copy_static_mm:
