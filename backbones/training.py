@@ -113,12 +113,12 @@ def own_rollout(backbone: FlowBackbone, windows: WindowBatch, last_step: int
         steps.append(TransitionBatch(frame, true.actions, true.flow, true.flow_valid & (frame.depth > 0),
                                      true.next_frame, true.past_actions))
         if t < last_step:
+            points = frame.to_points()  # one unprojection serves the backbone, the colours and the depth
             with torch.no_grad():  # the rollout makes inputs; no gradient runs back through it
-                prediction = backbone.predict_transitions(steps[-1])
+                prediction = backbone.predict_transitions(steps[-1], points)
             predictions.append(prediction)
-            points = frame.to_points()
             frame = RGBDFrame(carry_colors(points, prediction.flow, windows.rgb[:, t + 1]),
-                              geometric_next_depth(frame, prediction.points, prediction.flow),
+                              geometric_next_depth(frame, points, prediction.flow),
                               frame.intrinsics, frame.T_world_camera)
     return steps, predictions
 

@@ -628,6 +628,9 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
     if config.stage1_unroll > 1:
         dataset = WindowDataset(source, "train", length=config.stage1_unroll, stride=1,
                                 action_history=config.action_history)
+    if len(dataset) == 0 and config.stage1_unroll > 1 and len(source.episode_ids("train")):
+        raise PcflowError(f"--data {config.data} has no train episode of {config.stage1_unroll} steps for "
+                          "--stage1-unroll: lower it, or collect longer episodes", config.data)
     if len(dataset) == 0:
         raise PcflowError(f"--data {config.data} has no training transitions ({len(source.episode_ids('train'))} "
                           "train episodes): collect more episodes, or give the train split a share "

@@ -15,7 +15,7 @@ from conftest import raycast_store
 from safetensors.torch import load_file, save_file
 
 from pcflow.data.datasets import TransitionDataset, open_source
-from pcflow.errors import CheckpointError
+from pcflow.errors import CheckpointError, PcflowError
 from pcflow.training.checkpoints import latest_checkpoint
 from pcflow.training.trainer import StepBatchSampler, TrainConfig, _build_model, config_changes, train
 
@@ -112,6 +112,9 @@ def test_stage1_unroll_trains_on_windows_in_micro_batches_and_resumes_exactly(da
         torch.testing.assert_close(got[key], expected[key], rtol=0, atol=1e-6, msg=key)
     with pytest.raises(ValueError, match="jointly trained stage 1"):
         tiny(data, tmp_path / "vanilla", preset="vanilla", stage1_unroll=2)
+    with pytest.raises(PcflowError, match="no train episode of 7 steps for --stage1-unroll"):
+        train(tiny(data, tmp_path / "too_long", stage1_unroll=7))  # the episodes have 6
+    assert not (tmp_path / "too_long").exists()
 
 
 def test_resume_restores_the_optimiser(data, tmp_path):
