@@ -269,7 +269,7 @@ def point_errors(prediction: FlowPrediction, batch: TransitionBatch) -> tuple[to
     if points.batch_size != B or points.image_size != (H, W):
         raise ValueError(f"prediction is for {points.batch_size} frames of {points.image_size} "
                          f"but the batch has {B} of {(H, W)}")
-    target = batch.flow.reshape(B, 3, H * W)[points.batch_idx, :, points.pixel_idx].to(prediction.flow)
+    target = points.sample_image(batch.flow).to(prediction.flow)
     valid = batch.flow_valid.reshape(B, H * W)[points.batch_idx, points.pixel_idx]
     return prediction.flow - target, valid
 

@@ -217,10 +217,9 @@ class MinkUNet34BFlow(FlowBackbone):
         """The voxelised cloud as a ``ME.SparseTensor`` (features: per-voxel mean xyz, + RGB when
         ``use_rgb``) and its :class:`~pcflow.geometry.points.Voxelization`."""
         ME = import_minkowski()
-        B, H, W = frame.batch_size, frame.height, frame.width
         features = points.positions
         if self.config.use_rgb:
-            colors = frame.rgb.reshape(B, 3, H * W)[points.batch_idx, :, points.pixel_idx]
+            colors = points.sample_image(frame.rgb)
             features = torch.cat([features, colors * 2 - 1], dim=1)
         features = features.float()
         voxels = points.voxelize(self.config.voxel_size)

@@ -195,7 +195,5 @@ class UNet2DFlow(FlowBackbone):
         return self.head(x)[..., :H, :W]
 
     def predict_scaled(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud) -> torch.Tensor:
-        dense = self.dense_scaled(frame, actions)
-        B, _, H, W = dense.shape
-        return dense.reshape(B, 3, H * W)[points.batch_idx, :, points.pixel_idx]
+        return points.sample_image(self.dense_scaled(frame, actions))
 

@@ -387,6 +387,16 @@ class PointCloud:
         return Voxelization(coords=coords, point_to_voxel=point_to_voxel, counts=counts, voxel_size=float(voxel_size))
 
     # -------------------------------------------------------------- splatting
+    def sample_image(self, image: torch.Tensor) -> torch.Tensor:
+        """An image's values at each point's source pixel, ``(P, C)``: the inverse of :meth:`splat`.
+
+        ``image``: ``(B, C, H, W)`` on this cloud's image grid (a flow image, colours).
+        """
+        if self.pixel_idx is None or self.image_size is None:
+            raise ValueError("sample_image needs pixel_idx and image_size (a cloud made by RGBDFrame.to_points)")
+        check_tensor("image", image, (self.batch_size, "C", *self.image_size))
+        return image.reshape(self.batch_size, image.shape[1], -1)[self.batch_idx, :, self.pixel_idx]
+
     def splat(self, values: torch.Tensor | str, fill: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-point ``values`` back onto the source image grid, exactly.
 

@@ -84,6 +84,8 @@ class AblationConfig:
             compare variants at equal wall-clock as well as at equal steps.
         context_noise_max, context_noise_sample: stage 2's context-frame noise augmentation
             (see ``pcflow train``).
+        warped_context: stage 2 of the variants with flow also reads frame t warped by that flow
+            (``pcflow train --warped-context``); Vanilla trains as usual.
         size: model size preset.
         window: rollout window of the evaluation.
         num_inference_steps: sampler steps in the evaluation.
@@ -123,6 +125,7 @@ class AblationConfig:
     time_budget_s: float = 0.0
     context_noise_max: float = 0.0
     context_noise_sample: float = 0.0
+    warped_context: bool = False
     size: Literal["tiny", "small"] = "small"
     window: int = 15
     num_inference_steps: int = 2
@@ -212,6 +215,7 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
                                stage1_unroll=config.stage1_unroll if VARIANTS[variant].joint else 1,
                                context_noise_max=config.context_noise_max,
                                context_noise_sample=config.context_noise_sample,
+                               warped_context=config.warped_context and VARIANTS[variant].uses_flow,
                                checkpoint_every=max(1, config.steps // 4), log_every=max(1, config.steps // 20),
                                tensorboard=False)
     if done.is_file():
@@ -427,6 +431,7 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
              f"{f', stage 1 colour noise {config.stage1_rgb_noise:g}' if config.stage1_rgb_noise else ''}"
              f"{f', stage 1 also trained on its {config.stage1_unroll}-step rollouts' if config.stage1_unroll > 1 else ''}"
              f"{', stage 1 reading carried colours in the rollouts' if carried else ''}"
+             f"{', stage 2 reading the flow-warped frame' if config.warped_context else ''}"
              f"{f', context noise {config.context_noise_max:g}' if config.context_noise_max else ''}"
              f"{f' (sampled at {config.context_noise_sample:g})' if config.context_noise_max else ''}\n",
              f"Test split, {next(iter(records.values()))[0]['metrics']['windows']} rollout windows of {config.window} "

@@ -254,6 +254,12 @@ class GeneratorConfig:
             towards copying the frame instead of towards noise; this is what
             makes short CPU training budgets usable. Off for Stable Diffusion
             (the paper's formulation, whose prior is over whole latents).
+        warped_context: also condition on the context frame carried along the flow (its colours moved
+            and z-buffered as the next depth is, frame t's where no point lands:
+            :func:`~pcflow.geometry.depth.carry_colors`), encoded like ``z_t`` and stacked with it at the
+            UNet's input; with ``residual`` the change is taken from that warped latent, so an
+            under-trained denoiser degrades towards the flow-warped frame instead of the still one.
+            Variants with flow only. Off: the paper (flow enters through ``c_t`` alone).
     """
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}  # filled below the class
@@ -274,6 +280,7 @@ class GeneratorConfig:
     context_noise_max: float = 0.0
     context_noise_sample: float = 0.0
     residual: bool = True
+    warped_context: bool = False
 
     def __post_init__(self) -> None:
         self.condition_channels = tuple(int(c) for c in self.condition_channels)
@@ -296,6 +303,8 @@ class GeneratorConfig:
             raise ValueError(f"scheduler prediction_type must be one of {PREDICTION_TYPES}, got {prediction!r}")
         if not self.flow_scale > 0:
             raise ValueError(f"flow_scale must be > 0, got {self.flow_scale!r}")
+        if not isinstance(self.warped_context, bool):
+            raise ValueError(f"warped_context must be a bool, got {self.warped_context!r}")
         if not 0 <= self.context_noise_max < float("inf") or not 0 <= self.context_noise_sample <= self.context_noise_max:
             raise ValueError(f"need 0 <= context_noise_sample <= context_noise_max, got {self.context_noise_sample!r} "
                              f"and {self.context_noise_max!r}")
@@ -303,8 +312,15 @@ class GeneratorConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    def unet_in_channels(self, latent_channels: int) -> int:
+        """The UNet's input: the noisy latent, ``z_t``, the warped context when on, and ``c_t``."""
+        return (3 if self.warped_context else 2) * latent_channels + self.condition_out_channels
+
     def build(self, action_dim: int, use_flow: bool) -> FlowConditionedGenerator:
         """A generator for ``action_dim``-d actions; ``use_flow=False`` makes ``c_t`` depth only (Vanilla)."""
+        if self.warped_context and not use_flow:
+            raise ValueError("warped_context warps the context frame by the flow: a generator without flow "
+                             "(Vanilla) has none to warp by")
         diffusers = _import_diffusers()
         if self.pretrained_path is not None:
             unet, vae, scheduler = _load_stable_diffusion(self.pretrained_path)
@@ -315,7 +331,7 @@ class GeneratorConfig:
             else:
                 latent = VAELatent(diffusers.AutoencoderKL(**self.vae), self.vae_scaling_factor)
             unet = diffusers.UNet2DConditionModel(
-                **self.unet, in_channels=2 * latent.channels + self.condition_out_channels, out_channels=latent.channels)
+                **self.unet, in_channels=self.unet_in_channels(latent.channels), out_channels=latent.channels)
             scheduler = dict(self.scheduler)
         return FlowConditionedGenerator(unet, latent, scheduler, action_dim, use_flow, self)
 
@@ -359,7 +375,7 @@ class FlowConditionedGenerator(nn.Module):
 
     Args:
         unet: a ``UNet2DConditionModel`` (``conv_in`` is widened to
-            ``2 * latent.channels + condition_out_channels`` if narrower).
+            :meth:`GeneratorConfig.unet_in_channels` if narrower).
         latent: a :class:`PixelLatent` or :class:`VAELatent`.
         scheduler: the noise-schedule config (diffusers scheduler kwargs).
         action_dim: ``A``.
@@ -386,7 +402,7 @@ class FlowConditionedGenerator(nn.Module):
                              f"but the latent downsamples by {latent.factor}")
         self.condition = ConditioningEmbedding(self.condition_in_channels, config.condition_channels,
                                                config.condition_out_channels)
-        widen_conv_in(unet, 2 * latent.channels + config.condition_out_channels)
+        widen_conv_in(unet, config.unet_in_channels(latent.channels))
         if config.action_time_embedding:
             _add_action_time_embedding(unet, action_dim)
         self.unet = unet
@@ -453,26 +469,54 @@ class FlowConditionedGenerator(nn.Module):
 
     def denoise(self, noisy: torch.Tensor, timesteps: torch.Tensor, z_t: torch.Tensor, depth: torch.Tensor,
                 flow: torch.Tensor | None, actions: torch.Tensor,
-                context_level: torch.Tensor | None = None) -> torch.Tensor:
-        """The UNet's prediction (noise, v or clean target) ``(B, C, h, w)`` for ``noisy`` latents at ``timesteps`` ``(B,)``."""
-        return self._unet(noisy, timesteps, z_t, *self.conditioning(depth, flow, actions, context_level))
+                context_level: torch.Tensor | None = None, z_warped: torch.Tensor | None = None) -> torch.Tensor:
+        """The UNet's prediction (noise, v or clean target) ``(B, C, h, w)`` for ``noisy`` latents at ``timesteps`` ``(B,)``.
 
-    def _unet(self, noisy, timesteps, z_t, c, tokens, labels) -> torch.Tensor:
+        ``z_warped`` ``(B, C, h, w)``: the encoded flow-warped context (required with ``warped_context``).
+        """
+        self._check_warped(z_warped, z_t)
+        return self._unet(noisy, timesteps, z_t, z_warped, *self.conditioning(depth, flow, actions, context_level))
+
+    def _check_warped(self, z_warped: torch.Tensor | None, z_t: torch.Tensor) -> None:
+        if not self.config.warped_context:
+            if z_warped is not None:
+                raise ValueError("this generator is not conditioned on a warped context: pass z_warped=None")
+            return
+        if z_warped is None:
+            raise ValueError("this generator is conditioned on the flow-warped context: pass z_warped, "
+                             "the encoded carry_colors(...) of frame t, shaped like z_t")
+        if z_warped.shape != z_t.shape:
+            raise ValueError(f"z_warped must be shaped like z_t {tuple(z_t.shape)}, got {tuple(z_warped.shape)}")
+
+    def _unet(self, noisy, timesteps, z_t, z_warped, c, tokens, labels) -> torch.Tensor:
         if c.shape[-2:] != z_t.shape[-2:]:
             raise ValueError(f"c_t is {tuple(c.shape[-2:])} but the latent is {tuple(z_t.shape[-2:])}")
-        x = torch.cat([noisy, z_t, c], dim=1)
+        x = torch.cat([noisy, z_t, c] if z_warped is None else [noisy, z_t, z_warped, c], dim=1)
         return self.unet(x, timesteps, encoder_hidden_states=tokens, class_labels=labels).sample
+
+    def _contexts(self, z_t: torch.Tensor, z_warped: torch.Tensor | None, training: bool,
+                  generator: torch.Generator | None):
+        """The (noised) context, the (noised) warped context, the residual's base and the noise level.
+
+        The warped context gets the same noise draw as ``z_t`` (it is ``z_t``'s pixels, moved).
+        """
+        self._check_warped(z_warped, z_t)
+        noised, level = self.noised_context(z_t, training, generator)
+        if z_warped is not None:
+            z_warped = z_warped + (noised - z_t)
+        return noised, z_warped, (noised if z_warped is None else z_warped), level
 
     # ------------------------------------------------------------- training
     def loss(self, z_next: torch.Tensor, z_t: torch.Tensor, depth: torch.Tensor, flow: torch.Tensor | None,
-             actions: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+             actions: torch.Tensor, generator: torch.Generator | None = None,
+             z_warped: torch.Tensor | None = None) -> torch.Tensor:
         """``L_diff``: MSE of the predicted noise (or v, or clean target) at a random step per sample. Scalar."""
         B = z_next.shape[0]
         T = self.noise_scheduler.config.num_train_timesteps
         timesteps = torch.randint(0, T, (B,), device=z_next.device, generator=generator)
         noise = torch.randn(z_next.shape, device=z_next.device, dtype=z_next.dtype, generator=generator)
-        z_t, level = self.noised_context(z_t, training=True, generator=generator)
-        clean = z_next - z_t if self.config.residual else z_next
+        z_t, z_warped, base, level = self._contexts(z_t, z_warped, True, generator)
+        clean = z_next - base if self.config.residual else z_next
         noisy = self.noise_scheduler.add_noise(clean, noise, timesteps)
         if self.prediction_type == "epsilon":
             target = noise
@@ -480,7 +524,7 @@ class FlowConditionedGenerator(nn.Module):
             target = clean
         else:
             target = self.noise_scheduler.get_velocity(clean, noise, timesteps)
-        return F.mse_loss(self.denoise(noisy, timesteps, z_t, depth, flow, actions, level), target)
+        return F.mse_loss(self.denoise(noisy, timesteps, z_t, depth, flow, actions, level, z_warped), target)
 
     # ------------------------------------------------------------- sampling
     def make_scheduler(self, kind: str = "pndm"):
@@ -501,23 +545,26 @@ class FlowConditionedGenerator(nn.Module):
     @torch.no_grad()
     def sample(self, z_t: torch.Tensor, depth: torch.Tensor, flow: torch.Tensor | None, actions: torch.Tensor,
                num_inference_steps: int = 20, scheduler: str = "pndm",
-               generator: torch.Generator | None = None) -> torch.Tensor:
-        """Sample ``z_{t+1}`` ``(B, C, h, w)`` given ``z_t`` and the conditioning (``scheduler``: PNDM or DDIM, eta 0)."""
+               generator: torch.Generator | None = None, z_warped: torch.Tensor | None = None) -> torch.Tensor:
+        """Sample ``z_{t+1}`` ``(B, C, h, w)`` given ``z_t`` and the conditioning (``scheduler``: PNDM or DDIM, eta 0).
+
+        ``z_warped``: the encoded flow-warped context (required with ``warped_context``).
+        """
         num_inference_steps = check_int("num_inference_steps", num_inference_steps)
         sampler = self.make_scheduler(scheduler)
         sampler.set_timesteps(num_inference_steps, device=z_t.device)
-        z_t, level = self.noised_context(z_t, training=False, generator=generator)
+        z_t, z_warped, base, level = self._contexts(z_t, z_warped, False, generator)
         # conditioning does not depend on the diffusion step: compute it once.
         cond = self.conditioning(depth, flow, actions, level)
         x = torch.randn(z_t.shape, device=z_t.device, dtype=z_t.dtype, generator=generator) * sampler.init_noise_sigma
         for t in sampler.timesteps:
             model_input = sampler.scale_model_input(x, t)
-            output = self._unet(model_input, t.expand(x.shape[0]), z_t, *cond)
+            output = self._unet(model_input, t.expand(x.shape[0]), z_t, z_warped, *cond)
             if self.prediction_type == "sample":  # the noise that this clean estimate implies
                 alpha_bar = self.noise_scheduler.alphas_cumprod.to(x)[t]
                 output = (x - alpha_bar.sqrt() * output) / (1 - alpha_bar).sqrt()
             x = sampler.step(output, t, x).prev_sample
-        z_next = z_t + x if self.config.residual else x
+        z_next = base + x if self.config.residual else x
         if isinstance(self.latent, PixelLatent):  # pixel latents are images in [-1, 1]
             z_next = z_next.clamp(-1.0, 1.0)
         return z_next

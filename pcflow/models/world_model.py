@@ -472,7 +472,8 @@ class WorldModel(nn.Module):
         latent = self.generator.latent
         z_t, z_next = latent.encode(frame.rgb), latent.encode(batch.next_frame.rgb)
         losses["diffusion"] = self.generator.loss(z_next, z_t, frame.depth, flow,
-                                                  self.normalize_actions(batch.actions, batch.past_actions), generator)
+                                                  self.normalize_actions(batch.actions, batch.past_actions), generator,
+                                                  self._warped_context(frame, flow))
         losses["loss"] = losses["diffusion"]
         if self.spec.joint:
             losses["loss"] = losses["diffusion"] + self.config.alpha * losses["flow"]
@@ -533,6 +534,15 @@ class WorldModel(nn.Module):
         finally:
             self.train(was_training)
 
+    @torch.no_grad()
+    def _warped_context(self, frame: RGBDFrame, flow_image: torch.Tensor | None) -> torch.Tensor | None:
+        """The latent of frame t's colours carried along the flow stage 2 reads (``warped_context``), else None."""
+        if not self.generator.config.warped_context:
+            return None
+        points = frame.to_points()
+        point_flow = points.sample_image(flow_image)
+        return self.generator.latent.encode(carry_colors(points, point_flow, frame.rgb))
+
     def _copy_static(self, threshold_m: float | None) -> float | None:
         if threshold_m is None:
             return self.config.copy_static_threshold_m
@@ -547,7 +557,7 @@ class WorldModel(nn.Module):
         points = frame.to_points(with_colors=False)
         if flow is not None:
             flow_image = flow * frame.valid_mask
-            point_flow = flow.reshape(B, 3, H * W)[points.batch_idx, :, points.pixel_idx]
+            point_flow = points.sample_image(flow)
         elif self.backbone is not None:
             prediction = self.backbone(frame_for_stage1, actions, points, past_actions=past_actions)
             flow_image, point_flow = prediction.image, prediction.flow
@@ -557,7 +567,7 @@ class WorldModel(nn.Module):
         latent = self.generator.latent
         z_t = latent.encode(frame.rgb)
         z_next = self.generator.sample(z_t, frame.depth, stage2_flow, self.normalize_actions(actions, past_actions), steps,
-                                       scheduler, rng)
+                                       scheduler, rng, self._warped_context(frame, stage2_flow))
         next_rgb = latent.decode(z_next)
         footprint, depth_flow = None, point_flow
         if copy_static_threshold_m is not None:
@@ -620,7 +630,7 @@ class WorldModel(nn.Module):
             history = push_action(history, actions[:, t])
             if carry:
                 points = RGBDFrame(stage1_rgb, frame.depth, frame.intrinsics, frame.T_world_camera).to_points()
-                point_flow = step.flow.reshape(B, 3, -1)[points.batch_idx, :, points.pixel_idx]
+                point_flow = points.sample_image(step.flow)
                 if copy_static is not None:
                     point_flow = _static_zeroed(point_flow, copy_static)
                 stage1_rgb = carry_colors(points, point_flow, step.next_rgb)

@@ -108,6 +108,9 @@ class TrainConfig:
             largest noise level on the context latent; 0: off, the paper). Keeps
             autoregressive rollouts from drifting (docs/world_model.md).
         context_noise_sample: the fixed context-noise level when sampling.
+        warped_context: stage 2 also reads frame t's colours carried along the flow it is given, and
+            diffuses the change from that warped frame (``GeneratorConfig.warped_context``; variants with
+            flow only; off: the paper, flow enters through ``c_t`` alone).
         stage1_steps: SepTrain's flow-only steps before the diffusion stage (0: same as ``steps``).
         stage1_rgb: stage 1 reads the frame's colours (the paper). ``--no-stage1-rgb`` predicts flow from
             depth and the action alone, so stage 2's predicted RGB cannot mislead it in a rollout (on push
@@ -160,6 +163,7 @@ class TrainConfig:
     action_history: int = 0
     context_noise_max: float = 0.0
     context_noise_sample: float = 0.0
+    warped_context: bool = False
     stage1_steps: int = 0
     stage1_rgb: bool = True
     stage1_xyz: bool = False
@@ -188,6 +192,9 @@ class TrainConfig:
         if self.stage1_unroll > 1 and not get_variant(self.preset).joint:
             raise ValueError(f"stage1_unroll trains a jointly trained stage 1 on its own rollouts; the {self.preset} "
                              "preset has none: leave it 1")
+        if self.warped_context and not get_variant(self.preset).uses_flow:
+            raise ValueError(f"warped_context warps frame t by the flow; the {self.preset} preset has no flow: "
+                             "leave it off")
         if self.batch_size % self.grad_accum:
             raise ValueError(f"batch_size ({self.batch_size}) must be divisible by grad_accum ({self.grad_accum})")
         if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip_norm < 0 or self.warmup_steps < 0:
@@ -372,7 +379,7 @@ REUSE_MAY_CHANGE = _RESUME_MAY_CHANGE - {"steps", "time_budget_s"}
 _OPTIONS_BEFORE_THEY_EXISTED = {"flow_loss": "mse", "action_normalization": "none", "context_noise_max": 0.0,
                                 "context_noise_sample": 0.0, "lr_decay": "constant", "action_history": 0,
                                 "stage1_rgb": True, "stage1_xyz": False, "stage1_rgb_noise": 0.0,
-                                "stage1_unroll": 1}
+                                "stage1_unroll": 1, "warped_context": False}
 
 
 def config_changes(recorded: dict, current: dict, ignore: set[str] = frozenset()) -> str:
@@ -571,7 +578,8 @@ def _build_model(config: TrainConfig, source, action_dim: int):
                                    alpha=config.alpha, action_low=low, action_high=high,
                                    action_history=config.action_history,
                                    generator={"context_noise_max": config.context_noise_max,
-                                              "context_noise_sample": config.context_noise_sample})
+                                              "context_noise_sample": config.context_noise_sample,
+                                              "warped_context": config.warped_context})
     if wm_config.backbone is not None:
         wm_config.backbone_options.update(loss=config.flow_loss, use_rgb=config.stage1_rgb,
                                           rgb_noise_max=config.stage1_rgb_noise)

@@ -363,6 +363,55 @@ def test_stage1_reads_the_carried_colours_and_stage2_its_own_sample(batches):
         model.predict(frame, actions[:, 0], stage1_rgb=frame.rgb[:, :, :-1])
 
 
+def test_warped_context_is_frame_t_carried_along_stage2s_flow_and_the_residual_base(batches):
+    model = tiny("gtflow", generator={"warped_context": True})
+    generator, latent = model.generator, model.generator.latent
+    C = latent.channels
+    assert generator.unet.config.in_channels == 3 * C + generator.config.condition_out_channels
+    frame, batch = batches[0].frame, batches[0]
+    flow = batch.flow * frame.valid_mask
+    actions = model.normalize_actions(batch.actions)
+
+    def reference(stage2_flow, seed):  # predict's stage 2, spelt out
+        points = frame.to_points()
+        warped = latent.encode(carry_colors(points, points.sample_image(stage2_flow), frame.rgb))
+        z_next = generator.sample(latent.encode(frame.rgb), frame.depth, stage2_flow, actions, 2, "ddim",
+                                  torch.Generator().manual_seed(seed), warped)
+        return latent.decode(z_next)
+
+    for reverse in (False, True):
+        got = model.predict(frame, batch.actions, seed=3, flow=batch.flow, num_inference_steps=2, reverse_flow=reverse)
+        torch.testing.assert_close(got.next_rgb, reference(-flow if reverse else flow, 3), rtol=0, atol=0)
+    assert not torch.equal(latent.encode(carry_colors(frame.to_points(), frame.to_points().sample_image(flow),
+                                                      frame.rgb)), latent.encode(frame.rgb)), "the fixture must move"
+    B, h = frame.batch_size, SIZE // latent.factor
+    z_t, warped = latent.encode(frame.rgb), torch.rand(B, C, h, h) - 0.5
+    args = (frame.depth, flow, actions)
+    with torch.no_grad():
+        assert not torch.equal(generator.denoise(z_t, torch.full((B,), 500), z_t, *args, z_warped=warped),
+                               generator.denoise(z_t, torch.full((B,), 500), z_t, *args, z_warped=warped + 0.1))
+        generator.unet.conv_in.weight[:, 2 * C: 3 * C] = 0  # the denoiser blind to the warp: only the base moves
+        shift = 0.01 * torch.randn(B, C, h, h, generator=torch.Generator().manual_seed(0))
+        a = generator.sample(z_t, *args, num_inference_steps=2, scheduler="ddim",
+                             generator=torch.Generator().manual_seed(1), z_warped=warped)
+        b = generator.sample(z_t, *args, num_inference_steps=2, scheduler="ddim",
+                             generator=torch.Generator().manual_seed(1), z_warped=warped + shift)
+    inside = (a.abs() < 0.95) & (b.abs() < 0.95)  # pixel latents are clamped to [-1, 1]
+    torch.testing.assert_close((b - a)[inside], shift[inside], rtol=0, atol=1e-5)
+    losses = train_world_model(model, batches[:2], steps=2, lr=1e-3)
+    assert all(torch.isfinite(torch.tensor(row["loss"])) for row in losses)
+    joint = tiny("flowdreamer", generator={"warped_context": True})
+    assert torch.isfinite(joint.training_step(batches[0])["loss"])
+    with pytest.raises(ValueError, match="z_warped"):
+        generator.sample(z_t, *args, num_inference_steps=1)
+    with pytest.raises(ValueError, match="z_warped=None"):
+        tiny("gtflow").generator.sample(z_t, *args, num_inference_steps=1, z_warped=warped)
+    with pytest.raises(ValueError, match="shaped like z_t"):
+        generator.sample(z_t, *args, num_inference_steps=1, z_warped=warped[:, :1])
+    with pytest.raises(ValueError, match="Vanilla"):
+        tiny("vanilla", generator={"warped_context": True})
+
+
 def windows_of(batches, length: int) -> WindowBatch:
     """Push batches stacked as the steps of windows (not one motion: the training step needs only the shapes)."""
     frames = [b.frame for b in batches[:length]] + [batches[length - 1].next_frame]
