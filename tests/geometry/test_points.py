@@ -115,6 +115,8 @@ def test_bad_point_clouds():
         pc.voxelize(0.0)
     with pytest.raises(ValueError, match="splat needs pixel_idx"):
         pc.splat("positions")
+    with pytest.raises(ValueError, match="sample_image needs pixel_idx"):
+        pc.sample_image(torch.zeros(1, 3, 2, 2))
     with pytest.raises(KeyError, match="no attribute 'flow'"):
         pc.attribute("flow")
     with pytest.raises(ValueError, match="last row"):

@@ -25,6 +25,8 @@ def test_splat_after_unproject_returns_input(seed, batch, height, width, invalid
     assert torch.allclose(z, frame.depth, rtol=1e-6)  # project(unproject(D)) == D on valid pixels
     depth, hit = cloud.render_depth()  # the same through projection and the z-buffer
     assert torch.equal(hit, frame.valid_mask) and torch.allclose(depth, frame.depth, rtol=1e-6)
+    assert torch.equal(cloud.sample_image(frame.rgb), cloud.attribute("colors"))  # the image back at the points
+    assert torch.equal(cloud.sample_image(colors), cloud.attribute("colors"))  # sample_image inverts splat
 
 
 def naive_zbuffer(points, K, H, W):
