@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from pcflow._checks import check_int, check_positive, check_tensor
 from pcflow.geometry.frames import RGBDFrame
 from pcflow.geometry.points import PointCloud
-from pcflow.geometry.splat import splat_zbuffer
+from pcflow.geometry.splat import fill_from_background, splat_zbuffer
 
 __all__ = ["carry_colors", "fill_depth_holes", "geometric_next_depth", "motion_footprint"]
 
@@ -69,7 +69,7 @@ def geometric_next_depth(frame: RGBDFrame, points: PointCloud, flow: torch.Tenso
     return fill_depth_holes(depth.to(frame.depth), frame.depth, fill_iterations)
 
 
-def carry_colors(points: PointCloud, flow: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:
+def carry_colors(points: PointCloud, flow: torch.Tensor, fallback: torch.Tensor, fill_radius: int = 0) -> torch.Tensor:
     """The colours of ``points`` carried to frame t+1 by per-point ``flow``, ``(B, 3, H, W)``.
 
     The points are moved and z-buffered exactly as :func:`geometric_next_depth` moves them, so each
@@ -80,14 +80,21 @@ def carry_colors(points: PointCloud, flow: torch.Tensor, fallback: torch.Tensor)
         points: frame t's cloud in its camera frame with ``colors`` (``RGBDFrame.to_points()``).
         flow: ``(P, 3)`` per-point flow, metres, camera frame of t.
         fallback: ``(B, 3, H, W)`` the colours of the pixels no point lands on.
+        fill_radius: > 0 first fills the pixels a point of frame t left and none arrived at (what a moving
+            body uncovers) with the colour of the deepest landed point within that many pixels: the
+            background next to the hole (:func:`~pcflow.geometry.splat.fill_from_background`). 0: none.
     """
     if "colors" not in points.attributes:
         raise ValueError("carry_colors needs a cloud with colors (RGBDFrame.to_points(with_colors=True))")
     check_tensor("flow", flow, (points.num_points, 3), floating=True)
     check_tensor("fallback", fallback, (points.batch_size, 3, *points.image_size), floating=True)
+    fill_radius = check_int("fill_radius", fill_radius, minimum=0)
     moved = _moved_in_front(points, flow)
-    colors, hit, _ = splat_zbuffer(moved.positions, moved.attributes["colors"].to(fallback), moved.batch_idx,
-                                   moved.batch_size, points.intrinsics)
+    colors, hit, depth = splat_zbuffer(moved.positions, moved.attributes["colors"].to(fallback), moved.batch_idx,
+                                       moved.batch_size, points.intrinsics)
+    if fill_radius:
+        _, left = points.splat(torch.ones_like(points.positions[:, :1]))
+        colors, _, hit = fill_from_background(colors, depth, hit, left, fill_radius)
     return torch.where(hit, colors, fallback)
 
 

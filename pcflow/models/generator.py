@@ -255,11 +255,14 @@ class GeneratorConfig:
             makes short CPU training budgets usable. Off for Stable Diffusion
             (the paper's formulation, whose prior is over whole latents).
         warped_context: also condition on the context frame carried along the flow (its colours moved
-            and z-buffered as the next depth is, frame t's where no point lands:
-            :func:`~pcflow.geometry.depth.carry_colors`), encoded like ``z_t`` and stacked with it at the
-            UNet's input; with ``residual`` the change is taken from that warped latent, so an
-            under-trained denoiser degrades towards the flow-warped frame instead of the still one.
-            Variants with flow only. Off: the paper (flow enters through ``c_t`` alone).
+            and z-buffered as the next depth is, :func:`~pcflow.geometry.depth.carry_colors`), encoded
+            like ``z_t`` and stacked with it at the UNet's input; with ``residual`` the change is taken
+            from that warped latent, so an under-trained denoiser degrades towards the flow-warped frame
+            instead of the still one. Variants with flow only. Off: the paper (flow enters through
+            ``c_t`` alone).
+        warped_fill_radius: in the warped context, what a moving body uncovers takes the colour of the
+            deepest landed point within this many pixels (the background next to it; 0: frame t's
+            colour, which shows the body where it was).
     """
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}  # filled below the class
@@ -281,6 +284,7 @@ class GeneratorConfig:
     context_noise_sample: float = 0.0
     residual: bool = True
     warped_context: bool = False
+    warped_fill_radius: int = 2
 
     def __post_init__(self) -> None:
         self.condition_channels = tuple(int(c) for c in self.condition_channels)
@@ -305,6 +309,7 @@ class GeneratorConfig:
             raise ValueError(f"flow_scale must be > 0, got {self.flow_scale!r}")
         if not isinstance(self.warped_context, bool):
             raise ValueError(f"warped_context must be a bool, got {self.warped_context!r}")
+        self.warped_fill_radius = check_int("warped_fill_radius", self.warped_fill_radius, minimum=0)
         if not 0 <= self.context_noise_max < float("inf") or not 0 <= self.context_noise_sample <= self.context_noise_max:
             raise ValueError(f"need 0 <= context_noise_sample <= context_noise_max, got {self.context_noise_sample!r} "
                              f"and {self.context_noise_max!r}")

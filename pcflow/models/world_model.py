@@ -541,7 +541,8 @@ class WorldModel(nn.Module):
             return None
         points = frame.to_points()
         point_flow = points.sample_image(flow_image)
-        return self.generator.latent.encode(carry_colors(points, point_flow, frame.rgb))
+        return self.generator.latent.encode(
+            carry_colors(points, point_flow, frame.rgb, self.generator.config.warped_fill_radius))
 
     def _copy_static(self, threshold_m: float | None) -> float | None:
         if threshold_m is None:

@@ -17,6 +17,7 @@ from conftest import save_tiny_depth_anything  # noqa: E402
 
 from backbones.pushes import push_batches  # noqa: E402
 from pcflow.data.datasets import WindowBatch  # noqa: E402
+from pcflow.geometry.camera import CameraIntrinsics  # noqa: E402
 from pcflow.geometry.depth import carry_colors, fill_depth_holes, geometric_next_depth, motion_footprint  # noqa: E402
 from pcflow.geometry.frames import RGBDFrame  # noqa: E402
 from pcflow.models import GeneratorConfig, WorldModel, train_world_model, world_model_config  # noqa: E402
@@ -331,6 +332,29 @@ def test_carried_colors_match_a_point_by_point_reference(batches):
         carry_colors(points, flow, fallback[:, :, :-1])
 
 
+def test_carried_colours_fill_what_a_body_uncovers_with_the_background_beside_it():
+    # a blue table 1 m away and a red box 0.8 m away over pixels 6..9, moved 2 pixels to the right
+    H = W = 16
+    depth, rgb = torch.ones(1, 1, H, W), torch.zeros(1, 3, H, W)
+    rgb[:, 2] = 1.0
+    depth[..., 6:10, 6:10], rgb[..., 6:10, 6:10] = 0.8, torch.tensor([1.0, 0.0, 0.0])[:, None, None]
+    frame = RGBDFrame(rgb, depth, CameraIntrinsics(fx=20.0, fy=20.0, cx=8.0, cy=8.0, width=W, height=H))
+    points = frame.to_points()
+    box = points.positions[:, 2] < 0.9
+    flow = torch.zeros_like(points.positions)
+    flow[box, 0] = 2 * 0.8 / 20.0  # 2 pixels at 0.8 m
+    grey = torch.full_like(rgb, 0.5)
+    plain, filled = carry_colors(points, flow, grey), carry_colors(points, flow, grey, fill_radius=2)
+    red, blue = torch.tensor([1.0, 0.0, 0.0]), torch.tensor([0.0, 0.0, 1.0])
+    assert bool((filled[0, :, 6:10, 8:12] == red[:, None, None]).all())  # the box where it arrived
+    uncovered = filled[0, :, 6:10, 6:8]
+    assert bool((uncovered == blue[:, None, None]).all())  # the table it uncovered, not the box it was
+    assert bool((plain[0, :, 6:10, 6:8] == 0.5).all())  # without the fill: the fallback
+    assert torch.equal(filled[..., :, 12:], rgb[..., :, 12:]) and torch.equal(filled[..., :5, :], rgb[..., :5, :])
+    with pytest.raises(ValueError, match="fill_radius"):
+        carry_colors(points, flow, grey, fill_radius=-1)
+
+
 def test_stage1_reads_the_carried_colours_and_stage2_its_own_sample(batches):
     model = tiny("flowdreamer")
     frame = batches[0].frame
@@ -366,6 +390,7 @@ def test_stage1_reads_the_carried_colours_and_stage2_its_own_sample(batches):
 def test_warped_context_is_frame_t_carried_along_stage2s_flow_and_the_residual_base(batches):
     model = tiny("gtflow", generator={"warped_context": True})
     generator, latent = model.generator, model.generator.latent
+    assert generator.config.warped_fill_radius == 2
     C = latent.channels
     assert generator.unet.config.in_channels == 3 * C + generator.config.condition_out_channels
     frame, batch = batches[0].frame, batches[0]
@@ -374,7 +399,8 @@ def test_warped_context_is_frame_t_carried_along_stage2s_flow_and_the_residual_b
 
     def reference(stage2_flow, seed):  # predict's stage 2, spelt out
         points = frame.to_points()
-        warped = latent.encode(carry_colors(points, points.sample_image(stage2_flow), frame.rgb))
+        warped = latent.encode(carry_colors(points, points.sample_image(stage2_flow), frame.rgb,
+                                            generator.config.warped_fill_radius))
         z_next = generator.sample(latent.encode(frame.rgb), frame.depth, stage2_flow, actions, 2, "ddim",
                                   torch.Generator().manual_seed(seed), warped)
         return latent.decode(z_next)
