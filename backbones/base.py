@@ -270,7 +270,7 @@ def point_errors(prediction: FlowPrediction, batch: TransitionBatch) -> tuple[to
         raise ValueError(f"prediction is for {points.batch_size} frames of {points.image_size} "
                          f"but the batch has {B} of {(H, W)}")
     target = points.sample_image(batch.flow).to(prediction.flow)
-    valid = batch.flow_valid.reshape(B, H * W)[points.batch_idx, points.pixel_idx]
+    valid = points.sample_image(batch.flow_valid)[:, 0]
     return prediction.flow - target, valid
 
 

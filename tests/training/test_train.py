@@ -117,6 +117,17 @@ def test_stage1_unroll_trains_on_windows_in_micro_batches_and_resumes_exactly(da
     assert not (tmp_path / "too_long").exists()
 
 
+def test_warped_context_reaches_the_saved_model_and_needs_flow(data, tmp_path):
+    from pcflow.models import WorldModel
+
+    result = train(tiny(data, tmp_path / "warped", preset="gtflow", warped_context=True, steps=2))
+    generator = WorldModel.from_pretrained(result.model_dir).generator
+    assert generator.config.warped_context
+    assert generator.unet.config.in_channels == 3 * generator.latent.channels + generator.config.condition_out_channels
+    with pytest.raises(ValueError, match="has no flow"):
+        tiny(data, tmp_path / "vanilla", preset="vanilla", warped_context=True)
+
+
 def test_resume_restores_the_optimiser(data, tmp_path):
     """Dropping the optimiser state on resume (a fresh AdamW) must change the result: the test above can fail."""
     reference = train(tiny(data, tmp_path / "reference", steps=2))
