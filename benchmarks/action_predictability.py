@@ -1,6 +1,6 @@
-"""How much of the effector's motion one action explains: is a task Markov in (frame, action)?
+"""How much of a body's motion one action explains: is a task Markov in (frame, action)?
 
-Fits the effector's step ``d_t = p_{t+1} - p_t`` (world frame, from the
+Fits the effector's (or, with ``--body``, any recorded body's) step ``d_t = p_{t+1} - p_t`` (world frame, from the
 recorded body poses) by least squares on three inputs, over every step but an
 episode's first of the store's ``split``:
 
@@ -11,9 +11,12 @@ episode's first of the store's ``split``:
 and prints ``R^2`` and the RMS residual of each side by side. A pushed sphere
 that moves by its action scores ~1 on the first; an arm whose controller
 carries velocity over steps does not, and the gap says how much an action
-history can recover. Run from the repository root::
+history can recover. A body the effector only pushes, like the drawer, can
+keep moving after the contact ends; ``--body drawer`` measures how much of
+its step the previous one explains. Run from the repository root::
 
     python benchmarks/action_predictability.py --data data/rs_push64
+    python benchmarks/action_predictability.py --data data/drawer64 --body drawer
 """
 
 from __future__ import annotations
@@ -47,7 +50,8 @@ def main(data: Path = Path("data/rs_push64"), split: str = "train", body: str | 
     Args:
         data: an episode store written by ``pcflow collect`` (it records body poses).
         split: the episodes to fit.
-        body: the effector's body name (None: the first of :data:`EFFECTORS` the episodes have).
+        body: the body whose step is fitted (None: the effector, the first of :data:`EFFECTORS` the
+            episodes have).
     """
     store = EpisodeStore(data)
     episodes = store.episode_ids(split)
@@ -71,7 +75,7 @@ def main(data: Path = Path("data/rs_push64"), split: str = "train", body: str | 
             targets.append(steps[t])
     targets = np.array(targets)
     results = {name: _fit(np.array(inputs), targets) for name, inputs in rows.items()}
-    print(f"{data} ({split}, {len(episodes)} episodes, {len(targets)} steps): effector {body!r} moves "
+    print(f"{data} ({split}, {len(episodes)} episodes, {len(targets)} steps): {body!r} moves "
           f"{1e3 * np.linalg.norm(targets, axis=1).mean():.1f} mm per step on average")
     print("| fit from | R^2 | rms residual (mm) |")
     print("|---|---:|---:|")
