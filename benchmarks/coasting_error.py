@@ -1,0 +1,110 @@
+"""Stage 1's error per body, split by whether a pushed body was already moving the step before.
+
+A body the effector only pushes (the drawer) keeps moving after the contact
+ends, at a speed one frame does not show. This scores a trained stage 1 on the
+moving points (ground-truth flow > 1 mm) of the effector and of that body,
+over the test transitions, in two groups: the body still in the step before
+(or at an episode's start) and the body moving in it (> 1 mm). Each cell is the
+moving-point EPE as a ratio to predicting zero flow on the same points, with
+zero flow's EPE beside it. Run from the repository root::
+
+    python benchmarks/coasting_error.py --model outputs/ablation_drawer/runs/minknet_s0 --data data/drawer64
+    python benchmarks/coasting_error.py --model outputs/stage1_drawer --data data/drawer64
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a file, this folder would come first and shadow the `backbones` package
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from backbones import BACKBONE_FORMAT, load_backbone, point_errors  # noqa: E402
+from pcflow.data.datasets import TransitionDataset, open_source  # noqa: E402
+from pcflow.io import pretrained_format  # noqa: E402
+from pcflow.metrics import FlowErrors  # noqa: E402
+from pcflow.training.checkpoints import load_checkpoint_model  # noqa: E402
+
+
+def _stage1(model: Path):
+    """The backbone of a world model (run folder or ``model/``) or a stage 1 saved alone (None: vanilla)."""
+    if pretrained_format(model) == BACKBONE_FORMAT:
+        return load_backbone(model)
+    return load_checkpoint_model(model).backbone
+
+
+@torch.no_grad()
+def main(model: Path, data: Path = Path("data/drawer64"), split: str = "test", body: str = "drawer",
+         effector: str = "effector", batch_size: int = 32, threads: int = 1) -> dict[str, dict[str, float]]:
+    """Score and print (see the module docstring); returns ``{group: FlowErrors summary}``.
+
+    Args:
+        model: a world model (run folder or ``model/``) or a saved stage 1.
+        data: the episode store (it records segmentation and body poses).
+        split: the transitions scored.
+        body: the pushed body whose earlier motion splits the transitions.
+        effector: the effector's body name.
+        batch_size: transitions per backbone call.
+        threads: torch CPU threads.
+    """
+    torch.set_num_threads(threads)
+    backbone = _stage1(Path(model))
+    if backbone is None:
+        raise SystemExit(f"{model} has no stage 1 (the vanilla world model predicts no flow)")
+    backbone.eval()
+    source = open_source(data)
+    dataset = TransitionDataset(source, split, action_history=backbone.config.action_history)
+    if len(dataset) == 0:
+        raise SystemExit(f"{data} has no {split} transitions")
+    groups = {f"{name}, {body} {state} before": FlowErrors()
+              for name in (effector, body) for state in ("still", "moving")}
+    counts = {"still": 0, "moving": 0}
+    cache: dict = {}
+    for begin in range(0, len(dataset), batch_size):
+        picks = range(begin, min(begin + batch_size, len(dataset)))
+        batch = dataset.collate([dataset[i] for i in picks])
+        prediction = backbone.predict_transitions(batch)
+        error, valid = point_errors(prediction, batch)
+        target = prediction.flow - error
+        labels, moved_before = [], []
+        for i in picks:
+            episode_id, start = dataset.index[i]
+            if episode_id not in cache:
+                episode = source.read_episode(split, episode_id)
+                names = list(episode.metadata["body_names"])
+                for name in (body, effector):
+                    if name not in names:
+                        raise SystemExit(f"no body {name!r} in {data}; bodies: {names}")
+                lookup = np.zeros(len(names) + 1, dtype=np.int8)  # segmentation -1 (no body) -> the last entry
+                lookup[names.index(effector)], lookup[names.index(body)] = 1, 2
+                steps = np.linalg.norm(np.diff(episode.body_poses[:, names.index(body), :3, 3], axis=0), axis=1)
+                cache = {episode_id: (lookup[episode.segmentation], steps)}
+            segmentation, steps = cache[episode_id]
+            labels.append(torch.from_numpy(segmentation[start]).flatten())
+            moved_before.append(bool(start > 0 and steps[start - 1] > 1e-3))
+            counts["moving" if moved_before[-1] else "still"] += 1
+        points = prediction.points
+        label = torch.stack(labels)[points.batch_idx, points.pixel_idx]
+        moving = torch.tensor(moved_before)[points.batch_idx]
+        for code, name in ((1, effector), (2, body)):
+            for flag, state in ((False, "still"), (True, "moving")):
+                groups[f"{name}, {body} {state} before"].update(prediction.flow, target,
+                                                                 valid & (label == code) & (moving == flag))
+    summaries = {name: errors.summary() for name, errors in groups.items()}
+    print(f"{model} on {data} ({split}): {counts['still']} transitions with the {body} still the step before, "
+          f"{counts['moving']} with it moving")
+    print("| moving points of | EPE / zero flow | zero flow's EPE (mm) |")
+    print("|---|---:|---:|")
+    for name, summary in summaries.items():
+        print(f"| {name} | {summary['moving_ratio']:.3f} | {1e3 * summary['zero_flow_epe_moving_m']:.1f} |")
+    return summaries
+
+
+if __name__ == "__main__":
+    import tyro
+
+    tyro.cli(main)
