@@ -23,10 +23,10 @@ if __package__ in (None, ""):  # run as a file, this folder would come first and
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from backbones import BACKBONE_FORMAT, load_backbone, point_errors  # noqa: E402
+from backbones import BACKBONE_FORMAT, load_backbone  # noqa: E402
+from benchmarks.stage1_learning import group_maps, score  # noqa: E402
 from pcflow.data.datasets import TransitionDataset, open_source  # noqa: E402
 from pcflow.io import pretrained_format  # noqa: E402
-from pcflow.metrics import FlowErrors  # noqa: E402
 from pcflow.training.checkpoints import load_checkpoint_model  # noqa: E402
 
 
@@ -37,10 +37,10 @@ def _stage1(model: Path):
     return load_checkpoint_model(model).backbone
 
 
-@torch.no_grad()
 def main(model: Path, data: Path = Path("data/drawer64"), split: str = "test", body: str = "drawer",
          effector: str = "effector", batch_size: int = 32, threads: int = 1) -> dict[str, dict[str, float]]:
-    """Score and print (see the module docstring); returns ``{group: FlowErrors summary}``.
+    """Score and print (see the module docstring); returns ``{group: FlowErrors summary}``
+    (:func:`benchmarks.stage1_learning.score`).
 
     Args:
         model: a world model (run folder or ``model/``) or a saved stage 1.
@@ -55,46 +55,30 @@ def main(model: Path, data: Path = Path("data/drawer64"), split: str = "test", b
     backbone = _stage1(Path(model))
     if backbone is None:
         raise SystemExit(f"{model} has no stage 1 (the vanilla world model predicts no flow)")
-    backbone.eval()
     source = open_source(data)
     dataset = TransitionDataset(source, split, action_history=backbone.config.action_history)
     if len(dataset) == 0:
         raise SystemExit(f"{data} has no {split} transitions")
-    groups = {f"{name}, {body} {state} before": FlowErrors()
-              for name in (effector, body) for state in ("still", "moving")}
-    counts = {"still": 0, "moving": 0}
-    cache: dict = {}
-    for begin in range(0, len(dataset), batch_size):
-        picks = range(begin, min(begin + batch_size, len(dataset)))
-        batch = dataset.collate([dataset[i] for i in picks])
-        prediction = backbone.predict_transitions(batch)
-        error, valid = point_errors(prediction, batch)
-        target = prediction.flow - error
-        labels, moved_before = [], []
-        for i in picks:
-            episode_id, start = dataset.index[i]
-            if episode_id not in cache:
-                episode = source.read_episode(split, episode_id)
-                names = list(episode.metadata["body_names"])
-                for name in (body, effector):
-                    if name not in names:
-                        raise SystemExit(f"no body {name!r} in {data}; bodies: {names}")
-                lookup = np.zeros(len(names) + 1, dtype=np.int8)  # segmentation -1 (no body) -> the last entry
-                lookup[names.index(effector)], lookup[names.index(body)] = 1, 2
-                steps = np.linalg.norm(np.diff(episode.body_poses[:, names.index(body), :3, 3], axis=0), axis=1)
-                cache = {episode_id: (lookup[episode.segmentation], steps)}
-            segmentation, steps = cache[episode_id]
-            labels.append(torch.from_numpy(segmentation[start]).flatten())
-            moved_before.append(bool(start > 0 and steps[start - 1] > 1e-3))
-            counts["moving" if moved_before[-1] else "still"] += 1
-        points = prediction.points
-        label = torch.stack(labels)[points.batch_idx, points.pixel_idx]
-        moving = torch.tensor(moved_before)[points.batch_idx]
-        for code, name in ((1, effector), (2, body)):
-            for flag, state in ((False, "still"), (True, "moving")):
-                groups[f"{name}, {body} {state} before"].update(prediction.flow, target,
-                                                                 valid & (label == code) & (moving == flag))
-    summaries = {name: errors.summary() for name, errors in groups.items()}
+    names = source.read_episode(split, dataset.index[0][0]).metadata["body_names"]
+    for name in (effector, body):
+        if name not in names:
+            raise SystemExit(f"no body {name!r} in {data}; bodies: {list(names)}")
+    moved_before, steps = [], {}
+    for episode_id, start in dataset.index:
+        if episode_id not in steps:
+            poses = source.read_episode(split, episode_id).body_poses[:, list(names).index(body), :3, 3]
+            steps[episode_id] = np.linalg.norm(np.diff(poses, axis=0), axis=1)
+        moved_before.append(bool(start > 0 and steps[episode_id][start - 1] > 1e-3))
+    moved_before = torch.tensor(moved_before)
+    # codes 1, 2: the effector's and the body's pixels; 3, 4: the same after a step in which the body moved
+    codes = group_maps(source, split, dataset, {effector: (effector,), body: (body,)})
+    codes = torch.where(codes > 0, codes + 2 * moved_before[:, None, None].to(codes.dtype), codes)
+    groups = [f"{name}, {body} {state} before" for state in ("still", "moving") for name in (effector, body)]
+    batches = [dataset.collate([dataset[i] for i in range(begin, min(begin + batch_size, len(dataset)))])
+               for begin in range(0, len(dataset), batch_size)]
+    summaries = score(backbone, batches, codes, groups)
+    summaries.pop("all")
+    counts = {"moving": int(moved_before.sum()), "still": int((~moved_before).sum())}
     print(f"{model} on {data} ({split}): {counts['still']} transitions with the {body} still the step before, "
           f"{counts['moving']} with it moving")
     print("| moving points of | EPE / zero flow | zero flow's EPE (mm) |")

@@ -57,15 +57,17 @@ from pcflow.models import world_model_config  # noqa: E402
 GROUPS = {"pusher": ("effector", "robot0_", "gripper0_"), "blocks": ("block",)}
 
 
-def _group_maps(source, split: str, dataset: TransitionDataset) -> torch.Tensor:
-    """``(N, H, W)`` int8 per test transition: 1 = pusher pixel, 2 = block pixel, 0 = anything else."""
+def group_maps(source, split: str, dataset: TransitionDataset,
+               groups: dict[str, tuple[str, ...]] = GROUPS) -> torch.Tensor:
+    """``(N, H, W)`` int8 per transition of ``dataset``: ``k`` = a pixel of a body whose name starts with one
+    of the prefixes of the ``k``-th group (from 1), 0 = anything else."""
     maps, cache = [], {}
     for episode_id, start in dataset.index:
         if episode_id not in cache:
             episode = source.read_episode(split, episode_id)
             names = episode.metadata["body_names"]
             lookup = np.zeros(len(names) + 1, dtype=np.int8)  # index -1 (no body) -> the last entry, 0
-            for code, prefixes in enumerate(GROUPS.values(), start=1):
+            for code, prefixes in enumerate(groups.values(), start=1):
                 for body, name in enumerate(names):
                     if name.startswith(prefixes):
                         lookup[body] = code
@@ -75,10 +77,11 @@ def _group_maps(source, split: str, dataset: TransitionDataset) -> torch.Tensor:
 
 
 @torch.no_grad()
-def score(backbone, batches: list, groups: torch.Tensor) -> dict[str, dict[str, float]]:
-    """:class:`FlowErrors` summaries on all points and per group, over the fixed test batches."""
+def score(backbone, batches: list, groups: torch.Tensor, names=tuple(GROUPS)) -> dict[str, dict[str, float]]:
+    """:class:`FlowErrors` summaries on all points and per group (``names[k - 1]`` for code ``k`` of the
+    :func:`group_maps` ``groups``), over the fixed test batches."""
     backbone.eval()
-    errors = {"all": FlowErrors(), **{name: FlowErrors() for name in GROUPS}}
+    errors = {"all": FlowErrors(), **{name: FlowErrors() for name in names}}
     offset = 0
     for batch in batches:
         prediction = backbone.predict_transitions(batch)
@@ -87,7 +90,7 @@ def score(backbone, batches: list, groups: torch.Tensor) -> dict[str, dict[str, 
         points = prediction.points
         group = groups[offset:offset + batch.batch_size].flatten(1)[points.batch_idx, points.pixel_idx]
         errors["all"].update(prediction.flow, target, valid)
-        for code, name in enumerate(GROUPS, start=1):
+        for code, name in enumerate(names, start=1):
             errors[name].update(prediction.flow, target, valid & (group == code))
         offset += batch.batch_size
     backbone.train()
@@ -156,7 +159,7 @@ def main(
     source = open_source(data)
     train_set, test_set = (TransitionDataset(source, split, action_history) for split in ("train", "test"))
     test_set.index = test_set.index[:max_test_transitions]
-    groups = _group_maps(source, "test", test_set)
+    groups = group_maps(source, "test", test_set)
     test_batches = [test_set.collate([test_set[j] for j in range(i, min(i + 32, len(test_set)))])
                     for i in range(0, len(test_set), 32)]
     low, high = action_bounds(source, "train", action_normalization)
