@@ -32,6 +32,7 @@ from pcflow import RGBDFrame  # noqa: E402
 from pcflow.data.datasets import WindowDataset, open_source  # noqa: E402
 from pcflow.geometry.depth import carry_colors, geometric_next_depth  # noqa: E402
 from pcflow.jobs.evaluate import _copy_frame_metrics, _image_metrics, _moving_regions, rollout_windows  # noqa: E402
+from pcflow.models.world_model import _static_zeroed  # noqa: E402
 from pcflow.progress import progress_bar  # noqa: E402
 from pcflow.training.checkpoints import load_checkpoint_model  # noqa: E402
 
@@ -53,7 +54,7 @@ def warp_rollout(frame0: RGBDFrame, next_flow, steps: int, static_threshold_m: f
         points = frame.to_points()
         flow = next_flow(t, frame, points)
         if static_threshold_m is not None:
-            flow = torch.where(flow.norm(dim=-1, keepdim=True) > static_threshold_m, flow, torch.zeros_like(flow))
+            flow = _static_zeroed(flow, static_threshold_m)
         rgb = carry_colors(points, flow, frame.rgb, fill_radius)
         depth = geometric_next_depth(frame, points, flow, depth_fill_iterations)
         frame = RGBDFrame(rgb, depth, frame.intrinsics, frame.T_world_camera)
