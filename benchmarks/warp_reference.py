@@ -68,7 +68,7 @@ def _stage1_flows(backbone, actions: torch.Tensor, past_actions: torch.Tensor | 
     def next_flow(t, frame, points):
         # the k actions before step t, as a rollout's history holds them: the window's past ones, then its own
         history = None if past_actions is None else torch.cat([past_actions, actions[:, :t]], 1)[:, t:]
-        return backbone(frame, actions[:, t], frame.to_points(with_colors=False), past_actions=history).flow
+        return backbone(frame, actions[:, t], points, past_actions=history).flow
 
     return next_flow
 
