@@ -36,7 +36,7 @@ from torch import nn
 
 from pcflow._checks import check_int, check_tensor
 from pcflow.data.actions import check_action_bounds, network_actions, require_past_actions
-from pcflow.data.batch import TransitionBatch
+from pcflow.data.batch import TransitionBatch, require_previous_flow
 from pcflow.errors import CheckpointError, file_message
 from pcflow.geometry.frames import RGBDFrame
 from pcflow.geometry.points import PointCloud
@@ -113,6 +113,12 @@ class BackboneConfig:
             ``[0, rgb_noise_max]`` per sample (RGB in ``[0, 1]``, clamped), so that stage 1 does not
             depend on colours as clean as the true frames' (a rollout feeds it stage 2's). It draws
             from torch's global generator, which a training run seeds and checkpoints.
+        use_previous_flow: also read the previous step's flow on frame t's pixels (``previous_flow``, 3
+            more input channels, in the config's flow units): what a body that keeps moving after a push
+            (the drawer coasting on its damper) carries from one step into the next, which one frame does
+            not show. Datasets load it with ``previous_flow=True``
+            (:func:`~pcflow.data.datasets.carried_flows`); rollouts carry the predicted flow along
+            (:func:`~pcflow.geometry.depth.carry_flow`).
     """
 
     #: the registered name (set by :func:`register_backbone`).
@@ -129,6 +135,7 @@ class BackboneConfig:
     action_history: int = 0
     use_rgb: bool = True
     rgb_noise_max: float = 0.0
+    use_previous_flow: bool = False
 
     def __post_init__(self) -> None:
         self.action_dim = check_int("action_dim", self.action_dim)
@@ -169,13 +176,15 @@ class FlowBackbone(nn.Module):
         super().__init__()
         self.config = config
 
-    def predict_scaled(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud) -> torch.Tensor:
+    def predict_scaled(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud,
+                       previous_flow: torch.Tensor | None) -> torch.Tensor:
         """``(P, 3)`` flow x ``flow_scale`` for ``points`` (already checked against ``frame``); ``actions``
-        ``(B, config.action_input_dim)`` as the network sees them (:func:`~pcflow.data.actions.network_actions`)."""
+        ``(B, config.action_input_dim)`` as the network sees them (:func:`~pcflow.data.actions.network_actions`);
+        ``previous_flow`` ``(B, 3, H, W)`` x ``flow_scale`` when ``config.use_previous_flow``, else None."""
         raise NotImplementedError
 
     def forward(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud | None = None,
-                past_actions: torch.Tensor | None = None) -> FlowPrediction:
+                past_actions: torch.Tensor | None = None, previous_flow: torch.Tensor | None = None) -> FlowPrediction:
         """Predict per-point flow.
 
         Args:
@@ -186,6 +195,8 @@ class FlowBackbone(nn.Module):
                 pixels (in any order within each cloud) is fine.
             past_actions: ``(B, k, A)`` the ``k = config.action_history`` actions before
                 ``actions``, oldest first, robot units (None: zeros, at rest); ignored when k = 0.
+            previous_flow: ``(B, 3, H, W)`` metres, the previous step's flow on frame t's pixels
+                (None: zeros, nothing moving); ignored unless ``config.use_previous_flow``.
 
         Returns:
             a :class:`FlowPrediction`, flow in metres.
@@ -195,10 +206,20 @@ class FlowBackbone(nn.Module):
             frame = self._noised_colours(frame)
         actions = network_actions(actions, past_actions, self.config.action_history, self.config.action_low,
                                   self.config.action_high)
-        flow = self.predict_scaled(frame, actions, points) / self.config.flow_scale
+        flow = self.predict_scaled(frame, actions, points, self._previous_flow(frame, previous_flow))
+        flow = flow / self.config.flow_scale
         points = points.with_attributes(flow=flow)
         image, mask = points.splat("flow")
         return FlowPrediction(points=points, image=image, mask=mask)
+
+    def _previous_flow(self, frame: RGBDFrame, previous_flow: torch.Tensor | None) -> torch.Tensor | None:
+        """The network's previous-flow input, ``(B, 3, H, W)`` in scaled units (None without the option)."""
+        if not self.config.use_previous_flow:
+            return None
+        if previous_flow is None:
+            return frame.depth.new_zeros(frame.batch_size, 3, frame.height, frame.width)
+        check_tensor("previous_flow", previous_flow, (frame.batch_size, 3, frame.height, frame.width), floating=True)
+        return previous_flow.to(frame.depth) * self.config.flow_scale
 
     def _noised_colours(self, frame: RGBDFrame) -> RGBDFrame:
         """``frame`` with :attr:`BackboneConfig.rgb_noise_max`'s colour noise (a level per sample)."""
@@ -208,10 +229,13 @@ class FlowBackbone(nn.Module):
         return dataclasses.replace(frame, rgb=noised)
 
     def predict_transitions(self, batch: TransitionBatch, points: PointCloud | None = None) -> FlowPrediction:
-        """:meth:`forward` on a batch's frame, actions and ``past_actions``; a backbone with an action
-        history refuses a batch loaded without one (zeros would silently stand in for every history)."""
+        """:meth:`forward` on a batch's frame, actions, ``past_actions`` and ``previous_flow``; a backbone
+        with an action history or ``use_previous_flow`` refuses a batch loaded without it (zeros would
+        silently stand in for every one)."""
         require_past_actions(batch.past_actions, self.config.action_history, "backbone")
-        return self(batch.frame, batch.actions, points, past_actions=batch.past_actions)
+        require_previous_flow(batch.previous_flow, self.config.use_previous_flow, "backbone")
+        return self(batch.frame, batch.actions, points, past_actions=batch.past_actions,
+                    previous_flow=batch.previous_flow)
 
     def check_inputs(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud | None) -> PointCloud:
         """Raise ``ValueError`` on inputs that do not fit together; return the cloud to use."""

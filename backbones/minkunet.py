@@ -191,7 +191,8 @@ class MinkUNet34BFlow(FlowBackbone):
             return ME.MinkowskiConvolutionTranspose(cin, cout, kernel_size=2, stride=2, dimension=3)
 
         relu = ME.MinkowskiReLU()
-        self.stem = ConvNormReLU(conv(6 if config.use_rgb else 3, init, 5), init, E, eps, relu)
+        features = 3 * (1 + config.use_rgb + config.use_previous_flow)
+        self.stem = ConvNormReLU(conv(features, init, 5), init, E, eps, relu)
         # Encoder: tensor strides 2, 4, 8, 16; each stride-2 conv keeps the width of its input.
         encoder_in = [init, P[0], P[1], P[2]]
         self.down = nn.ModuleList(ConvNormReLU(conv(c, c, 2, 2), c, E, eps, relu) for c in encoder_in)
@@ -213,25 +214,28 @@ class MinkUNet34BFlow(FlowBackbone):
             if isinstance(module, (ME.MinkowskiConvolution, ME.MinkowskiConvolutionTranspose)):
                 nn.init.kaiming_normal_(module.kernel, mode="fan_out", nonlinearity="relu")
 
-    def sparse_input(self, frame: RGBDFrame, points: PointCloud):
+    def sparse_input(self, frame: RGBDFrame, points: PointCloud, previous_flow: torch.Tensor | None = None):
         """The voxelised cloud as a ``ME.SparseTensor`` (features: per-voxel mean xyz, + RGB when
-        ``use_rgb``) and its :class:`~pcflow.geometry.points.Voxelization`."""
+        ``use_rgb``, + the scaled previous flow when given) and its
+        :class:`~pcflow.geometry.points.Voxelization`."""
         ME = import_minkowski()
-        features = points.positions
+        features = [points.positions]
         if self.config.use_rgb:
-            colors = points.sample_image(frame.rgb)
-            features = torch.cat([features, colors * 2 - 1], dim=1)
-        features = features.float()
+            features.append(points.sample_image(frame.rgb) * 2 - 1)
+        if previous_flow is not None:
+            features.append(points.sample_image(previous_flow))
+        features = torch.cat(features, dim=1).float()
         voxels = points.voxelize(self.config.voxel_size)
         sparse = ME.SparseTensor(features=voxels.mean(features), coordinates=voxels.coords,
                                  minkowski_algorithm=ME.MinkowskiAlgorithm.SPEED_OPTIMIZED, device=features.device)
         return sparse, voxels
 
-    def predict_scaled(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud) -> torch.Tensor:
+    def predict_scaled(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud,
+                       previous_flow: torch.Tensor | None) -> torch.Tensor:
         ME = import_minkowski()
         if points.num_points == 0:
             raise ValueError("the point cloud is empty")
-        sparse, voxels = self.sparse_input(frame, points)
+        sparse, voxels = self.sparse_input(frame, points, previous_flow)
         emb = self.action_mlp(actions.float())
         x = self.stem(sparse, emb)
         skips = [x]

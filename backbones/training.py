@@ -9,7 +9,7 @@ import torch
 from backbones.base import FlowBackbone, FlowPrediction, point_errors
 from pcflow.data.batch import TransitionBatch
 from pcflow.data.datasets import WindowBatch
-from pcflow.geometry.depth import carry_colors, geometric_next_depth
+from pcflow.geometry.depth import carry_colors, carry_flow, geometric_next_depth
 from pcflow.geometry.frames import RGBDFrame
 from pcflow.metrics import FlowErrors
 from pcflow.optim import optimise
@@ -98,7 +98,9 @@ def own_rollout(backbone: FlowBackbone, windows: WindowBatch, last_step: int
     Each next frame is the current one's points moved by the predicted flow, as a world model's rollout
     moves them with ``carry_stage1_colors``: the depth z-buffered and hole-filled
     (:func:`~pcflow.geometry.depth.geometric_next_depth`), the colours carried with the points
-    (:func:`~pcflow.geometry.depth.carry_colors`). Where no point lands, the true next frame's colours
+    (:func:`~pcflow.geometry.depth.carry_colors`), and, for windows loaded with ``previous_flow``, the
+    predicted flow too (:func:`~pcflow.geometry.depth.carry_flow`: the next step's previous flow; the first
+    step reads the true one). Where no point lands, the true next frame's colours
     stand in for what stage 2 would paint there. Each transition's target is the ground-truth flow of its
     step at each pixel, where it is known and the rolled-out frame has depth. The rollout runs without
     gradients, with the backbone's weights and mode of that moment.
@@ -108,10 +110,11 @@ def own_rollout(backbone: FlowBackbone, windows: WindowBatch, last_step: int
                          f"got {last_step}")
     windows = windows.to(next(backbone.parameters()).device)
     frame, steps, predictions = windows.frame(0), [], []
+    previous_flow = windows.transition(0).previous_flow
     for t in range(last_step + 1):
         true = windows.transition(t)
         steps.append(TransitionBatch(frame, true.actions, true.flow, true.flow_valid & (frame.depth > 0),
-                                     true.next_frame, true.past_actions))
+                                     true.next_frame, true.past_actions, previous_flow))
         if t < last_step:
             points = frame.to_points()  # one unprojection serves the backbone, the colours and the depth
             with torch.no_grad():  # the rollout makes inputs; no gradient runs back through it
@@ -120,6 +123,8 @@ def own_rollout(backbone: FlowBackbone, windows: WindowBatch, last_step: int
             frame = RGBDFrame(carry_colors(points, prediction.flow, windows.rgb[:, t + 1]),
                               geometric_next_depth(frame, points, prediction.flow),
                               frame.intrinsics, frame.T_world_camera)
+            if previous_flow is not None:
+                previous_flow = carry_flow(points, prediction.flow)
     return steps, predictions
 
 

@@ -151,7 +151,7 @@ class UNet2DFlow(FlowBackbone):
         c, E, g = config.base_channels, config.action_embed_dim, config.norm_groups
         widths = [c * m for m in LEVEL_MULTIPLIERS]
         self.action_mlp = nn.Sequential(nn.Linear(config.action_input_dim, E), nn.SiLU(), nn.Linear(E, E))
-        in_channels = 1 + (3 if config.use_rgb else 0) + (3 if config.use_xyz else 0)
+        in_channels = 1 + 3 * (config.use_rgb + config.use_xyz + config.use_previous_flow)
         self.down = nn.ModuleList()
         for w in widths:
             self.down.append(ResidualBlock(in_channels, w, E, g))
@@ -166,19 +166,22 @@ class UNet2DFlow(FlowBackbone):
                     widths[level], E, config.attention_tokens, config.attention_head_dim, g)
         self.head = nn.Conv2d(widths[0], 3, 1)
 
-    def network_input(self, frame: RGBDFrame) -> torch.Tensor:
-        """``(B, C, H, W)``: RGB in [-1, 1] (``use_rgb``), depth in metres (0 = invalid), xyz (``use_xyz``);
-        ``C`` is 1 to 7."""
+    def network_input(self, frame: RGBDFrame, previous_flow: torch.Tensor | None = None) -> torch.Tensor:
+        """``(B, C, H, W)``: RGB in [-1, 1] (``use_rgb``), depth in metres (0 = invalid), xyz (``use_xyz``),
+        the scaled previous flow (``use_previous_flow``); ``C`` is 1 to 10."""
         parts = ([frame.rgb * 2 - 1] if self.config.use_rgb else []) + [frame.depth]
         if self.config.use_xyz:
             B, H, W = frame.batch_size, frame.height, frame.width
             rays = torch.stack([pixel_rays(frame.camera(i), frame.device, frame.depth.dtype) for i in range(B)])
             parts.append(rays.transpose(1, 2).reshape(B, 3, H, W) * frame.depth)
+        if previous_flow is not None:
+            parts.append(previous_flow)
         return torch.cat(parts, dim=1)
 
-    def dense_scaled(self, frame: RGBDFrame, actions: torch.Tensor) -> torch.Tensor:
-        """``(B, 3, H, W)`` flow x ``flow_scale`` at every pixel."""
-        x = self.network_input(frame)
+    def dense_scaled(self, frame: RGBDFrame, actions: torch.Tensor,
+                     previous_flow: torch.Tensor | None = None) -> torch.Tensor:
+        """``(B, 3, H, W)`` flow x ``flow_scale`` at every pixel (``previous_flow`` as :meth:`predict_scaled`)."""
+        x = self.network_input(frame, previous_flow)
         H, W = x.shape[-2:]
         x = F.pad(x, (0, -W % 16, 0, -H % 16))
         emb = self.action_mlp(actions.to(x))
@@ -194,6 +197,7 @@ class UNet2DFlow(FlowBackbone):
             x = self.up_blocks[level](torch.cat([self.up[level](x), skips[level]], dim=1), emb)
         return self.head(x)[..., :H, :W]
 
-    def predict_scaled(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud) -> torch.Tensor:
-        return points.sample_image(self.dense_scaled(frame, actions))
+    def predict_scaled(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud,
+                       previous_flow: torch.Tensor | None) -> torch.Tensor:
+        return points.sample_image(self.dense_scaled(frame, actions, previous_flow))
 

@@ -56,7 +56,8 @@ def main(model: Path, data: Path = Path("data/drawer64"), split: str = "test", b
     if backbone is None:
         raise SystemExit(f"{model} has no stage 1 (the vanilla world model predicts no flow)")
     source = open_source(data)
-    dataset = TransitionDataset(source, split, action_history=backbone.config.action_history)
+    dataset = TransitionDataset(source, split, action_history=backbone.config.action_history,
+                                previous_flow=backbone.config.use_previous_flow)
     if len(dataset) == 0:
         raise SystemExit(f"{data} has no {split} transitions")
     names = source.read_episode(split, dataset.index[0][0]).metadata["body_names"]

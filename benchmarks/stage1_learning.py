@@ -115,6 +115,7 @@ def main(
     use_xyz: bool = False,
     base_channels: int | None = None,
     action_history: int = 0,
+    previous_flow: bool = False,
     unroll: int = 1,
     rollout_window: int = 15,
     eval_every: int = 250,
@@ -138,6 +139,8 @@ def main(
         base_channels: the U-Net's first width (None: the ``small`` world model's, 16).
         action_history: also feed the backbone this many earlier actions of the episode
             (see :mod:`pcflow.data.actions`).
+        previous_flow: also feed the backbone the previous step's flow (``use_previous_flow``: the
+            ground truth on true frames, its own carried flow in its rollouts).
         unroll: train on the model's own rollouts of up to this many steps (1: the true frames).
         rollout_window: also score stage 1 rolled out alone over test windows of this many steps (0: not).
         eval_every: steps between scores on the test transitions.
@@ -157,7 +160,8 @@ def main(
         collect(CollectConfig(out=data, task=task, episodes=episodes, steps=episode_steps, seed=0,
                               workers=collect_workers, image_size=image_size, split_fractions=(0.8, 0.1, 0.1)))
     source = open_source(data)
-    train_set, test_set = (TransitionDataset(source, split, action_history) for split in ("train", "test"))
+    loads = {"action_history": action_history, "previous_flow": previous_flow}
+    train_set, test_set = (TransitionDataset(source, split, **loads) for split in ("train", "test"))
     test_set.index = test_set.index[:max_test_transitions]
     groups = group_maps(source, "test", test_set)
     test_batches = [test_set.collate([test_set[j] for j in range(i, min(i + 32, len(test_set)))])
@@ -169,15 +173,14 @@ def main(
     torch.manual_seed(seed)
     backbone = make_backbone(stage1.backbone, stage1.backbone_preset, action_dim=int(train_set[0].actions.shape[-1]),
                              action_low=low, action_high=high, loss=loss, use_rgb=use_rgb, use_xyz=use_xyz,
-                             action_history=action_history, **options)
+                             action_history=action_history, use_previous_flow=previous_flow, **options)
     rolled_out = rollout_window > 0
     if rolled_out:
-        windows = WindowDataset(source, "test", length=rollout_window, stride=rollout_window,
-                                action_history=action_history)
+        windows = WindowDataset(source, "test", length=rollout_window, stride=rollout_window, **loads)
         test_windows = [windows.collate([windows[j] for j in range(i, min(i + 8, len(windows)))])
                         for i in range(0, len(windows), 8)]
     if unroll > 1:
-        train_windows = WindowDataset(source, "train", length=unroll, stride=1, action_history=action_history)
+        train_windows = WindowDataset(source, "train", length=unroll, stride=1, **loads)
         window_loader = DataLoader(train_windows, batch_size=batch_size, shuffle=True, drop_last=True,
                                    collate_fn=train_windows.collate, generator=torch.Generator().manual_seed(seed))
         # every epoch reshuffled, for as many steps as the run takes
@@ -188,7 +191,8 @@ def main(
                             collate_fn=train_set.collate, generator=torch.Generator().manual_seed(seed))
     print(f"stage 1 on {data}: {len(train_set)} train / {len(test_set)} test transitions, {steps} steps x batch "
           f"{batch_size}, lr {lr:g} (warm-up {warmup_steps}, {lr_decay}), loss {loss}, actions {action_normalization}, "
-          f"use_rgb {use_rgb}, use_xyz {use_xyz}, action history {action_history}, unroll {unroll}, "
+          f"use_rgb {use_rgb}, use_xyz {use_xyz}, action history {action_history}, previous flow {previous_flow}, "
+          f"unroll {unroll}, "
           f"{backbone.num_parameters() / 1e6:.2f} M parameters, seed {seed}")
     rollout_column = f" {rollout_window}-step rollout / zero |" if rolled_out else ""
     print(f"| step | s | moving EPE mm (all) | / zero | pusher / zero | blocks / zero | static EPE mm |{rollout_column}")
@@ -218,7 +222,8 @@ def main(
                           "warmup_steps": warmup_steps, "lr_decay": lr_decay, "loss": loss,
                           "action_normalization": action_normalization,
                           "use_rgb": use_rgb, "use_xyz": use_xyz, "base_channels": options["base_channels"],
-                          "action_history": action_history, "unroll": unroll, "rollout_window": rollout_window,
+                          "action_history": action_history, "previous_flow": previous_flow, "unroll": unroll,
+                          "rollout_window": rollout_window,
                           "seed": seed,
                           "zero_flow_epe_moving_mm": 1e3 * final["all_zero_flow_epe_moving_m"]},
               "curve": curve}

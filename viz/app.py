@@ -32,7 +32,7 @@ import torch
 from pcflow._checks import check_int
 from pcflow._optional import require
 from pcflow.data.actions import previous_actions
-from pcflow.data.datasets import open_source
+from pcflow.data.datasets import carried_flows, open_source
 from pcflow.data.episode import Episode
 from pcflow.data.store import SPLITS
 from pcflow.geometry.frames import RGBDFrame
@@ -306,7 +306,8 @@ class TrainingView(FlowViewer):
         sample = batch.frame[0].to("cpu")
         prediction = model.predict(batch.frame[0], batch.actions[:1], seed=self.seed,
                                    num_inference_steps=self.num_inference_steps,
-                                   past_actions=None if batch.past_actions is None else batch.past_actions[:1])
+                                   past_actions=None if batch.past_actions is None else batch.past_actions[:1],
+                                   previous_flow=None if batch.previous_flow is None else batch.previous_flow[:1])
         shown = flow_frame_from_rgbd(sample, gt_flow=batch.flow[:1].cpu(), pred_flow=prediction.flow.cpu(),
                                      flow_valid=batch.flow_valid[:1].cpu())
         self.update(shown)
@@ -331,8 +332,13 @@ def world_model_predictor(model, seed: int = 0, num_inference_steps: int | None 
                                          T_world_camera=episode.T_world_camera[t])
             actions = torch.from_numpy(episode.actions[t : t + 1])
             past = torch.from_numpy(previous_actions(episode.actions, t, model.config.action_history))[None]
+            previous_flow = None
+            if model.reads_previous_flow and t > 0:
+                previous_flow = torch.from_numpy(carried_flows(
+                    episode.depth[t - 1:t + 1], episode.flow[t - 1:t], episode.flow_valid[t - 1:t], episode.intrinsics,
+                    episode.T_world_camera[t - 1:t + 1])).permute(0, 3, 1, 2)
             next_rgb, flow, _ = model.predict(frame, actions, seed=seed + t, num_inference_steps=num_inference_steps,
-                                              past_actions=past)
+                                              past_actions=past, previous_flow=previous_flow)
             if len(cache) > 256:  # bound the memory of a long browsing session
                 cache.clear()
             cache[key] = StepPrediction(

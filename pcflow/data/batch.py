@@ -9,7 +9,7 @@ import torch
 from pcflow._checks import check_tensor
 from pcflow.geometry.frames import RGBDFrame
 
-__all__ = ["TransitionBatch"]
+__all__ = ["TransitionBatch", "require_previous_flow"]
 
 
 @dataclass
@@ -25,6 +25,9 @@ class TransitionBatch:
         next_frame: frame t+1.
         past_actions: ``(B, k, A)`` the ``k`` actions before ``actions``, oldest first (zeros before an
             episode's start), for models with an action history; None: not loaded.
+        previous_flow: ``(B, 3, H, W)`` metres, the previous step's flow on frame t's pixels (zeros at an
+            episode's start; :func:`~pcflow.data.datasets.carried_flows`), for a stage 1 with
+            ``use_previous_flow``; None: not loaded.
     """
 
     frame: RGBDFrame
@@ -33,6 +36,7 @@ class TransitionBatch:
     flow_valid: torch.Tensor
     next_frame: RGBDFrame
     past_actions: torch.Tensor | None = None
+    previous_flow: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         B, H, W = self.frame.batch_size, self.frame.height, self.frame.width
@@ -40,6 +44,8 @@ class TransitionBatch:
         if self.past_actions is not None:
             check_tensor("past_actions", self.past_actions, (B, None, self.actions.shape[1]), floating=True)
         check_tensor("flow", self.flow, (B, 3, H, W), floating=True)
+        if self.previous_flow is not None:
+            check_tensor("previous_flow", self.previous_flow, (B, 3, H, W), floating=True)
         check_tensor("flow_valid", self.flow_valid, (B, 1, H, W), dtypes=(torch.bool,))
         if (self.next_frame.batch_size, self.next_frame.height, self.next_frame.width) != (B, H, W):
             raise ValueError("next_frame must have the batch size and image size of frame")
@@ -53,10 +59,19 @@ class TransitionBatch:
         if isinstance(index, int):
             index = slice(index, index + 1 if index != -1 else None)
         return TransitionBatch(self.frame[index], self.actions[index], self.flow[index], self.flow_valid[index],
-                               self.next_frame[index],
-                               None if self.past_actions is None else self.past_actions[index])
+                               self.next_frame[index], *(None if extra is None else extra[index]
+                                                         for extra in (self.past_actions, self.previous_flow)))
 
     def to(self, device) -> TransitionBatch:
         return TransitionBatch(self.frame.to(device), self.actions.to(device), self.flow.to(device),
                                self.flow_valid.to(device), self.next_frame.to(device),
-                               None if self.past_actions is None else self.past_actions.to(device))
+                               *(None if extra is None else extra.to(device)
+                                 for extra in (self.past_actions, self.previous_flow)))
+
+
+def require_previous_flow(previous_flow: torch.Tensor | None, use_previous_flow: bool, who: str) -> None:
+    """Refuse a training batch without ``previous_flow`` for a network that reads it (zeros would silently
+    stand in for every previous step's motion). ``who`` names the network in the message."""
+    if use_previous_flow and previous_flow is None:
+        raise ValueError(f"this {who} reads the previous step's flow, but the batch has no previous_flow: load "
+                         "the data with TransitionDataset(..., previous_flow=True) (or WindowDataset)")

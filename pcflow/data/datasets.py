@@ -33,10 +33,11 @@ from pcflow.data.paper import PaperFormat, is_paper_format
 from pcflow.data.store import SPLITS, EpisodeStore, EpisodeStoreError, is_store
 from pcflow.data.window import EpisodeSource, Window
 from pcflow.geometry.camera import CameraIntrinsics
+from pcflow.geometry.depth import carry_flow
 from pcflow.geometry.frames import RGBDFrame
 
-__all__ = ["WindowDataset", "TransitionDataset", "WindowBatch", "collate_windows", "collate_transitions",
-           "open_source"]
+__all__ = ["WindowDataset", "TransitionDataset", "WindowBatch", "carried_flows", "collate_windows",
+           "collate_transitions", "open_source"]
 
 
 def open_source(path: str | Path, **paper_kwargs) -> EpisodeSource:
@@ -67,6 +68,8 @@ class WindowBatch:
         intrinsics: one camera, or a tuple of ``B``.
         episode_ids, starts: where each window comes from.
         past_actions: ``(B, k, A)`` the ``k`` actions before each window, oldest first, or None.
+        previous_flow: ``(B, L, 3, H, W)`` metres, each step's previous ground-truth flow on its first
+            frame's pixels (:func:`carried_flows`), or None.
     """
 
     rgb: torch.Tensor
@@ -79,6 +82,7 @@ class WindowBatch:
     episode_ids: list[str]
     starts: list[int]
     past_actions: torch.Tensor | None = None
+    previous_flow: torch.Tensor | None = None
 
     @property
     def length(self) -> int:
@@ -118,7 +122,8 @@ class WindowBatch:
             k = self.past_actions.shape[1]
             past = torch.cat([self.past_actions, self.actions[:, :step]], dim=1)[:, -k:] if k else self.past_actions
         return TransitionBatch(self.frame(step), self.actions[:, step], self.flow[:, step],
-                               self.flow_valid[:, step], self.frame(step + 1), past)
+                               self.flow_valid[:, step], self.frame(step + 1), past,
+                               None if self.previous_flow is None else self.previous_flow[:, step])
 
 
 def collate_windows(windows: list[Window]) -> WindowBatch:
@@ -139,7 +144,9 @@ def collate_windows(windows: list[Window]) -> WindowBatch:
                        flow_valid=stack("flow_valid")[:, :, None], actions=stack("actions"),
                        T_world_camera=stack("T_world_camera").float(), intrinsics=intrinsics,
                        episode_ids=[w.episode_id for w in windows], starts=[w.start for w in windows],
-                       past_actions=None if any(w.past_actions is None for w in windows) else stack("past_actions"))
+                       past_actions=None if any(w.past_actions is None for w in windows) else stack("past_actions"),
+                       previous_flow=None if any(w.previous_flow is None for w in windows)
+                       else stack("previous_flow").permute(0, 1, 4, 2, 3))
 
 
 def collate_transitions(windows: list[Window]) -> TransitionBatch:
@@ -147,6 +154,41 @@ def collate_transitions(windows: list[Window]) -> TransitionBatch:
     if any(w.length != 1 for w in windows):
         raise ValueError("collate_transitions needs windows of length 1; use collate_windows")
     return collate_windows(windows).transition(0)
+
+
+def carried_flows(depth: np.ndarray, flow: np.ndarray, flow_valid: np.ndarray, intrinsics: CameraIntrinsics,
+                  T_world_camera: np.ndarray) -> np.ndarray:
+    """Each transition's ground-truth flow carried onto the pixels of the frame it leads to
+    (:func:`~pcflow.geometry.depth.carry_flow`; zero where it is not known): entry ``j`` is the previous
+    step's motion as frame ``j + 1`` sees it.
+
+    Args:
+        depth: ``(L+1, H, W)`` metres; flow: ``(L, H, W, 3)`` metres, camera frame of each step's first
+            frame; flow_valid: ``(L, H, W)`` bool; T_world_camera: ``(L+1, 4, 4)`` (as a :class:`Window`'s).
+
+    Returns:
+        ``(L, H, W, 3)`` float32 metres.
+
+    Raises ``ValueError`` for a camera that moves between the frames (the carried vectors would need a
+    rotation into the next camera, which no rollout does).
+    """
+    moved = ~np.isclose(T_world_camera[1:], T_world_camera[:-1], atol=1e-6).all(axis=(1, 2))
+    if moved.any():
+        raise ValueError(f"the camera moves between frames {int(moved.argmax())} and {int(moved.argmax()) + 1}: "
+                         "the previous step's flow is only carried for a static camera")
+    frames = torch.from_numpy(np.ascontiguousarray(depth[:-1], dtype=np.float32))[:, None]
+    frame = RGBDFrame(frames.new_zeros(frames.shape[0], 3, *frames.shape[2:]), frames, intrinsics,
+                      check_depth_range=False)
+    points = frame.to_points(with_colors=False)
+    known = torch.from_numpy(np.asarray(flow * flow_valid[..., None], dtype=np.float32)).permute(0, 3, 1, 2)
+    return carry_flow(points, points.sample_image(known)).permute(0, 2, 3, 1).numpy()
+
+
+def _carried_flows(window: Window) -> np.ndarray:
+    try:
+        return carried_flows(window.depth, window.flow, window.flow_valid, window.intrinsics, window.T_world_camera)
+    except ValueError as e:
+        raise ValueError(f"episode {window.episode_id} from step {window.start}: {e}") from e
 
 
 class WindowDataset(Dataset):
@@ -161,6 +203,9 @@ class WindowDataset(Dataset):
             windows, as the paper's rollouts; 1 for every start).
         action_history: ``k`` > 0 also loads the ``k`` actions before each window
             (``Window.past_actions``; see :mod:`pcflow.data.actions`).
+        previous_flow: also load each step's previous ground-truth flow on its frame's pixels
+            (``Window.previous_flow``, :func:`carried_flows`), for a stage 1 with ``use_previous_flow``;
+            a window then reads one frame more, the one before it.
 
     Episodes shorter than ``length`` contribute no windows. Items are
     :class:`~pcflow.data.window.Window` (numpy); batch them with
@@ -168,7 +213,7 @@ class WindowDataset(Dataset):
     """
 
     def __init__(self, source: EpisodeSource | str | Path, split: str, length: int, stride: int = 1,
-                 action_history: int = 0):
+                 action_history: int = 0, previous_flow: bool = False):
         action_history = check_int("action_history", action_history, minimum=0)
         if split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
@@ -178,6 +223,7 @@ class WindowDataset(Dataset):
             raise ValueError(f"stride must be >= 1, got {stride}")
         self.source = open_source(source) if isinstance(source, (str, Path)) else source
         self.split, self.length, self.stride, self.action_history = split, length, stride, action_history
+        self.previous_flow = bool(previous_flow)
         index = []
         for episode_id in self.source.episode_ids(split):
             steps = self.source.num_steps(split, episode_id)
@@ -189,11 +235,19 @@ class WindowDataset(Dataset):
 
     def __getitem__(self, i: int) -> Window:
         episode_id, start = self.index[i]
-        window = self.source.read_window(self.split, episode_id, start, self.length)
-        if not self.action_history:
-            return window
-        past = previous_actions(self.source.actions(self.split, episode_id), start, self.action_history)
-        return dataclasses.replace(window, past_actions=past)
+        extras = {}
+        if self.previous_flow and start > 0:
+            longer = self.source.read_window(self.split, episode_id, start - 1, self.length + 1)
+            window, extras["previous_flow"] = longer.without_first_step(), _carried_flows(longer)[:-1]
+        else:
+            window = self.source.read_window(self.split, episode_id, start, self.length)
+            if self.previous_flow:  # the episode's first frame: nothing moved before it
+                extras["previous_flow"] = np.concatenate([np.zeros_like(window.flow[:1]),
+                                                          _carried_flows(window)[:-1]])
+        if self.action_history:
+            extras["past_actions"] = previous_actions(self.source.actions(self.split, episode_id), start,
+                                                      self.action_history)
+        return dataclasses.replace(window, **extras) if extras else window
 
     @staticmethod
     def collate(windows: list[Window]) -> WindowBatch:
@@ -202,10 +256,13 @@ class WindowDataset(Dataset):
 
 class TransitionDataset(WindowDataset):
     """Every transition ``(t, t+1)`` of every episode of ``split``; :meth:`collate` gives a
-    :class:`~pcflow.data.batch.TransitionBatch` (with ``past_actions`` when ``action_history`` > 0)."""
+    :class:`~pcflow.data.batch.TransitionBatch` (with ``past_actions`` when ``action_history`` > 0, and
+    ``previous_flow`` when ``previous_flow``)."""
 
-    def __init__(self, source: EpisodeSource | str | Path, split: str, action_history: int = 0):
-        super().__init__(source, split, length=1, stride=1, action_history=action_history)
+    def __init__(self, source: EpisodeSource | str | Path, split: str, action_history: int = 0,
+                 previous_flow: bool = False):
+        super().__init__(source, split, length=1, stride=1, action_history=action_history,
+                         previous_flow=previous_flow)
 
     @staticmethod
     def collate(windows: list[Window]) -> TransitionBatch:

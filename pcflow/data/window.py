@@ -33,6 +33,9 @@ class Window:
         episode_id, start: where the window comes from.
         past_actions: ``(k, A)`` float32 the ``k`` actions before ``start``, oldest first, zeros before
             the episode's start (:func:`~pcflow.data.actions.previous_actions`); None when not asked for.
+        previous_flow: ``(L, H, W, 3)`` float32 metres: for each transition ``t``, the ground-truth flow of
+            transition ``t - 1`` carried onto frame ``t``'s pixels (:func:`~pcflow.data.datasets.carried_flows`; zeros before the
+            episode's start); None when not asked for.
     """
 
     rgb: np.ndarray
@@ -45,10 +48,20 @@ class Window:
     episode_id: str
     start: int
     past_actions: np.ndarray | None = None
+    previous_flow: np.ndarray | None = None
 
     @property
     def length(self) -> int:
         return self.actions.shape[0]
+
+    def without_first_step(self) -> Window:
+        """The window from its second frame on (``L - 1`` transitions); loaded extras are not kept."""
+        if self.length < 2:
+            raise ValueError("a window of one transition has no step after its first")
+        return Window(rgb=self.rgb[1:], depth=self.depth[1:], flow=self.flow[1:], flow_valid=self.flow_valid[1:],
+                      actions=self.actions[1:], T_world_camera=self.T_world_camera[1:], intrinsics=self.intrinsics,
+                      episode_id=self.episode_id, start=self.start + 1)
+
 
 
 class EpisodeSource(Protocol):

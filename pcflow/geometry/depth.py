@@ -38,7 +38,7 @@ from pcflow.geometry.frames import RGBDFrame
 from pcflow.geometry.points import PointCloud
 from pcflow.geometry.splat import fill_from_background, splat_zbuffer
 
-__all__ = ["carry_colors", "fill_depth_holes", "geometric_next_depth", "motion_footprint"]
+__all__ = ["carry_colors", "carry_flow", "fill_depth_holes", "geometric_next_depth", "motion_footprint"]
 
 
 def fill_depth_holes(depth: torch.Tensor, previous: torch.Tensor, iterations: int = 2) -> torch.Tensor:
@@ -86,16 +86,39 @@ def carry_colors(points: PointCloud, flow: torch.Tensor, fallback: torch.Tensor,
     """
     if "colors" not in points.attributes:
         raise ValueError("carry_colors needs a cloud with colors (RGBDFrame.to_points(with_colors=True))")
-    check_tensor("flow", flow, (points.num_points, 3), floating=True)
     check_tensor("fallback", fallback, (points.batch_size, 3, *points.image_size), floating=True)
+    return _carry(points, flow, points.attributes["colors"].to(fallback), fallback, fill_radius)
+
+
+def carry_flow(points: PointCloud, flow: torch.Tensor) -> torch.Tensor:
+    """A step's flow on the pixels of the frame it leads to, ``(B, 3, H, W)`` metres: the previous
+    step's motion as frame t+1 sees it (a stage 1 with ``use_previous_flow`` reads it).
+
+    Each point carries its own ``flow`` vector to where ``flow`` moves it, z-buffered as
+    :func:`geometric_next_depth` moves the points (a static camera, so the vector needs no rotation);
+    a pixel nothing lands on (what a moving body uncovers, a pixel without depth) gets zero: the
+    background behind a body is still.
+
+    Args:
+        points: frame t's cloud in its camera frame (``RGBDFrame.to_points()``).
+        flow: ``(P, 3)`` per-point flow, metres, camera frame of t.
+    """
+    return _carry(points, flow, flow, flow.new_zeros(points.batch_size, 3, *points.image_size), 0)
+
+
+def _carry(points: PointCloud, flow: torch.Tensor, values: torch.Tensor, fallback: torch.Tensor,
+           fill_radius: int) -> torch.Tensor:
+    """``values`` ``(P, C)`` of ``points`` moved by ``flow`` and z-buffered onto the next frame's pixels,
+    ``fallback`` ``(B, C, H, W)`` where nothing lands (see :func:`carry_colors`)."""
+    check_tensor("flow", flow, (points.num_points, 3), floating=True)
     fill_radius = check_int("fill_radius", fill_radius, minimum=0)
-    moved = _moved_in_front(points, flow)
-    colors, hit, depth = splat_zbuffer(moved.positions, moved.attributes["colors"].to(fallback), moved.batch_idx,
-                                       moved.batch_size, points.intrinsics)
+    moved = _moved_in_front(points.with_attributes(carried=values), flow)
+    carried, hit, depth = splat_zbuffer(moved.positions, moved.attributes["carried"], moved.batch_idx,
+                                        moved.batch_size, points.intrinsics)
     if fill_radius:
         _, left = points.splat(torch.ones_like(points.positions[:, :1]))
-        colors, _, hit = fill_from_background(colors, depth, hit, left, fill_radius)
-    return torch.where(hit, colors, fallback)
+        carried, _, hit = fill_from_background(carried, depth, hit, left, fill_radius)
+    return torch.where(hit, carried, fallback)
 
 
 def motion_footprint(points: PointCloud, flow: torch.Tensor, threshold_m: float, dilation: int = 2) -> torch.Tensor:

@@ -75,6 +75,8 @@ class AblationConfig:
         stage1_rgb, stage1_xyz: what stage 1 reads besides depth (``pcflow train --no-stage1-rgb``,
             ``--stage1-xyz``).
         stage1_rgb_noise: stage 1's colour-noise augmentation (``pcflow train --stage1-rgb-noise``).
+        stage1_previous_flow: stage 1 also reads the previous step's flow (``pcflow train
+            --stage1-previous-flow``; variants with a stage 1 only, the others train as usual).
         stage1_unroll: train a jointly trained stage 1 on its own rollouts of up to this many steps too
             (``pcflow train --stage1-unroll``; 1: teacher forcing, the paper). Variants without one train as usual.
         carry_stage1_colors: evaluate with stage 1 reading the colours carried along its own flow
@@ -120,6 +122,7 @@ class AblationConfig:
     stage1_rgb: bool = True
     stage1_xyz: bool = False
     stage1_rgb_noise: float = 0.0
+    stage1_previous_flow: bool = False
     stage1_unroll: int = 1
     carry_stage1_colors: bool = False
     time_budget_s: float = 0.0
@@ -212,6 +215,7 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
                                warmup_steps=config.warmup_steps, time_budget_s=config.time_budget_s,
                                action_history=config.action_history, stage1_rgb=config.stage1_rgb,
                                stage1_xyz=config.stage1_xyz, stage1_rgb_noise=config.stage1_rgb_noise,
+                               stage1_previous_flow=config.stage1_previous_flow and VARIANTS[variant].has_backbone,
                                stage1_unroll=config.stage1_unroll if VARIANTS[variant].joint else 1,
                                context_noise_max=config.context_noise_max,
                                context_noise_sample=config.context_noise_sample,
@@ -250,7 +254,8 @@ def _learning_curve(config: AblationConfig, seed: int):
     rows: list[dict[str, Any]] = []
     if not config.curve_points:
         return rows, None
-    held_out = TransitionDataset(config.data, "val", action_history=config.action_history)
+    held_out = TransitionDataset(config.data, "val", action_history=config.action_history,
+                                 previous_flow=config.stage1_previous_flow)
     if len(held_out) == 0:
         raise ValueError(f"{config.data} has no val transitions for the learning curves (set curve_points=0)")
     # spread over every val episode, not the first one or two
@@ -429,6 +434,7 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
              f"{'' if config.stage1_rgb else ', stage 1 without colours'}"
              f"{', stage 1 with the xyz map' if config.stage1_xyz else ''}"
              f"{f', stage 1 colour noise {config.stage1_rgb_noise:g}' if config.stage1_rgb_noise else ''}"
+             f"{', stage 1 reading the previous flow' if config.stage1_previous_flow else ''}"
              f"{f', stage 1 also trained on its {config.stage1_unroll}-step rollouts' if config.stage1_unroll > 1 else ''}"
              f"{', stage 1 reading carried colours in the rollouts' if carried else ''}"
              f"{', stage 2 reading the flow-warped frame' if config.warped_context else ''}"

@@ -156,17 +156,19 @@ def rollout_windows(model, windows, seed: int, num_inference_steps: int | None =
     """Roll a :class:`~pcflow.data.datasets.WindowBatch` out from its first frame only.
 
     The model sees frame 0 (RGB, depth, camera), the ``L`` actions (and the window's
-    ``past_actions``, for a model with an action history); frames
+    ``past_actions``, for a model with an action history, and the flow of the step before frame 0,
+    for a stage 1 that reads it); frames
     ``1 .. L`` are never passed, except that ``gtflow`` is given the
     ground-truth flows. Returns the :class:`~pcflow.models.Rollout`.
     """
     device = model.device
     flows = (windows.flow * windows.flow_valid).to(device) if model.spec.gt_flow else None
     past = None if windows.past_actions is None else windows.past_actions.to(device)
+    previous_flow = None if windows.previous_flow is None else windows.previous_flow[:, 0].to(device)
     return model.rollout(windows.frame(0).to(device), windows.actions.to(device), seed=seed, flows=flows,
                          num_inference_steps=num_inference_steps, scheduler=scheduler, reverse_flow=reverse_flow,
                          past_actions=past, copy_static_threshold_m=copy_static_threshold_m,
-                         carry_stage1_colors=carry_stage1_colors)
+                         carry_stage1_colors=carry_stage1_colors, previous_flow=previous_flow)
 
 
 def _format(value: float | None, fmt: str, spread: float | None = None) -> str:
@@ -305,7 +307,7 @@ def score_next_frame(model, batch, seed: int = 0, num_inference_steps: int | Non
     flow = batch.flow * batch.flow_valid if model.spec.gt_flow else None
     prediction = model.predict(batch.frame, batch.actions, seed=seed, flow=flow,
                                num_inference_steps=num_inference_steps, scheduler=scheduler,
-                               past_actions=batch.past_actions)
+                               past_actions=batch.past_actions, previous_flow=batch.previous_flow)
     valid = batch.flow_valid & (batch.frame.depth > 0)
     regions = moving_region(batch.frame.rgb, batch.next_frame.rgb, batch.flow, valid)[:, None]
     gt = batch.next_frame.rgb[:, None]
@@ -373,7 +375,7 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     if config.carry_stage1_colors and model.backbone is None:
         raise ValueError(f"--carry-stage1-colors needs a model with a stage 1; the {model.variant} model has none")
     dataset = WindowDataset(open_source(config.data), config.split, length=config.window, stride=config.window,
-                            action_history=model.config.action_history)
+                            action_history=model.config.action_history, previous_flow=model.reads_previous_flow)
     count = len(dataset) if not config.max_windows else min(config.max_windows, len(dataset))
     if count == 0:
         raise ValueError(f"no {config.split} episode of {config.data} has {config.window} steps: "

@@ -53,9 +53,8 @@ from pcflow.data.actions import check_action_bounds, network_actions, push_actio
 from pcflow.data.batch import TransitionBatch
 from pcflow.data.datasets import WindowBatch
 from pcflow.errors import CheckpointError, file_message
-from pcflow.geometry.depth import carry_colors, geometric_next_depth, motion_footprint
+from pcflow.geometry.depth import carry_colors, carry_flow, geometric_next_depth, motion_footprint
 from pcflow.geometry.frames import RGBDFrame
-from pcflow.geometry.points import PointCloud
 from pcflow.io import PRETRAINED_CONFIG, PRETRAINED_WEIGHTS, load_safetensors, read_pretrained, write_pretrained
 from pcflow.metrics import FlowErrors
 from pcflow.models.generator import SCHEDULERS, GeneratorConfig
@@ -408,12 +407,18 @@ class WorldModel(nn.Module):
             raise ValueError(f"the {self.variant} world model is fed ground-truth flow: pass flow= (B, 3, H, W)")
 
     # -------------------------------------------------------------- stage 1
-    def _stage1(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud, past_actions: torch.Tensor | None):
-        """Backbone prediction; no autograd graph for SepTrain's frozen stage 1."""
+    @property
+    def reads_previous_flow(self) -> bool:
+        """Whether stage 1 reads the previous step's flow (its ``use_previous_flow``)."""
+        return self.backbone is not None and self.backbone.config.use_previous_flow
+
+    def _stage1(self, batch: TransitionBatch):
+        """Backbone prediction on a batch; no autograd graph for SepTrain's frozen stage 1."""
+        points = batch.frame.to_points(with_colors=False)
         if self.frozen_stage1:
             with torch.no_grad():
-                return self.backbone(frame, actions, points, past_actions=past_actions)
-        return self.backbone(frame, actions, points, past_actions=past_actions)
+                return self.backbone.predict_transitions(batch, points)
+        return self.backbone.predict_transitions(batch, points)
 
     # ------------------------------------------------------------- training
     def training_step(self, batch: TransitionBatch | WindowBatch,
@@ -461,7 +466,7 @@ class WorldModel(nn.Module):
         require_past_actions(batch.past_actions, self.config.action_history, "world model")
         losses: dict[str, torch.Tensor] = {}
         if self.backbone is not None:
-            prediction = self._stage1(frame, batch.actions, frame.to_points(with_colors=False), batch.past_actions)
+            prediction = self._stage1(batch)
             flow = prediction.image
             losses["flow"] = self.backbone.loss(prediction, batch)
             losses.update(_moving_point_errors(prediction, batch, self.backbone.config.moving_threshold_m))
@@ -498,7 +503,8 @@ class WorldModel(nn.Module):
                 generator: torch.Generator | None = None, num_inference_steps: int | None = None,
                 scheduler: str | None = None, flow: torch.Tensor | None = None,
                 reverse_flow: bool = False, past_actions: torch.Tensor | None = None,
-                copy_static_threshold_m: float | None = None, stage1_rgb: torch.Tensor | None = None) -> Prediction:
+                copy_static_threshold_m: float | None = None, stage1_rgb: torch.Tensor | None = None,
+                previous_flow: torch.Tensor | None = None) -> Prediction:
         """Predict frame t+1 for ``actions`` ``(B, A)``.
 
         Args:
@@ -515,6 +521,8 @@ class WorldModel(nn.Module):
                 follows the forward flow.
             stage1_rgb: ``(B, 3, H, W)`` the colours stage 1 reads instead of ``frame.rgb`` (stage 2 reads
                 ``frame.rgb``), e.g. colours carried along a rollout (``carry_stage1_colors``).
+            previous_flow: ``(B, 3, H, W)`` metres, the previous step's flow on frame t's pixels, for a
+                stage 1 with ``use_previous_flow`` (None: zeros, nothing moving).
         """
         self._check(frame, actions, past_actions)
         self._flow_argument(frame, flow)
@@ -530,7 +538,7 @@ class WorldModel(nn.Module):
         try:
             return self._predict(frame, frame_for_stage1, actions.to(frame.rgb), past_actions, rng,
                                  num_inference_steps or self.config.num_inference_steps,
-                                 scheduler or self.config.scheduler, flow, reverse_flow, copy_static)
+                                 scheduler or self.config.scheduler, flow, reverse_flow, copy_static, previous_flow)
         finally:
             self.train(was_training)
 
@@ -553,14 +561,15 @@ class WorldModel(nn.Module):
         return check_positive("copy_static_threshold_m", threshold_m)
 
     def _predict(self, frame, frame_for_stage1, actions, past_actions, rng, steps, scheduler, flow, reverse_flow,
-                 copy_static_threshold_m) -> Prediction:
+                 copy_static_threshold_m, previous_flow) -> Prediction:
         B, H, W = frame.batch_size, frame.height, frame.width
         points = frame.to_points(with_colors=False)
         if flow is not None:
             flow_image = flow * frame.valid_mask
             point_flow = points.sample_image(flow)
         elif self.backbone is not None:
-            prediction = self.backbone(frame_for_stage1, actions, points, past_actions=past_actions)
+            prediction = self.backbone(frame_for_stage1, actions, points, past_actions=past_actions,
+                                       previous_flow=previous_flow)
             flow_image, point_flow = prediction.image, prediction.flow
         else:
             flow_image, point_flow = None, None
@@ -596,7 +605,8 @@ class WorldModel(nn.Module):
                 generator: torch.Generator | None = None, flows: torch.Tensor | None = None,
                 num_inference_steps: int | None = None, scheduler: str | None = None,
                 reverse_flow: bool = False, past_actions: torch.Tensor | None = None,
-                copy_static_threshold_m: float | None = None, carry_stage1_colors: bool | None = None) -> Rollout:
+                copy_static_threshold_m: float | None = None, carry_stage1_colors: bool | None = None,
+                previous_flow: torch.Tensor | None = None) -> Rollout:
         """Autoregressive rollout from one context frame for ``actions`` ``(B, T, A)``.
 
         Each predicted RGB and next depth become the next step's frame (same
@@ -605,7 +615,10 @@ class WorldModel(nn.Module):
         seed fixes the whole rollout. ``past_actions`` ``(B, k, A)``: the actions
         before ``actions[:, 0]`` (None: zeros); each step's action then joins the history.
         ``copy_static_threshold_m``: as :meth:`predict`, at every step. ``carry_stage1_colors``: override the
-        config's (None: the config's), see :class:`WorldModelConfig`.
+        config's (None: the config's), see :class:`WorldModelConfig`. ``previous_flow`` ``(B, 3, H, W)``: the
+        flow of the step before ``frame0`` on its pixels, for a stage 1 with ``use_previous_flow`` (None:
+        zeros); each step's predicted flow is then carried onto the next frame as the next one's
+        (:func:`~pcflow.geometry.depth.carry_flow`, static points held still as in the depth).
         """
         if not isinstance(frame0, RGBDFrame):
             raise ValueError(f"frame0 must be an RGBDFrame, got {type(frame0).__name__}")
@@ -623,18 +636,23 @@ class WorldModel(nn.Module):
             history = past_actions.to(actions)
         frame, rgb, out_flows, depths = frame0, [], [], []
         stage1_rgb = frame0.rgb if carry else None
+        carry_flows = self.reads_previous_flow and flows is None
         for t in range(T):
             step = self.predict(frame, actions[:, t], generator=rng, flow=None if flows is None else flows[:, t],
                                 num_inference_steps=num_inference_steps, scheduler=scheduler, reverse_flow=reverse_flow,
                                 past_actions=history, copy_static_threshold_m=copy_static_threshold_m,
-                                stage1_rgb=stage1_rgb)
+                                stage1_rgb=stage1_rgb, previous_flow=previous_flow)
             history = push_action(history, actions[:, t])
-            if carry:
-                points = RGBDFrame(stage1_rgb, frame.depth, frame.intrinsics, frame.T_world_camera).to_points()
+            if carry or carry_flows:
+                points = RGBDFrame(frame.rgb if stage1_rgb is None else stage1_rgb, frame.depth, frame.intrinsics,
+                                   frame.T_world_camera).to_points(with_colors=carry)
                 point_flow = points.sample_image(step.flow)
                 if copy_static is not None:
                     point_flow = _static_zeroed(point_flow, copy_static)
-                stage1_rgb = carry_colors(points, point_flow, step.next_rgb)
+                if carry:
+                    stage1_rgb = carry_colors(points, point_flow, step.next_rgb)
+                if carry_flows:
+                    previous_flow = carry_flow(points, point_flow)
             rgb.append(step.next_rgb)
             out_flows.append(step.flow)
             depths.append(step.next_depth)

@@ -17,10 +17,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from pcflow.geometry.depth import carry_flow
 from pcflow.geometry.frames import RGBDFrame
-from pcflow.sim import TASKS, body_poses
+from pcflow.sim import TASKS, body_poses, scene_flow
 
-__all__ = ["Goal", "Observation", "body_centroids", "goal_bodies", "goal_state", "render_goal", "to_rgbd"]
+__all__ = ["Goal", "Observation", "body_centroids", "goal_bodies", "goal_state", "observed_previous_flow",
+           "render_goal", "to_rgbd"]
 
 
 @dataclass(frozen=True)
@@ -32,11 +34,15 @@ class Observation:
         state: ``(S,)`` the simulator state; only the simulator oracle reads it.
         past_actions: ``(t, A)`` the actions executed so far in the episode, oldest first (None: none);
             models with an action history start their imagined sequences from them.
+        previous_flow: ``(H, W, 3)`` metres, the last executed step's motion on ``frame``'s pixels
+            (:func:`observed_previous_flow`; None: nothing moved); a stage 1 with ``use_previous_flow``
+            starts its imagined sequences from it.
     """
 
     frame: object
     state: np.ndarray
     past_actions: np.ndarray | None = None
+    previous_flow: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -66,6 +72,17 @@ class Goal:
     body_centroids: np.ndarray
     cloud: torch.Tensor
     push_offset: float | None = None
+
+
+def observed_previous_flow(previous_frame, frame) -> np.ndarray:
+    """``(H, W, 3)`` float32 metres: the motion between two consecutive renders (:class:`~pcflow.sim.SimFrame`,
+    one static camera) on the later one's pixels, the simulator's counterpart of a flow estimated from the
+    last two camera frames (:func:`~pcflow.sim.scene_flow` carried by :func:`~pcflow.geometry.depth.carry_flow`)."""
+    flow, valid = scene_flow(previous_frame, frame)
+    rgbd = to_rgbd(previous_frame)
+    points = rgbd.to_points(with_colors=False)
+    known = torch.from_numpy(flow * valid[..., None]).permute(2, 0, 1)[None].to(rgbd.depth)
+    return carry_flow(points, points.sample_image(known))[0].permute(1, 2, 0).numpy()
 
 
 def to_rgbd(frame) -> RGBDFrame:

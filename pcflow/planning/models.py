@@ -136,6 +136,14 @@ def _history(observation: Observation, action_history: int, action_dim: int, n: 
     return torch.from_numpy(past).to(device).expand(n, -1, -1)
 
 
+def _previous_flow(observation: Observation, frame: RGBDFrame, n: int) -> torch.Tensor:
+    """``(n, 3, H, W)`` the observed previous step's flow every imagined sequence starts from (zeros: none)."""
+    if observation.previous_flow is None:
+        return frame.depth.new_zeros(n, 3, frame.height, frame.width)
+    flow = torch.from_numpy(np.asarray(observation.previous_flow, dtype=np.float32)).permute(2, 0, 1)
+    return flow.to(frame.depth).expand(n, -1, -1, -1)
+
+
 def _chunks(total: int, size: int):
     for start in range(0, total, size):
         yield slice(start, min(start + size, total))
@@ -179,7 +187,7 @@ class WorldModelPixels(PlanningModel):
             past = _history(observation, config.action_history, config.action_dim, len(chunk), self.model.device)
             rollout = self.model.rollout(_expand(frame, len(chunk)), chunk, generator=self.generator,
                                          num_inference_steps=self.num_inference_steps, scheduler=self.scheduler,
-                                         past_actions=past)
+                                         past_actions=past, previous_flow=_previous_flow(observation, frame, len(chunk)))
             rgb.append(rollout.rgb.cpu())
         return Imagination(rgb=torch.cat(rgb))
 
@@ -258,16 +266,21 @@ class FlowAdvection(PlanningModel):
             frames, bodies, tracks = [], [], []
             config = self.backbone.config
             history = _history(observation, config.action_history, config.action_dim, n, device)
+            previous_flow = _previous_flow(observation, frame0, n)
             for t in range(actions.shape[1]):
                 points = PointCloud(positions, batch_idx, n, pixel_idx=pixel_idx, image_size=(H, W),
                                     intrinsics=frame.intrinsics, T_world_camera=frame.T_world_camera)
-                flow = self.backbone(frame, actions_t[part, t], points, past_actions=history).flow
+                flow = self.backbone(frame, actions_t[part, t], points, past_actions=history,
+                                     previous_flow=previous_flow).flow
                 history = push_action(history, actions_t[part, t])
                 if self.rigid_bodies:
                     segment = batch_idx * len(body_labels) + body_index.repeat(n)
                     flow = fit_segment_motion(positions, flow, segment, n * len(body_labels))
                 positions = positions + flow
-                image, hit, depth = splat_zbuffer(positions, colors, batch_idx, n, frame.intrinsics)
+                # each tracked point carries its colour and, as the next step's previous flow, its motion
+                carried, hit, depth = splat_zbuffer(positions, torch.cat([colors, flow.to(colors)], 1), batch_idx, n,
+                                                    frame.intrinsics)
+                image, previous_flow = carried[:, :3], torch.where(hit, carried[:, 3:], 0.0)
                 if self.fill_uncovered:
                     image, depth, hit = fill_from_background(image, depth, hit, valid0.expand(n, -1, -1, -1))
                 frame = RGBDFrame(torch.where(hit, image, frame.rgb), torch.where(hit, depth, frame.depth),

@@ -38,7 +38,7 @@ from pcflow.io import (
     to_uint8_image,
 )
 from pcflow.planning.costs import COSTS, Cost, CostName
-from pcflow.planning.goals import Observation, goal_bodies, render_goal
+from pcflow.planning.goals import Observation, goal_bodies, observed_previous_flow, render_goal
 from pcflow.planning.models import FlowAdvection, PlanningModel, SimulatorModel, WorldModelPixels
 from pcflow.planning.planners import PLANNERS, Planner, PlannerName
 from pcflow.progress import progress_bar
@@ -272,7 +272,8 @@ def _run_episode(env, controller, config: PlanConfig, seed: int, e: int, record:
     states.append(env.get_state())
     goal_image = to_uint8_image(goal.rgb)
     for step in range(config.steps):
-        observation = Observation(frame, states[-1], np.array(actions).reshape(len(actions), env.action_dim))
+        observation = Observation(frame, states[-1], np.array(actions).reshape(len(actions), env.action_dim),
+                                  observed_previous_flow(frames[-2], frame) if len(frames) > 1 else None)
         start = time.perf_counter()
         action, imagined = controller.act(observation, imagine=record)
         seconds.append(time.perf_counter() - start)

@@ -120,6 +120,9 @@ class TrainConfig:
         stage1_rgb_noise: colour-noise augmentation of stage 1's input in training (the largest noise
             standard deviation, RGB in [0, 1]; 0: off, the paper), so that it does not need colours as
             clean as the true frames' (``BackboneConfig.rgb_noise_max``; ignored with ``--no-stage1-rgb``).
+        stage1_previous_flow: stage 1 also reads the previous step's flow on frame t's pixels
+            (``BackboneConfig.use_previous_flow``: the ground truth in training, its own carried flow in a
+            rollout), for bodies that keep moving after a push (the drawer). Off: the paper.
         stage1_unroll: ``K`` > 1 trains a jointly trained stage 1 on its own rollouts too: each batch is
             of ``K``-step windows, a step ``k < K`` is drawn, and stage 1's loss is the mean of its loss on
             true frame ``k`` and on its own ``k``-step rollout (``WorldModel.training_step``). 1: teacher
@@ -168,6 +171,7 @@ class TrainConfig:
     stage1_rgb: bool = True
     stage1_xyz: bool = False
     stage1_rgb_noise: float = 0.0
+    stage1_previous_flow: bool = False
     stage1_unroll: int = 1
     seed: int = 0
     precision: Literal["auto", "fp32", "bf16"] = "auto"
@@ -192,6 +196,9 @@ class TrainConfig:
         if self.stage1_unroll > 1 and not get_variant(self.preset).joint:
             raise ValueError(f"stage1_unroll trains a jointly trained stage 1 on its own rollouts; the {self.preset} "
                              "preset has none: leave it 1")
+        if self.stage1_previous_flow and not get_variant(self.preset).has_backbone:
+            raise ValueError(f"stage1_previous_flow is an input of stage 1; the {self.preset} preset has none: "
+                             "leave it off")
         if self.warped_context and not get_variant(self.preset).uses_flow:
             raise ValueError(f"warped_context warps frame t by the flow; the {self.preset} preset has no flow: "
                              "leave it off")
@@ -379,7 +386,7 @@ REUSE_MAY_CHANGE = _RESUME_MAY_CHANGE - {"steps", "time_budget_s"}
 _OPTIONS_BEFORE_THEY_EXISTED = {"flow_loss": "mse", "action_normalization": "none", "context_noise_max": 0.0,
                                 "context_noise_sample": 0.0, "lr_decay": "constant", "action_history": 0,
                                 "stage1_rgb": True, "stage1_xyz": False, "stage1_rgb_noise": 0.0,
-                                "stage1_unroll": 1, "warped_context": False}
+                                "stage1_unroll": 1, "warped_context": False, "stage1_previous_flow": False}
 
 
 def config_changes(recorded: dict, current: dict, ignore: set[str] = frozenset()) -> str:
@@ -582,7 +589,8 @@ def _build_model(config: TrainConfig, source, action_dim: int):
                                               "warped_context": config.warped_context})
     if wm_config.backbone is not None:
         wm_config.backbone_options.update(loss=config.flow_loss, use_rgb=config.stage1_rgb,
-                                          rgb_noise_max=config.stage1_rgb_noise)
+                                          rgb_noise_max=config.stage1_rgb_noise,
+                                          use_previous_flow=config.stage1_previous_flow)
         if wm_config.backbone == "unet2d":
             wm_config.backbone_options["use_xyz"] = config.stage1_xyz
         # the model rolls out the way its stage 1 was trained to
@@ -632,10 +640,10 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
                           "paper-format folder", config.data)
     checkpoint = _check_resume_state(out, config)
     source = open_source(config.data)
-    dataset = TransitionDataset(source, "train", action_history=config.action_history)
+    loads = {"action_history": config.action_history, "previous_flow": config.stage1_previous_flow}
+    dataset = TransitionDataset(source, "train", **loads)
     if config.stage1_unroll > 1:
-        dataset = WindowDataset(source, "train", length=config.stage1_unroll, stride=1,
-                                action_history=config.action_history)
+        dataset = WindowDataset(source, "train", length=config.stage1_unroll, stride=1, **loads)
     if len(dataset) == 0 and config.stage1_unroll > 1 and len(source.episode_ids("train")):
         raise PcflowError(f"--data {config.data} has no train episode of {config.stage1_unroll} steps for "
                           "--stage1-unroll: lower it, or collect longer episodes", config.data)

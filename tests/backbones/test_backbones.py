@@ -199,6 +199,28 @@ def test_the_action_history_reaches_the_network(name, options, pushes):
         backbone(batch.frame, batch.actions, past_actions=zeros[:, :1])
 
 
+@pytest.mark.parametrize("name,options", CASES)
+def test_the_previous_flow_reaches_the_network(name, options, pushes):
+    """``use_previous_flow`` adds an input that changes the flow; None means zeros; a training batch
+    without it is refused; without the option the argument is ignored."""
+    generator = torch.Generator().manual_seed(0)
+    loaded = [dataclasses.replace(b, previous_flow=0.02 * torch.randn(b.flow.shape, generator=generator))
+              for b in pushes]
+    backbone = build(name, use_previous_flow=True, **options)
+    with pytest.raises(ValueError, match="previous_flow=True"):
+        backbone.predict_transitions(pushes[0])
+    train_backbone(backbone, loaded, steps=2, lr=1e-3)
+    batch = loaded[0]
+    with torch.no_grad():
+        still = backbone(batch.frame, batch.actions, previous_flow=torch.zeros_like(batch.previous_flow)).flow
+        assert torch.equal(backbone(batch.frame, batch.actions).flow, still)
+        assert (backbone.predict_transitions(batch).flow - still).abs().max() > 1e-5  # metres
+        with pytest.raises(ValueError, match="previous_flow"):
+            backbone(batch.frame, batch.actions, previous_flow=batch.previous_flow[:, :2])
+        plain = build(name, **options)
+        assert torch.equal(plain(batch.frame, batch.actions).flow, plain.predict_transitions(batch).flow)
+
+
 @pytest.mark.parametrize("name", ["unet2d", pytest.param("minkunet34b", marks=pytest.mark.minkowski)])
 def test_use_rgb_false_makes_the_flow_blind_to_colour(name, pushes):
     """The colours reach the flow by default; with ``use_rgb=False`` any RGB gives the same flow."""

@@ -7,7 +7,7 @@ from conftest import raycast_store
 
 from backbones import evaluate_backbone, evaluate_backbone_rollout, make_backbone, own_rollout, rollout_batches, train_backbone
 from pcflow.data.datasets import TransitionDataset, WindowDataset, open_source
-from pcflow.geometry.depth import carry_colors, geometric_next_depth
+from pcflow.geometry.depth import carry_colors, carry_flow, geometric_next_depth
 from pcflow.geometry.frames import RGBDFrame
 
 
@@ -59,6 +59,20 @@ def test_own_rollout_moves_depth_and_colours_by_the_predicted_flow_step_by_step(
     assert torch.equal(steps[1].frame.rgb, carried)
     with pytest.raises(ValueError, match="last_step"):
         own_rollout(backbone, batch, 4)
+
+
+def test_own_rollout_carries_its_predicted_flow_as_the_next_steps_previous_flow(store):
+    torch.manual_seed(0)
+    backbone = make_backbone("unet2d", "tiny", action_dim=3, use_rgb=False, use_previous_flow=True)
+    dataset = WindowDataset(open_source(store), "train", length=3, stride=3, previous_flow=True)
+    batch = dataset.collate([dataset[i] for i in range(len(dataset))])
+    train_backbone(backbone, [batch.transition(1)], steps=2, lr=1e-2)
+    steps, predictions = own_rollout(backbone, batch, 2)
+    assert torch.equal(steps[0].previous_flow, batch.previous_flow[:, 0])  # the true one at the start
+    for t in (1, 2):
+        points = steps[t - 1].frame.to_points(with_colors=False)
+        assert torch.equal(steps[t].previous_flow, carry_flow(points, predictions[t - 1].flow))
+    assert not torch.equal(steps[2].previous_flow, batch.previous_flow[:, 2])  # its own, not the true one
 
 
 def test_training_on_windows_of_one_step_is_teacher_forcing(store):

@@ -7,10 +7,11 @@ from torch.utils.data import DataLoader
 
 from pcflow import CameraIntrinsics, RGBDFrame
 from pcflow.data import TransitionBatch
-from pcflow.data.datasets import TransitionDataset, WindowBatch, WindowDataset, open_source
+from pcflow.data.datasets import TransitionDataset, WindowBatch, WindowDataset, carried_flows, open_source
 from pcflow.data.paper import write_paper_episode
 from pcflow.data.raycast import raycast_episode
 from pcflow.data.store import EpisodeStore, EpisodeStoreError
+from pcflow.geometry.camera import unproject_depth
 
 STEPS = 3
 
@@ -72,6 +73,56 @@ def test_action_history_is_the_episodes_own_oldest_first(data, fmt):
     assert TransitionDataset(root / fmt, "train")[0].past_actions is None
     with pytest.raises(ValueError, match="action_history must be an integer >= 0"):
         TransitionDataset(root / fmt, "train", action_history=-1)
+
+
+@pytest.mark.parametrize("fmt", ["store", "paper"])
+def test_previous_flow_is_the_last_steps_rigid_motion_on_this_frames_pixels(data, fmt):
+    """Where a body's point of frame t was carried to, its previous flow is that body's own motion from t-1
+    to t at that point (analytic, from the episode's body poses); zeros at an episode's start."""
+    root, episodes = data
+    dataset = TransitionDataset(root / fmt, "train", previous_flow=True)
+    batch = dataset.collate([dataset[i] for i in range(len(dataset))])
+    assert batch.previous_flow.shape == (3 * STEPS, 3, 32, 32)
+    errors, steps = [], []
+    for i, (episode_id, t) in enumerate(dataset.index):
+        previous = batch.previous_flow[i].permute(1, 2, 0).numpy().astype(np.float64)
+        if t == 0:
+            assert not previous.any()
+            continue
+        ep = episodes[episode_id]
+        T_wc = ep.T_world_camera[t]
+        q = unproject_depth(torch.from_numpy(ep.depth[t]).double(), ep.intrinsics).numpy().reshape(32, 32, 3)
+        q_world = q @ T_wc[:3, :3].T + T_wc[:3, 3]
+        for body in range(1, len(ep.body_poses[0])):
+            motion = ep.body_poses[t, body] @ np.linalg.inv(ep.body_poses[t - 1, body])
+            p_world = (q_world - motion[:3, 3]) @ np.linalg.inv(motion[:3, :3]).T  # where it was at t-1
+            expected = (q_world - p_world) @ T_wc[:3, :3]  # its step, in the camera frame
+            pixels = (ep.segmentation[t] == body) & (np.linalg.norm(previous, axis=-1) > 0)
+            errors.append(np.linalg.norm(previous[pixels] - expected[pixels], axis=-1))
+            steps.append(np.linalg.norm(expected[pixels], axis=-1))
+        # the table is still, but where a moved body's edge point lands half a pixel off its new outline
+        table = ep.segmentation[t] == 0
+        assert np.mean(np.linalg.norm(previous[table], axis=-1) > 1e-4) < 0.02
+    errors, steps = np.concatenate(errors), np.concatenate(steps)
+    # a pixel takes the flow of the point z-buffered onto it: a neighbour of its own point on a turning body
+    # (at a few edges another body's), so far closer than no motion, the wrong sign or the wrong axis would be
+    assert len(errors) > 50 and np.median(errors) < 0.1 * np.median(steps), (np.median(errors), np.median(steps))
+    # a window's step s reads what the transition at start + s reads, whether or not it starts at frame 0
+    windows = WindowDataset(root / fmt, "train", length=2, stride=1, previous_flow=True)
+    whole = windows.collate([windows[i] for i in range(len(windows))])
+    for step in range(2):
+        rows = [dataset.index.index((eid, start + step)) for eid, start in zip(whole.episode_ids, whole.starts)]
+        assert torch.equal(whole.transition(step).previous_flow, batch.previous_flow[rows])
+    assert TransitionDataset(root / fmt, "train")[1].previous_flow is None
+
+
+def test_previous_flow_refuses_a_moving_camera(data):
+    root, episodes = data
+    ep = episodes["000000"]
+    moved = ep.T_world_camera[:2].copy()
+    moved[1, 0, 3] += 0.01
+    with pytest.raises(ValueError, match="camera moves between frames 0 and 1"):
+        carried_flows(ep.depth[:2], ep.flow[:1], ep.flow_valid[:1], ep.intrinsics, moved)
 
 
 def test_windows(data):

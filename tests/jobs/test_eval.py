@@ -58,6 +58,26 @@ def test_a_model_with_an_action_history_trains_and_rolls_out_from_each_windows_o
     assert math.isfinite(metrics["psnr"])
 
 
+def test_a_stage1_reading_the_previous_flow_trains_and_rolls_out_from_each_windows_own(trained, tmp_path):
+    data, _ = trained
+    with pytest.raises(ValueError, match="no stage 1|has none"):
+        TrainConfig(data=data, out=tmp_path / "vanilla", preset="vanilla", stage1_previous_flow=True)
+    train(TrainConfig(data=data, out=tmp_path / "run", preset="flowdreamer", size="tiny", steps=2, batch_size=2,
+                      stage1_previous_flow=True, progress=False, tensorboard=False))
+    model = load_checkpoint_model(tmp_path / "run")
+    assert model.reads_previous_flow
+    dataset = WindowDataset(open_source(data), "test", length=2, stride=2, previous_flow=True)
+    windows = dataset.collate([dataset[i] for i in range(len(dataset))])
+    reference = rollout_windows(model, windows, seed=5, num_inference_steps=1)
+    windows.previous_flow = torch.zeros_like(windows.previous_flow)
+    still = rollout_windows(model, windows, seed=5, num_inference_steps=1)
+    moving = windows.starts.index(2)  # the previous window's last step moved the scene
+    assert not torch.equal(still.flows[moving, 0], reference.flows[moving, 0])
+    metrics = evaluate(EvalConfig(ckpt=tmp_path / "run", data=data, out=tmp_path / "eval", window=2, batch_size=4,
+                                  num_inference_steps=1))
+    assert math.isfinite(metrics["psnr"])
+
+
 @pytest.fixture(scope="module")
 def evaluated(trained, tmp_path_factory):
     """The trained model evaluated on 3-step windows: (data, report folder, metrics)."""

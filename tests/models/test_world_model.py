@@ -18,7 +18,7 @@ from conftest import save_tiny_depth_anything  # noqa: E402
 from backbones.pushes import push_batches  # noqa: E402
 from pcflow.data.datasets import WindowBatch  # noqa: E402
 from pcflow.geometry.camera import CameraIntrinsics  # noqa: E402
-from pcflow.geometry.depth import carry_colors, fill_depth_holes, geometric_next_depth, motion_footprint  # noqa: E402
+from pcflow.geometry.depth import carry_colors, carry_flow, fill_depth_holes, geometric_next_depth, motion_footprint  # noqa: E402
 from pcflow.geometry.frames import RGBDFrame  # noqa: E402
 from pcflow.models import GeneratorConfig, WorldModel, train_world_model, world_model_config  # noqa: E402
 from pcflow.models.variants import VARIANTS  # noqa: E402
@@ -330,6 +330,56 @@ def test_carried_colors_match_a_point_by_point_reference(batches):
         carry_colors(frame.to_points(with_colors=False), flow, fallback)
     with pytest.raises(ValueError, match="fallback"):
         carry_colors(points, flow, fallback[:, :, :-1])
+
+
+def test_carried_flow_matches_the_point_by_point_reference(batches):
+    """Each point's own flow, z-buffered where that flow moves it; zeros where nothing lands."""
+    frame = batches[0].frame
+    points = frame.to_points(with_colors=False)
+    flow = batches[0].flow.reshape(frame.batch_size, 3, -1)[points.batch_idx, :, points.pixel_idx]
+    flow = flow + 0.004 * torch.randn(flow.shape, generator=torch.Generator().manual_seed(0))
+    carried = carry_flow(points, flow)
+    expected = naive_carried_colors(points.with_attributes(colors=flow), flow, torch.zeros_like(frame.rgb))
+    torch.testing.assert_close(carried, expected, rtol=0, atol=0)
+    assert bool((carried == 0).all(1).any()) and bool((carried != 0).any())
+    assert not carry_flow(points, torch.zeros_like(flow)).any()
+    with pytest.raises(ValueError, match="flow"):
+        carry_flow(points, flow[:-1])
+
+
+def test_a_stage1_reading_the_previous_flow_carries_its_own_along_a_rollout(batches, tmp_path):
+    model = tiny("flowdreamer", backbone_options={"use_previous_flow": True})
+    generator = torch.Generator().manual_seed(0)
+    loaded = [dataclasses.replace(b, previous_flow=0.02 * torch.randn(b.flow.shape, generator=generator))
+              for b in batches]
+    with pytest.raises(ValueError, match="previous_flow=True"):
+        model.training_step(batches[0])  # not loaded: refused, not silently zero
+    train_world_model(model, loaded, steps=2, lr=1e-3)
+    assert model.reads_previous_flow and not tiny("flowdreamer").reads_previous_flow
+    frame, actions = batches[0].frame[:2], torch.rand(2, 3, 2, generator=generator) * 2 - 1
+    start = loaded[0].previous_flow[:2]
+    for copy_static in (None, 0.002):
+        rollout = model.rollout(frame, actions, seed=0, num_inference_steps=1, previous_flow=start,
+                                copy_static_threshold_m=copy_static)
+        # step by step: each step's predicted flow, carried onto the frame it predicts, is the next one's
+        rng, current, previous = torch.Generator().manual_seed(0), frame, start
+        for t in range(3):
+            step = model.predict(current, actions[:, t], generator=rng, num_inference_steps=1, previous_flow=previous,
+                                 copy_static_threshold_m=copy_static)
+            assert torch.equal(step.next_rgb, rollout.rgb[:, t]) and torch.equal(step.flow, rollout.flows[:, t])
+            points = current.to_points(with_colors=False)
+            point_flow = points.sample_image(step.flow)
+            if copy_static is not None:
+                point_flow = torch.where(point_flow.norm(dim=1, keepdim=True) > copy_static, point_flow, 0.0)
+            previous = carry_flow(points, point_flow)
+            current = RGBDFrame(step.next_rgb, step.next_depth, frame.intrinsics, frame.T_world_camera)
+    still = model.rollout(frame, actions, seed=0, num_inference_steps=1)
+    assert not torch.equal(still.flows[:, 0], rollout.flows[:, 0])  # None is zeros, not the given flow
+    model.save_pretrained(tmp_path / "ckpt")
+    reloaded = WorldModel.from_pretrained(tmp_path / "ckpt")
+    assert reloaded.reads_previous_flow
+    assert torch.equal(reloaded.rollout(frame, actions, seed=0, num_inference_steps=1, previous_flow=start,
+                                        copy_static_threshold_m=0.002).flows, rollout.flows)
 
 
 def test_carried_colours_fill_what_a_body_uncovers_with_the_background_beside_it():

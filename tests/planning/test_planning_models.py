@@ -205,6 +205,63 @@ def test_models_with_an_action_history_start_from_the_executed_actions_and_move_
     assert any(torch.allclose(p, first.expand_as(p)) for p in seen)  # later plans start after the executed action
 
 
+def test_a_stage1_reading_the_previous_flow_starts_from_the_observed_motion_and_carries_its_own():
+    import dataclasses
+
+    from backbones import make_backbone, train_backbone
+    from pcflow.planning.goals import observed_previous_flow
+    from pcflow.sim import make_env
+
+    torch.manual_seed(0)
+    backbone = make_backbone("unet2d", "tiny", action_dim=2, use_previous_flow=True)
+    batch = transitions(0)
+    noise = 0.02 * torch.randn(batch.flow.shape, generator=torch.Generator().manual_seed(0))
+    train_backbone(backbone, [dataclasses.replace(batch, previous_flow=noise)], steps=3, lr=1e-3)
+    seen = []
+    backbone.register_forward_pre_hook(lambda _m, _args, kwargs: seen.append(kwargs["previous_flow"].clone()),
+                                       with_kwargs=True)
+    for size in (64, SIZE):  # the effector covers a few pixels at 64 x 64; the backbone was trained at 32
+        env = make_env("push", seed=1000, image_size=size, num_blocks=1)
+        goal, before = render_goal(env), env.render()
+        env.step(np.array([0.03, 0.0]))
+        frame, state = env.render(), env.get_state()
+        observed = observed_previous_flow(before, frame)
+        if size == SIZE:
+            break
+        env.close()
+        # on the effector's pixels: its own step (a mocap body moves by the action), in the camera frame
+        effector = int(goal.body_ids[-1])
+        step_world = frame.body_poses[effector, :3, 3] - before.body_poses[effector, :3, 3]
+        pixels = (frame.segmentation == effector) & (np.linalg.norm(observed, axis=-1) > 0)
+        error = np.linalg.norm(observed[pixels] - step_world @ frame.T_world_camera[:3, :3], axis=-1)
+        assert pixels.sum() > 10 and np.linalg.norm(step_world) > 0.02 and np.median(error) < 1e-3
+    try:
+        model = FlowAdvection(backbone, rigid_bodies=False)
+        actions = np.random.default_rng(0).uniform(-0.03, 0.03, (3, 2, 2)).astype(np.float32)
+        out = model.predict_batch(Observation(frame, state, previous_flow=observed), actions, goal.body_ids,
+                                  frozenset({"bodies"}))
+        expected = torch.from_numpy(observed).permute(2, 0, 1).expand(3, -1, -1, -1)
+        assert torch.equal(seen[0], expected)  # the first imagined step starts from the observed motion
+        assert seen[1].abs().max() > 0 and not torch.equal(seen[1], seen[0])  # then its own, carried
+        seen.clear()
+        still = model.predict_batch(Observation(frame, state), actions, goal.body_ids, frozenset({"bodies"}))
+        assert not seen[0].any() and not torch.equal(out.bodies, still.bodies)  # None: nothing moved
+        # the runner hands every observation after the first the motion of the step before it
+        seen.clear()
+        controller = PlanningController(model, COSTS.build("flow", goal),
+                                        PLANNERS.config("mppi", "cpu", num_samples=4, horizon=2).build(
+                                            env.action_low, env.action_high), goal.body_ids)
+        controller.reset(0)
+        observations, act = [], controller.act
+        controller.act = lambda observation, **kwargs: act(observations.append(observation) or observation, **kwargs)
+        _run_episode(env, controller, PlanConfig(steps=2, image_size=SIZE), 0, 0, False, goal,
+                     progress_bar(total=2, disable=True))
+    finally:
+        env.close()
+    assert observations[0].previous_flow is None  # the first plan: nothing has moved yet
+    assert np.abs(observations[1].previous_flow).max() > 0  # the second: the executed step's motion
+
+
 def to_world_points(observation) -> torch.Tensor:
     """``(P, 3)`` float64 world points of an observation's valid pixels, in FlowAdvection's order."""
     from pcflow.planning.goals import to_rgbd
