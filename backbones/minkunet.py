@@ -20,7 +20,8 @@ the output does not depend on the action; after one optimiser step it does.
 Input: the cloud voxelised by :meth:`pcflow.PointCloud.voxelize` (voxels
 ``floor(position / voxel_size)`` per cloud, the ``[batch, i, j, k]``
 coordinates MinkowskiEngine takes) with features xyz (metres) + RGB in
-``[-1, 1]`` (xyz only when ``use_rgb=False``), averaged per voxel. Output: every input point gets its voxel's
+``[-1, 1]`` (xyz only when ``use_rgb=False``) + the scaled previous flow (with
+``use_previous_flow``), averaged per voxel. Output: every input point gets its voxel's
 flow (:meth:`~pcflow.geometry.points.Voxelization.gather`), in the input's
 point order.
 

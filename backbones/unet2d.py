@@ -2,7 +2,7 @@
 
 Architecture (after the official FlowDreamer code, docs/backbones.md): input RGB in
 ``[-1, 1]`` (unless ``use_rgb=False``) + raw metric depth (+ optionally the
-camera-frame xyz point map),
+camera-frame xyz point map, and the previous step's flow with ``use_previous_flow``),
 a residual block per level (conv3x3, GroupNorm, SiLU; two convs and a skip),
 4 max-pool levels with widths ``base x (1, 2, 4, 8, 16)`` (128-256-512-1024-2048
 in the paper), a transposed-conv decoder that concatenates the encoder output of
