@@ -112,6 +112,10 @@ class EvalConfig:
             millimetres touch (``WorldModelConfig.copy_static_threshold_m``; None: the checkpoint's setting).
         carry_stage1_colors: stage 1 reads the context frame's colours carried along by its flow instead of
             stage 2's frames (``WorldModelConfig.carry_stage1_colors``; None: the checkpoint's setting).
+        context_motion: for a stage 1 that reads the previous step's flow, start each window from the
+            true flow of the step before its context frame (the motion a flow estimate on the last two
+            camera frames gives); ``--no-context-motion`` starts from zero, as if the scene were still, so
+            the model sees one frame as Vanilla does.
         gifs: how many windows get a GIF and a PNG strip.
         gif_scale: nearest-neighbour upscaling of the GIF frames.
         device: ``auto`` = CUDA if available, else CPU.
@@ -132,6 +136,7 @@ class EvalConfig:
     reverse_flow: bool = False
     copy_static_mm: float | None = None
     carry_stage1_colors: bool | None = None
+    context_motion: bool = True
     gifs: int = 2
     gif_scale: int = 4
     device: str = "auto"
@@ -375,7 +380,8 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     if config.carry_stage1_colors and model.backbone is None:
         raise ValueError(f"--carry-stage1-colors needs a model with a stage 1; the {model.variant} model has none")
     dataset = WindowDataset(open_source(config.data), config.split, length=config.window, stride=config.window,
-                            action_history=model.config.action_history, previous_flow=model.reads_previous_flow)
+                            action_history=model.config.action_history,
+                            previous_flow=model.reads_previous_flow and config.context_motion)
     count = len(dataset) if not config.max_windows else min(config.max_windows, len(dataset))
     if count == 0:
         raise ValueError(f"no {config.split} episode of {config.data} has {config.window} steps: "

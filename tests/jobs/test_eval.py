@@ -1,5 +1,6 @@
 """pcflow eval: held-out episodes only, one context frame, and a tiny train -> eval run that writes every report file."""
 
+import dataclasses
 import json
 import math
 
@@ -73,9 +74,13 @@ def test_a_stage1_reading_the_previous_flow_trains_and_rolls_out_from_each_windo
     still = rollout_windows(model, windows, seed=5, num_inference_steps=1)
     moving = windows.starts.index(2)  # the previous window's last step moved the scene
     assert not torch.equal(still.flows[moving, 0], reference.flows[moving, 0])
-    metrics = evaluate(EvalConfig(ckpt=tmp_path / "run", data=data, out=tmp_path / "eval", window=2, batch_size=4,
-                                  num_inference_steps=1))
+    config = EvalConfig(ckpt=tmp_path / "run", data=data, out=tmp_path / "eval", window=2, batch_size=4,
+                        num_inference_steps=1, gifs=0)
+    metrics = evaluate(config)
     assert math.isfinite(metrics["psnr"])
+    # --no-context-motion: every window starts as if the scene were still before its context frame
+    blind = evaluate(dataclasses.replace(config, out=tmp_path / "eval_still", context_motion=False))
+    assert blind["flow_epe_cm"] != metrics["flow_epe_cm"]
 
 
 @pytest.fixture(scope="module")
