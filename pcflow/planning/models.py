@@ -140,7 +140,13 @@ def _previous_flow(observation: Observation, frame: RGBDFrame, n: int) -> torch.
     """``(n, 3, H, W)`` the observed previous step's flow every imagined sequence starts from (zeros: none)."""
     if observation.previous_flow is None:
         return frame.depth.new_zeros(n, 3, frame.height, frame.width)
-    flow = torch.from_numpy(np.asarray(observation.previous_flow, dtype=np.float32)).permute(2, 0, 1)
+    flow = np.asarray(observation.previous_flow, dtype=np.float32)
+    if flow.shape != (frame.height, frame.width, 3):
+        raise ValueError(f"Observation.previous_flow must have shape ({frame.height}, {frame.width}, 3) "
+                         f"(the frame's pixels, metres), got {flow.shape}")
+    if not np.isfinite(flow).all():
+        raise ValueError("Observation.previous_flow has non-finite values")
+    flow = torch.from_numpy(flow).permute(2, 0, 1)
     return flow.to(frame.depth).expand(n, -1, -1, -1)
 
 

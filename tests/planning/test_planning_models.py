@@ -246,6 +246,9 @@ def test_a_stage1_reading_the_previous_flow_starts_from_the_observed_motion_and_
         seen.clear()
         still = model.predict_batch(Observation(frame, state), actions, goal.body_ids, frozenset({"bodies"}))
         assert not seen[0].any() and not torch.equal(out.bodies, still.bodies)  # None: nothing moved
+        with pytest.raises(ValueError, match="previous_flow must have shape"):  # e.g. (3, H, W) by mistake
+            model.predict_batch(Observation(frame, state, previous_flow=observed.transpose(2, 0, 1)), actions,
+                                goal.body_ids, frozenset({"bodies"}))
         # the runner hands every observation after the first the motion of the step before it
         seen.clear()
         controller = PlanningController(model, COSTS.build("flow", goal),
