@@ -6,10 +6,13 @@ moving points (ground-truth flow > 1 mm) of the effector and of that body,
 over the test transitions, in two groups: the body still in the step before
 (or at an episode's start) and the body moving in it (> 1 mm). Each cell is the
 moving-point EPE as a ratio to predicting zero flow on the same points, with
-zero flow's EPE beside it. Run from the repository root::
+zero flow's EPE beside it. ``--rigid-bodies`` scores each segmented body's
+flow replaced by its best rigid motion first (what planning's advection uses),
+which leaves out the per-pixel error at a body's edges. Run from the repository root::
 
     python benchmarks/coasting_error.py --model outputs/ablation_drawer/runs/minknet_s0 --data data/drawer64
     python benchmarks/coasting_error.py --model outputs/stage1_drawer --data data/drawer64
+    python benchmarks/coasting_error.py --model outputs/stage1_push --data data/stage1_push64 --body block0 --rigid-bodies
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from backbones import BACKBONE_FORMAT, load_backbone  # noqa: E402
-from benchmarks.stage1_learning import group_maps, score  # noqa: E402
+from benchmarks.stage1_learning import group_maps, score, segment_maps  # noqa: E402
 from pcflow.data.datasets import TransitionDataset, open_source  # noqa: E402
 from pcflow.io import pretrained_format  # noqa: E402
 from pcflow.training.checkpoints import load_checkpoint_model  # noqa: E402
@@ -38,7 +41,8 @@ def _stage1(model: Path):
 
 
 def main(model: Path, data: Path = Path("data/drawer64"), split: str = "test", body: str = "drawer",
-         effector: str = "effector", batch_size: int = 32, threads: int = 1) -> dict[str, dict[str, float]]:
+         effector: str = "effector", rigid_bodies: bool = False, batch_size: int = 32,
+         threads: int = 1) -> dict[str, dict[str, float]]:
     """Score and print (see the module docstring); returns ``{group: FlowErrors summary}``
     (:func:`benchmarks.stage1_learning.score`).
 
@@ -48,6 +52,8 @@ def main(model: Path, data: Path = Path("data/drawer64"), split: str = "test", b
         split: the transitions scored.
         body: the pushed body whose earlier motion splits the transitions.
         effector: the effector's body name.
+        rigid_bodies: score each segmented body's flow replaced by its best rigid motion (as planning's
+            ``FlowAdvection`` uses it) instead of point by point.
         batch_size: transitions per backbone call.
         threads: torch CPU threads.
     """
@@ -77,11 +83,12 @@ def main(model: Path, data: Path = Path("data/drawer64"), split: str = "test", b
     groups = [f"{name}, {body} {state} before" for state in ("still", "moving") for name in (effector, body)]
     batches = [dataset.collate([dataset[i] for i in range(begin, min(begin + batch_size, len(dataset)))])
                for begin in range(0, len(dataset), batch_size)]
-    summaries = score(backbone, batches, codes, groups)
+    segments = segment_maps(source, split, dataset) if rigid_bodies else None
+    summaries = score(backbone, batches, codes, groups, segments=segments)
     summaries.pop("all")
     counts = {"moving": int(moved_before.sum()), "still": int((~moved_before).sum())}
     print(f"{model} on {data} ({split}): {counts['still']} transitions with the {body} still the step before, "
-          f"{counts['moving']} with it moving")
+          f"{counts['moving']} with it moving" + (", each body's flow fitted rigidly" if rigid_bodies else ""))
     print("| moving points of | EPE / zero flow | zero flow's EPE (mm) |")
     print("|---|---:|---:|")
     for name, summary in summaries.items():

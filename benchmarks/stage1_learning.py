@@ -49,6 +49,7 @@ from backbones import (  # noqa: E402
 )
 from pcflow.data.actions import action_bounds  # noqa: E402
 from pcflow.data.datasets import TransitionDataset, WindowDataset, open_source  # noqa: E402
+from pcflow.geometry.flow import fit_segment_motion  # noqa: E402
 from pcflow.metrics import FlowErrors  # noqa: E402
 from pcflow.models import world_model_config  # noqa: E402
 
@@ -57,29 +58,45 @@ from pcflow.models import world_model_config  # noqa: E402
 GROUPS = {"pusher": ("effector", "robot0_", "gripper0_"), "blocks": ("block",)}
 
 
-def group_maps(source, split: str, dataset: TransitionDataset,
-               groups: dict[str, tuple[str, ...]] = GROUPS) -> torch.Tensor:
-    """``(N, H, W)`` int8 per transition of ``dataset``: ``k`` = a pixel of a body whose name starts with one
-    of the prefixes of the ``k``-th group (from 1), 0 = anything else."""
+def _per_transition(source, split: str, dataset: TransitionDataset, read) -> torch.Tensor:
+    """``(N, H, W)``: ``read(episode)`` ``(T + 1, H, W)`` at each transition's first frame, read once per episode."""
     maps, cache = [], {}
     for episode_id, start in dataset.index:
         if episode_id not in cache:
-            episode = source.read_episode(split, episode_id)
-            names = episode.metadata["body_names"]
-            lookup = np.zeros(len(names) + 1, dtype=np.int8)  # index -1 (no body) -> the last entry, 0
-            for code, prefixes in enumerate(groups.values(), start=1):
-                for body, name in enumerate(names):
-                    if name.startswith(prefixes):
-                        lookup[body] = code
-            cache = {episode_id: lookup[episode.segmentation]}
+            cache = {episode_id: read(source.read_episode(split, episode_id))}
         maps.append(torch.from_numpy(cache[episode_id][start]))
     return torch.stack(maps)
 
 
+def group_maps(source, split: str, dataset: TransitionDataset,
+               groups: dict[str, tuple[str, ...]] = GROUPS) -> torch.Tensor:
+    """``(N, H, W)`` int8 per transition of ``dataset``: ``k`` = a pixel of a body whose name starts with one
+    of the prefixes of the ``k``-th group (from 1), 0 = anything else."""
+    def read(episode):
+        names = episode.metadata["body_names"]
+        lookup = np.zeros(len(names) + 1, dtype=np.int8)  # index -1 (no body) -> the last entry, 0
+        for code, prefixes in enumerate(groups.values(), start=1):
+            for body, name in enumerate(names):
+                if name.startswith(prefixes):
+                    lookup[body] = code
+        return lookup[episode.segmentation]
+    return _per_transition(source, split, dataset, read)
+
+
+def segment_maps(source, split: str, dataset: TransitionDataset) -> torch.Tensor:
+    """``(N, H, W)`` int64 per transition of ``dataset``: the body index of each pixel, -1 for none."""
+    return _per_transition(source, split, dataset, lambda episode: episode.segmentation.astype(np.int64))
+
+
 @torch.no_grad()
-def score(backbone, batches: list, groups: torch.Tensor, names=tuple(GROUPS)) -> dict[str, dict[str, float]]:
+def score(backbone, batches: list, groups: torch.Tensor, names=tuple(GROUPS),
+          segments: torch.Tensor | None = None) -> dict[str, dict[str, float]]:
     """:class:`FlowErrors` summaries on all points and per group (``names[k - 1]`` for code ``k`` of the
-    :func:`group_maps` ``groups``), over the fixed test batches."""
+    :func:`group_maps` ``groups``), over the fixed test batches.
+
+    ``segments`` ``(N, H, W)`` int64 (the transitions' segmentation, -1 for none): score each segment's
+    flow replaced by its best rigid motion (:func:`~pcflow.geometry.flow.fit_segment_motion`), as
+    planning's ``FlowAdvection`` uses it, instead of the flow point by point."""
     backbone.eval()
     errors = {"all": FlowErrors(), **{name: FlowErrors() for name in names}}
     offset = 0
@@ -87,11 +104,18 @@ def score(backbone, batches: list, groups: torch.Tensor, names=tuple(GROUPS)) ->
         prediction = backbone.predict_transitions(batch)
         error, valid = point_errors(prediction, batch)
         target = prediction.flow - error
+        flow = prediction.flow
         points = prediction.points
-        group = groups[offset:offset + batch.batch_size].flatten(1)[points.batch_idx, points.pixel_idx]
-        errors["all"].update(prediction.flow, target, valid)
+        rows = slice(offset, offset + batch.batch_size)
+        if segments is not None:
+            labels = segments[rows].flatten(1)[points.batch_idx, points.pixel_idx] + 1
+            per_frame = int(segments.max()) + 2
+            flow = fit_segment_motion(points.positions, flow, points.batch_idx * per_frame + labels,
+                                      batch.batch_size * per_frame)
+        group = groups[rows].flatten(1)[points.batch_idx, points.pixel_idx]
+        errors["all"].update(flow, target, valid)
         for code, name in enumerate(names, start=1):
-            errors[name].update(prediction.flow, target, valid & (group == code))
+            errors[name].update(flow, target, valid & (group == code))
         offset += batch.batch_size
     backbone.train()
     return {name: e.summary() for name, e in errors.items()}
