@@ -100,6 +100,7 @@ def score(backbone, batches: list, groups: torch.Tensor, names=tuple(GROUPS),
     backbone.eval()
     errors = {"all": FlowErrors(), **{name: FlowErrors() for name in names}}
     offset = 0
+    per_frame = int(segments.max()) + 2 if segments is not None else 0  # the bodies and "none"
     for batch in batches:
         prediction = backbone.predict_transitions(batch)
         error, valid = point_errors(prediction, batch)
@@ -109,7 +110,6 @@ def score(backbone, batches: list, groups: torch.Tensor, names=tuple(GROUPS),
         rows = slice(offset, offset + batch.batch_size)
         if segments is not None:
             labels = segments[rows].flatten(1)[points.batch_idx, points.pixel_idx] + 1
-            per_frame = int(segments.max()) + 2
             flow = fit_segment_motion(points.positions, flow, points.batch_idx * per_frame + labels,
                                       batch.batch_size * per_frame)
         group = groups[rows].flatten(1)[points.batch_idx, points.pixel_idx]
