@@ -80,6 +80,9 @@ def main(data: Path = Path("data/stage1_push64"), body: str = "block0", effector
     store = EpisodeStore(data)
     train_x, train_y = state_rows(store, "train", body, effector, yaw_symmetry)
     test_x, test_y = state_rows(store, "test", body, effector, yaw_symmetry)
+    for split, rows in (("train", train_x), ("test", test_x)):
+        if len(rows) == 0:
+            raise SystemExit(f"{data} has no {split} steps to fit or score (episodes of 2+ steps in its {split} split)")
     # a coordinate that varies by less than a millimetre (a body's height on the table) carries only
     # solver noise, which standardising would blow up to the size of the real inputs
     mean, scale = train_x.mean(0), np.maximum(train_x.std(0), MOVING_M)

@@ -249,6 +249,9 @@ def test_a_stage1_reading_the_previous_flow_starts_from_the_observed_motion_and_
         with pytest.raises(ValueError, match="previous_flow must have shape"):  # e.g. (3, H, W) by mistake
             model.predict_batch(Observation(frame, state, previous_flow=observed.transpose(2, 0, 1)), actions,
                                 goal.body_ids, frozenset({"bodies"}))
+        with pytest.raises(ValueError, match="non-finite"):
+            model.predict_batch(Observation(frame, state, previous_flow=np.full_like(observed, np.nan)), actions,
+                                goal.body_ids, frozenset({"bodies"}))
         # the runner hands every observation after the first the motion of the step before it
         seen.clear()
         controller = PlanningController(model, COSTS.build("flow", goal),
