@@ -8,7 +8,10 @@ Prints (1) collection transitions/s with 1 and 2 worker processes (start-up
 of the worker processes included), and (2) DataLoader samples/s of
 :class:`~pcflow.data.datasets.TransitionDataset` (batch 16, shuffled, 2
 workers) reading the collected store and the same episodes converted to the
-paper's folder format (H.264 mp4 + TIFF stacks), with their ratio.
+paper's folder format (H.264 mp4 + TIFF stacks), with their ratio, and (3)
+the in-process loader (no workers, as ``benchmarks/stage1_learning.py`` reads
+stage 1's transitions with the previous step's flow) with and without
+``cache=True``, after a first epoch that fills the cache, with their ratio.
 """
 
 from __future__ import annotations
@@ -20,18 +23,24 @@ import time
 from pathlib import Path
 
 
-def loader_samples_per_second(root: Path, epochs: int, workers: int, batch_size: int) -> float:
-    """Samples/s over ``epochs`` shuffled epochs of the train transitions at ``root`` (after one warm-up batch)."""
+def loader_samples_per_second(root: Path, epochs: int, workers: int, batch_size: int, warm_epoch: bool = False,
+                              **dataset_options) -> float:
+    """Samples/s over ``epochs`` shuffled epochs of the train transitions at ``root``, after one warm-up
+    batch (``warm_epoch``: a whole epoch). ``dataset_options`` go to ``TransitionDataset``."""
     import torch
     from torch.utils.data import DataLoader
 
     from pcflow.data.datasets import TransitionDataset
 
-    dataset = TransitionDataset(root, "train")
+    dataset = TransitionDataset(root, "train", **dataset_options)
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=True, num_workers=workers,
                         collate_fn=dataset.collate, persistent_workers=workers > 0,
                         generator=torch.Generator().manual_seed(0))
-    next(iter(loader))  # start the workers
+    if warm_epoch:
+        for _ in loader:
+            pass
+    else:
+        next(iter(loader))  # start the workers
     start, samples = time.perf_counter(), 0
     for _ in range(epochs):
         for batch in loader:
@@ -64,8 +73,13 @@ def main(argv: list[str] | None = None) -> dict:
         for name, root in (("store", tmp / "store1"), ("paper", tmp / "paper")):
             results[f"loader_samples_per_s_{name}"] = loader_samples_per_second(
                 root, args.epochs, args.loader_workers, args.batch_size)
+        for cache in (False, True):
+            results[f"stage1_loader_samples_per_s_{'cached' if cache else 'uncached'}"] = loader_samples_per_second(
+                tmp / "store1", args.epochs, 0, args.batch_size, warm_epoch=True, previous_flow=True, cache=cache)
     results["loader_ratio_store_over_paper"] = results["loader_samples_per_s_store"] / results[
         "loader_samples_per_s_paper"]
+    results["stage1_loader_ratio_cached_over_uncached"] = results["stage1_loader_samples_per_s_cached"] / results[
+        "stage1_loader_samples_per_s_uncached"]
     print(json.dumps(results, indent=2))
     return results
 

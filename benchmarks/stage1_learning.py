@@ -146,6 +146,7 @@ def main(
     max_test_transitions: int = 480,
     seed: int = 0,
     threads: int = 1,
+    cache: bool = True,
     out: Path | None = None,
     save: Path | None = None,
 ) -> dict:
@@ -171,6 +172,8 @@ def main(
         max_test_transitions: score at most this many test transitions (in order).
         seed: model initialisation and data order.
         threads: torch CPU threads.
+        cache: keep the train transitions in memory once read (160 KB each at 64x64): after the first
+            epoch a step reads no files, which halves the time per step on this machine.
         out: also write the curve as JSON here.
         save: also save the trained stage 1 here (``FlowBackbone.save_pretrained``; it plans with
             ``pcflow plan --model SAVE --cost flow``).
@@ -185,7 +188,8 @@ def main(
                               workers=collect_workers, image_size=image_size, split_fractions=(0.8, 0.1, 0.1)))
     source = open_source(data)
     loads = {"action_history": action_history, "previous_flow": previous_flow}
-    train_set, test_set = (TransitionDataset(source, split, **loads) for split in ("train", "test"))
+    train_set = TransitionDataset(source, "train", cache=cache, **loads)
+    test_set = TransitionDataset(source, "test", **loads)
     test_set.index = test_set.index[:max_test_transitions]
     groups = group_maps(source, "test", test_set)
     test_batches = [test_set.collate([test_set[j] for j in range(i, min(i + 32, len(test_set)))])
@@ -204,7 +208,7 @@ def main(
         test_windows = [windows.collate([windows[j] for j in range(i, min(i + 8, len(windows)))])
                         for i in range(0, len(windows), 8)]
     if unroll > 1:
-        train_windows = WindowDataset(source, "train", length=unroll, stride=1, **loads)
+        train_windows = WindowDataset(source, "train", length=unroll, stride=1, cache=cache, **loads)
         window_loader = DataLoader(train_windows, batch_size=batch_size, shuffle=True, drop_last=True,
                                    collate_fn=train_windows.collate, generator=torch.Generator().manual_seed(seed))
         # every epoch reshuffled, for as many steps as the run takes

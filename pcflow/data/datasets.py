@@ -206,6 +206,10 @@ class WindowDataset(Dataset):
         previous_flow: also load each step's previous ground-truth flow on its frame's pixels
             (``Window.previous_flow``, :func:`carried_flows`), for a stage 1 with ``use_previous_flow``;
             a window then reads one frame more, the one before it.
+        cache: keep every item in memory once read, so a training run's later epochs read no files
+            (about 160 KB per 64x64 transition with ``previous_flow``, 16x that at 256x256). Items
+            are then shared between reads: do not modify them in place. Each DataLoader worker
+            process fills a cache of its own.
 
     Episodes shorter than ``length`` contribute no windows. Items are
     :class:`~pcflow.data.window.Window` (numpy); batch them with
@@ -213,7 +217,7 @@ class WindowDataset(Dataset):
     """
 
     def __init__(self, source: EpisodeSource | str | Path, split: str, length: int, stride: int = 1,
-                 action_history: int = 0, previous_flow: bool = False):
+                 action_history: int = 0, previous_flow: bool = False, cache: bool = False):
         action_history = check_int("action_history", action_history, minimum=0)
         if split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
@@ -229,12 +233,21 @@ class WindowDataset(Dataset):
             steps = self.source.num_steps(split, episode_id)
             index.extend((episode_id, start) for start in range(0, steps - length + 1, stride))
         self.index = index
+        self._cache: dict[tuple[str, int], Window] | None = {} if cache else None
 
     def __len__(self) -> int:
         return len(self.index)
 
     def __getitem__(self, i: int) -> Window:
-        episode_id, start = self.index[i]
+        if self._cache is None:
+            return self._read(*self.index[i])
+        # keyed by (episode, start) rather than i, so that callers may re-slice ``index``
+        key = self.index[i]
+        if key not in self._cache:
+            self._cache[key] = self._read(*key)
+        return self._cache[key]
+
+    def _read(self, episode_id: str, start: int) -> Window:
         extras = {}
         if self.previous_flow and start > 0:
             longer = self.source.read_window(self.split, episode_id, start - 1, self.length + 1)
@@ -260,9 +273,9 @@ class TransitionDataset(WindowDataset):
     ``previous_flow`` when ``previous_flow``)."""
 
     def __init__(self, source: EpisodeSource | str | Path, split: str, action_history: int = 0,
-                 previous_flow: bool = False):
+                 previous_flow: bool = False, cache: bool = False):
         super().__init__(source, split, length=1, stride=1, action_history=action_history,
-                         previous_flow=previous_flow)
+                         previous_flow=previous_flow, cache=cache)
 
     @staticmethod
     def collate(windows: list[Window]) -> TransitionBatch:

@@ -134,6 +134,8 @@ class TrainConfig:
         threads: CPU threads of torch's intra-op pool (0: torch's default). On a busy or shared
             CPU, 1 thread per process avoids oversubscription (measured here: 10x faster).
         num_workers: data-loader worker processes.
+        cache_data: keep the training samples in memory once read (:class:`~pcflow.data.datasets.WindowDataset`'s
+            ``cache``; about 160 KB per 64x64 transition, per worker process), so later epochs read no files.
         log_every: steps between log rows.
         checkpoint_every: steps between checkpoints (the last step is always saved).
         keep_checkpoints: how many recent checkpoints to keep.
@@ -178,6 +180,7 @@ class TrainConfig:
     device: str = "auto"
     threads: int = 0
     num_workers: int = 0
+    cache_data: bool = False
     log_every: int = 10
     checkpoint_every: int = 100
     keep_checkpoints: int = 2
@@ -376,7 +379,7 @@ def _save_checkpoint(out: Path, step: int, model, optimizer, scheduler, config: 
 
 #: Options that may change between an interrupted run and its resumption.
 _RESUME_MAY_CHANGE = {"out", "steps", "max_steps_this_run", "time_budget_s", "progress", "tensorboard", "threads", "num_workers",
-                      "log_every", "checkpoint_every", "keep_checkpoints", "resume", "device"}
+                      "cache_data", "log_every", "checkpoint_every", "keep_checkpoints", "resume", "device"}
 
 #: Options a finished run may be asked for with other values and still be the run that was asked for
 #: (its length and time budget are what it learnt from, so they are compared).
@@ -640,7 +643,8 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
                           "paper-format folder", config.data)
     checkpoint = _check_resume_state(out, config)
     source = open_source(config.data)
-    loads = {"action_history": config.action_history, "previous_flow": config.stage1_previous_flow}
+    loads = {"action_history": config.action_history, "previous_flow": config.stage1_previous_flow,
+             "cache": config.cache_data}
     dataset = TransitionDataset(source, "train", **loads)
     if config.stage1_unroll > 1:
         dataset = WindowDataset(source, "train", length=config.stage1_unroll, stride=1, **loads)

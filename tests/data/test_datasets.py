@@ -1,5 +1,7 @@
 """Torch datasets over the zarr store and the paper format: pairing, shapes, DataLoader workers."""
 
+import shutil
+
 import numpy as np
 import pytest
 import torch
@@ -161,6 +163,23 @@ def test_dataloader_with_two_workers(data, fmt):
     batches = list(loader)
     assert sum(b.batch_size for b in batches) == len(dataset)
     assert all(isinstance(b, TransitionBatch) for b in batches)
+
+
+@pytest.mark.parametrize("fmt", ["store", "paper"])
+def test_a_cached_dataset_gives_the_same_items_without_its_files(data, fmt, tmp_path):
+    root, _ = data
+    shutil.copytree(root / fmt, tmp_path / fmt)
+    cached = WindowDataset(tmp_path / fmt, "train", length=2, previous_flow=True, cache=True)
+    first = [cached[i] for i in range(len(cached))]
+    shutil.rmtree(tmp_path / fmt)  # (an open store would now read zeros, a paper-format folder fail)
+    cached.index = cached.index[::-1]  # the cache follows the (episode, start), not the position
+    expected = WindowDataset(root / fmt, "train", length=2, previous_flow=True)
+    for i, (episode_id, start) in enumerate(cached.index):
+        item, reference = cached[i], expected[expected.index.index((episode_id, start))]
+        assert (item.episode_id, item.start) == (episode_id, start)
+        assert item is first[len(first) - 1 - i]
+        for name in ("rgb", "depth", "flow", "flow_valid", "actions", "previous_flow"):
+            np.testing.assert_array_equal(getattr(item, name), getattr(reference, name), err_msg=name)
 
 
 def test_open_source_errors(tmp_path):
