@@ -40,6 +40,7 @@ against a killed process, not against power loss: files are not fsynced.)
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -186,6 +187,23 @@ def replace_job_store(path: str | Path, mark: dict, job: str, what: str = "store
 
 def _zarr():
     return require("zarr")
+
+
+@functools.cache
+def _chunk_strict_store():
+    """A zarr ``LocalStore`` class on which a missing chunk file is an error. zarr reads a missing chunk
+    as the fill value (zeros), but every chunk of an episode is written (``write_empty_chunks``) and
+    counted when it is opened, so a missing one means the files changed under a reader."""
+    from zarr.storage import LocalStore
+
+    class ChunkStrictLocalStore(LocalStore):
+        async def get(self, key, prototype=None, byte_range=None):
+            buffer = await super().get(key, prototype, byte_range)
+            if buffer is None and key.split("/")[1:2] == ["c"]:
+                raise FileNotFoundError(f"chunk file {self.root / key} is missing")
+            return buffer
+
+    return ChunkStrictLocalStore
 
 
 @dataclass
@@ -450,7 +468,7 @@ class EpisodeStore:
         if unknown:
             fail(f"lists unknown arrays {unknown} in {meta}")
         try:
-            group = zarr.open_group(str(folder), mode="r", zarr_format=3)
+            group = zarr.open_group(store=_chunk_strict_store()(folder, read_only=True), mode="r", zarr_format=3)
             arrays = {n: group[n] for n in chunks}
         except Exception as e:
             fail(f"is corrupt: {type(e).__name__}: {e}", e)

@@ -110,6 +110,17 @@ def test_missing_and_corrupt_episodes_name_the_episode(tmp_path, episode):
         EpisodeStore(tmp_path / "s").read_episode("train", "b")
 
 
+def test_a_chunk_lost_after_the_episode_was_opened_is_an_error(tmp_path, episode):
+    store = EpisodeStore(tmp_path / "s", mode="a")
+    store.write_episode("train", "a", episode)
+    reader = EpisodeStore(tmp_path / "s")
+    np.testing.assert_array_equal(reader.read_window("train", "a", 0, 1).rgb, episode.rgb[:2])  # opens "a"
+    os.remove(tmp_path / "s" / "train" / "a" / "rgb" / "c" / "2" / "0" / "0" / "0")
+    np.testing.assert_array_equal(reader.read_window("train", "a", 0, 1).rgb, episode.rgb[:2])
+    with pytest.raises(EpisodeStoreError, match=r"train/a .*corrupt.*'rgb'.*rgb/c/2/0/0/0 is missing"):
+        reader.read_window("train", "a", 1, 1)  # zarr alone would read the lost frame as zeros
+
+
 def test_not_a_store_and_bad_arguments(tmp_path):
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "file.txt").write_text("x")
