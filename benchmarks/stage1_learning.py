@@ -11,8 +11,9 @@ flow on the same points (1.0 = learnt nothing), beside the static-point EPE.
 Run from the repository root (defaults: about 15 minutes on 2 CPU cores)::
 
     python benchmarks/stage1_learning.py
-    python benchmarks/stage1_learning.py --loss mse --action-normalization none   # the paper's set-up
-    python benchmarks/stage1_learning.py --no-use-rgb --use-xyz --unroll 4        # on its own rollouts
+    python benchmarks/stage1_learning.py --loss mse --action-normalization none --warmup-steps 0 \
+        --lr-decay constant --no-use-xyz --no-previous-flow                    # the paper's set-up
+    python benchmarks/stage1_learning.py --no-use-rgb --unroll 4                # on its own rollouts
 
 Stage 1 is also rolled out alone (:func:`backbones.own_rollout`: its flow moves
 the depth and carries the colours, as in a world model's rollout with
@@ -128,21 +129,21 @@ def main(
     episodes: int = 100,
     episode_steps: int = 30,
     collect_workers: int = 2,
-    steps: int = 1500,
+    steps: int = 2500,
     batch_size: int = 16,
     lr: float = 1e-3,
     warmup_steps: int = 100,
-    lr_decay: str = "constant",
+    lr_decay: str = "cosine",
     loss: str = "balanced",
     action_normalization: str = "bounds",
     use_rgb: bool = True,
-    use_xyz: bool = False,
+    use_xyz: bool = True,
     base_channels: int | None = None,
     action_history: int = 0,
-    previous_flow: bool = False,
+    previous_flow: bool = True,
     unroll: int = 1,
     rollout_window: int = 15,
-    eval_every: int = 250,
+    eval_every: int = 500,
     max_test_transitions: int = 480,
     seed: int = 0,
     threads: int = 1,
