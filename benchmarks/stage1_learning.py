@@ -173,7 +173,7 @@ def main(
         max_test_transitions: score at most this many test transitions (in order).
         seed: model initialisation and data order.
         threads: torch CPU threads.
-        cache: keep the train transitions in memory once read (160 KB each at 64x64): after the first
+        cache: keep the train transitions in memory once read (220 KB each at 64x64): after the first
             epoch a step reads no files, which halves the time per step on this machine.
         out: also write the curve as JSON here.
         save: also save the trained stage 1 here (``FlowBackbone.save_pretrained``; it plans with

@@ -191,6 +191,14 @@ def _carried_flows(window: Window) -> np.ndarray:
         raise ValueError(f"episode {window.episode_id} from step {window.start}: {e}") from e
 
 
+def _owning(window: Window) -> Window:
+    """``window`` with every array that views a larger one copied, so a cache holds only what it keeps
+    (a window read one step longer for its previous flow would otherwise keep 2-3x its size alive)."""
+    views = {f.name: np.array(value) for f in dataclasses.fields(window)
+             if isinstance(value := getattr(window, f.name), np.ndarray) and value.base is not None}
+    return dataclasses.replace(window, **views) if views else window
+
+
 class WindowDataset(Dataset):
     """Windows of ``length`` transitions of every episode of ``split``.
 
@@ -207,7 +215,7 @@ class WindowDataset(Dataset):
             (``Window.previous_flow``, :func:`carried_flows`), for a stage 1 with ``use_previous_flow``;
             a window then reads one frame more, the one before it.
         cache: keep every item in memory once read, so a training run's later epochs read no files
-            (about 160 KB per 64x64 transition with ``previous_flow``, 16x that at 256x256). Items
+            (about 220 KB per 64x64 transition with ``previous_flow``, 16x that at 256x256). Items
             are then shared between reads: do not modify them in place. Each DataLoader worker
             process fills a cache of its own.
 
@@ -244,7 +252,7 @@ class WindowDataset(Dataset):
         # keyed by (episode, start) rather than i, so that callers may re-slice ``index``
         key = self.index[i]
         if key not in self._cache:
-            self._cache[key] = self._read(*key)
+            self._cache[key] = _owning(self._read(*key))
         return self._cache[key]
 
     def _read(self, episode_id: str, start: int) -> Window:

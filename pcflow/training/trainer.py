@@ -135,7 +135,7 @@ class TrainConfig:
             CPU, 1 thread per process avoids oversubscription (measured here: 10x faster).
         num_workers: data-loader worker processes.
         cache_data: keep the training samples in memory once read (:class:`~pcflow.data.datasets.WindowDataset`'s
-            ``cache``; about 160 KB per 64x64 transition, per worker process), so later epochs read no files.
+            ``cache``; about 220 KB per 64x64 transition, per worker process), so later epochs read no files.
         log_every: steps between log rows.
         checkpoint_every: steps between checkpoints (the last step is always saved).
         keep_checkpoints: how many recent checkpoints to keep.

@@ -180,6 +180,7 @@ def test_a_cached_dataset_gives_the_same_items_without_its_files(data, fmt, tmp_
         assert item is first[len(first) - 1 - i]
         for name in ("rgb", "depth", "flow", "flow_valid", "actions", "previous_flow"):
             np.testing.assert_array_equal(getattr(item, name), getattr(reference, name), err_msg=name)
+            assert getattr(item, name).base is None, f"the cached {name} keeps a larger array alive"
 
 
 def test_open_source_errors(tmp_path):
