@@ -62,8 +62,9 @@ __all__ = [
 
 #: the ``format`` of a backbone's ``save_pretrained`` folder
 BACKBONE_FORMAT = "pcflow.backbone"
-#: stage-1 losses: the paper's MSE over all points, or moving and static points averaged separately
-FLOW_LOSSES = ("mse", "balanced")
+#: stage-1 losses: the paper's MSE over all points; moving and static points averaged separately, of the
+#: squared error or of the end-point error
+FLOW_LOSSES = ("mse", "balanced", "balanced_epe")
 
 
 @dataclass
@@ -101,7 +102,11 @@ class BackboneConfig:
             mean over moving points (``|f| > moving_threshold_m``) plus the mean
             over static ones. On a tabletop well under 1 % of the points move, so
             the plain mean is dominated by the static scene and leaves a long
-            plateau where predicting zero is optimal.
+            plateau where predicting zero is optimal. ``"balanced_epe"``: the same
+            two means of the end-point error (the L2 norm, what the metrics score)
+            instead of its square, so a point's pull grows with its error's direction
+            only, not its size: the pusher's large errors do not drown the blocks'
+            small ones.
         moving_threshold_m: what ``"balanced"`` counts as moving, metres per step.
         action_history: ``k``, the earlier actions each prediction also sees (``past_actions``;
             see :mod:`pcflow.data.actions`): the network's action input is ``A * (k + 1)`` wide.
@@ -264,13 +269,15 @@ class FlowBackbone(nn.Module):
         error, valid = point_errors(prediction, batch)
         if not bool(valid.any()):
             raise ValueError("no predicted point has valid ground-truth flow")
-        squared = (error[valid] * self.config.flow_scale).square().sum(dim=1) / 3
+        squared = (error[valid] * self.config.flow_scale).square().sum(dim=1)
         if self.config.loss == "mse":
-            return squared.mean()
+            return squared.mean() / 3
+        # the epsilon keeps the norm's gradient finite where a static point's error is exactly zero
+        per_point = squared / 3 if self.config.loss == "balanced" else (squared + 1e-8).sqrt()
         target = (prediction.flow.detach() - error.detach())[valid]
         moving = target.norm(dim=1) > self.config.moving_threshold_m
-        static = squared[~moving].mean() if bool((~moving).any()) else squared.new_zeros(())
-        return static + (squared[moving].mean() if bool(moving.any()) else 0.0)
+        static = per_point[~moving].mean() if bool((~moving).any()) else per_point.new_zeros(())
+        return static + (per_point[moving].mean() if bool(moving.any()) else 0.0)
 
     def save_pretrained(self, path: str | Path) -> Path:
         """Write ``config.json`` (the registered name and every option) and ``model.safetensors``.

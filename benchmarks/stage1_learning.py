@@ -43,6 +43,7 @@ from torch.utils.data import DataLoader  # noqa: E402
 
 from backbones import (  # noqa: E402
     evaluate_backbone_rollout,
+    load_backbone,
     make_backbone,
     point_errors,
     rollout_batches,
@@ -148,6 +149,7 @@ def main(
     seed: int = 0,
     threads: int = 1,
     cache: bool = True,
+    init: Path | None = None,
     out: Path | None = None,
     save: Path | None = None,
 ) -> dict:
@@ -158,7 +160,7 @@ def main(
             ``episode_steps`` steps, split 80/10/10).
         steps, batch_size, lr, warmup_steps: the AdamW run.
         lr_decay: after the linear warm-up, ``constant`` or ``cosine`` (to 0 at the last step).
-        loss: ``balanced`` or ``mse`` (the backbone's ``loss`` option).
+        loss: ``balanced``, ``balanced_epe`` or ``mse`` (the backbone's ``loss`` option).
         action_normalization: ``bounds``, ``data`` or ``none`` (see :mod:`pcflow.data.actions`).
         use_rgb: feed the backbone the frame's colours (``--no-use-rgb``: depth and the action only).
         use_xyz: also feed the backbone the camera-frame point map.
@@ -175,6 +177,9 @@ def main(
         threads: torch CPU threads.
         cache: keep the train transitions in memory once read (220 KB each at 64x64): after the first
             epoch a step reads no files, which halves the time per step on this machine.
+        init: train on from this saved stage 1 (a ``save`` folder) instead of a new one, with a new
+            warm-up and decay of ``lr`` over ``steps`` (a warm restart); its saved options (inputs,
+            loss, widths, action bounds) replace the ones given here.
         out: also write the curve as JSON here.
         save: also save the trained stage 1 here (``FlowBackbone.save_pretrained``; it plans with
             ``pcflow plan --model SAVE --cost flow``).
@@ -200,9 +205,19 @@ def main(
     stage1 = world_model_config("flowdreamer", "small")
     options = {**stage1.backbone_options, **({} if base_channels is None else {"base_channels": base_channels})}
     torch.manual_seed(seed)
-    backbone = make_backbone(stage1.backbone, stage1.backbone_preset, action_dim=int(train_set[0].actions.shape[-1]),
-                             action_low=low, action_high=high, loss=loss, use_rgb=use_rgb, use_xyz=use_xyz,
-                             action_history=action_history, use_previous_flow=previous_flow, **options)
+    if init is None:
+        backbone = make_backbone(stage1.backbone, stage1.backbone_preset,
+                                 action_dim=int(train_set[0].actions.shape[-1]), action_low=low, action_high=high,
+                                 loss=loss, use_rgb=use_rgb, use_xyz=use_xyz, action_history=action_history,
+                                 use_previous_flow=previous_flow, **options)
+    else:
+        backbone = load_backbone(init)
+        config = backbone.config
+        if (config.action_history, config.use_previous_flow) != (action_history, previous_flow):
+            raise ValueError(f"{init} reads action_history={config.action_history}, previous_flow="
+                             f"{config.use_previous_flow}: pass the same to load its inputs")
+        loss, use_rgb, use_xyz = config.loss, config.use_rgb, config.use_xyz
+        options["base_channels"] = config.base_channels
     rolled_out = rollout_window > 0
     if rolled_out:
         windows = WindowDataset(source, "test", length=rollout_window, stride=rollout_window, **loads)
@@ -221,7 +236,7 @@ def main(
     print(f"stage 1 on {data}: {len(train_set)} train / {len(test_set)} test transitions, {steps} steps x batch "
           f"{batch_size}, lr {lr:g} (warm-up {warmup_steps}, {lr_decay}), loss {loss}, actions {action_normalization}, "
           f"use_rgb {use_rgb}, use_xyz {use_xyz}, action history {action_history}, previous flow {previous_flow}, "
-          f"unroll {unroll}, "
+          f"unroll {unroll}, " + (f"from {init}, " if init is not None else "") +
           f"{backbone.num_parameters() / 1e6:.2f} M parameters, seed {seed}")
     rollout_column = f" {rollout_window}-step rollout / zero |" if rolled_out else ""
     print(f"| step | s | moving EPE mm (all) | / zero | pusher / zero | blocks / zero | static EPE mm |{rollout_column}")
@@ -253,6 +268,7 @@ def main(
                           "use_rgb": use_rgb, "use_xyz": use_xyz, "base_channels": options["base_channels"],
                           "action_history": action_history, "previous_flow": previous_flow, "unroll": unroll,
                           "rollout_window": rollout_window,
+                          "init": None if init is None else str(init),
                           "seed": seed,
                           "zero_flow_epe_moving_mm": 1e3 * final["all_zero_flow_epe_moving_m"]},
               "curve": curve}
