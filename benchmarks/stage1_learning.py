@@ -39,7 +39,7 @@ if __package__ in (None, ""):  # run as a file, this folder would come first and
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from torch.utils.data import DataLoader  # noqa: E402
+from torch.utils.data import DataLoader, WeightedRandomSampler  # noqa: E402
 
 from backbones import (  # noqa: E402
     evaluate_backbone_rollout,
@@ -88,6 +88,25 @@ def group_maps(source, split: str, dataset: TransitionDataset,
 def segment_maps(source, split: str, dataset: TransitionDataset) -> torch.Tensor:
     """``(N, H, W)`` int64 per transition of ``dataset``: the body index of each pixel, -1 for none."""
     return _per_transition(source, split, dataset, lambda episode: episode.segmentation.astype(np.int64))
+
+
+def moving_group_flags(source, split: str, dataset: TransitionDataset, prefixes: tuple[str, ...] = GROUPS["blocks"],
+                       threshold_m: float = 1e-3) -> torch.Tensor:
+    """``(N,)`` bool per transition of ``dataset``: a body whose name starts with one of ``prefixes`` moves
+    more than ``threshold_m`` in it (from the recorded body poses; no frames are read)."""
+    flags, cache = [], {}
+    for episode_id, start in dataset.index:
+        if episode_id not in cache:
+            poses = source.body_poses(split, episode_id) if hasattr(source, "body_poses") else None
+            if poses is None:
+                raise SystemExit(f"{split}/{episode_id} records no body poses: oversampling needs a store "
+                                 f"written by pcflow collect")
+            names = source.metadata(split, episode_id)["body_names"]
+            bodies = [i for i, name in enumerate(names) if name.startswith(prefixes)]
+            steps = np.linalg.norm(np.diff(poses[:, bodies][..., :3, 3], axis=0), axis=-1)  # (T, bodies)
+            cache = {episode_id: (steps > threshold_m).any(axis=1)}
+        flags.append(bool(cache[episode_id][start]))
+    return torch.tensor(flags)
 
 
 @torch.no_grad()
@@ -149,6 +168,7 @@ def main(
     seed: int = 0,
     threads: int = 1,
     cache: bool = True,
+    block_oversample: float = 1.0,
     init: Path | None = None,
     out: Path | None = None,
     save: Path | None = None,
@@ -177,6 +197,8 @@ def main(
         threads: torch CPU threads.
         cache: keep the train transitions in memory once read (220 KB each at 64x64): after the first
             epoch a step reads no files, which halves the time per step on this machine.
+        block_oversample: draw the train transitions in which a block moves this many times as often
+            as the others (1: each once per epoch, in a shuffled order).
         init: train on from this saved stage 1 (a ``save`` folder) instead of a new one, with a new
             warm-up and decay of ``lr`` over ``steps`` (a warm restart); its saved options (inputs,
             loss, widths, action bounds) replace the ones given here.
@@ -223,6 +245,8 @@ def main(
         windows = WindowDataset(source, "test", length=rollout_window, stride=rollout_window, **loads)
         test_windows = [windows.collate([windows[j] for j in range(i, min(i + 8, len(windows)))])
                         for i in range(0, len(windows), 8)]
+    if unroll > 1 and block_oversample != 1.0:
+        raise SystemExit("block_oversample draws single transitions: it does not combine with unroll > 1")
     if unroll > 1:
         train_windows = WindowDataset(source, "train", length=unroll, stride=1, cache=cache, **loads)
         window_loader = DataLoader(train_windows, batch_size=batch_size, shuffle=True, drop_last=True,
@@ -230,6 +254,16 @@ def main(
         # every epoch reshuffled, for as many steps as the run takes
         loader = rollout_batches(backbone, itertools.chain.from_iterable(itertools.repeat(window_loader)),
                                  torch.Generator().manual_seed(seed))
+    elif block_oversample != 1.0:
+        if not block_oversample > 0:
+            raise SystemExit(f"block_oversample must be > 0, got {block_oversample}")
+        moving = moving_group_flags(source, "train", train_set)
+        print(f"a block moves in {int(moving.sum())} of {len(moving)} train transitions, drawn "
+              f"{block_oversample:g}x as often")
+        sampler = WeightedRandomSampler(torch.where(moving, block_oversample, 1.0).double(), len(train_set),
+                                        generator=torch.Generator().manual_seed(seed))
+        loader = DataLoader(train_set, batch_size=batch_size, sampler=sampler, drop_last=True,
+                            collate_fn=train_set.collate)
     else:
         loader = DataLoader(train_set, batch_size=batch_size, shuffle=True, drop_last=True,
                             collate_fn=train_set.collate, generator=torch.Generator().manual_seed(seed))
@@ -267,7 +301,7 @@ def main(
                           "action_normalization": action_normalization,
                           "use_rgb": use_rgb, "use_xyz": use_xyz, "base_channels": options["base_channels"],
                           "action_history": action_history, "previous_flow": previous_flow, "unroll": unroll,
-                          "rollout_window": rollout_window,
+                          "rollout_window": rollout_window, "block_oversample": block_oversample,
                           "init": None if init is None else str(init),
                           "seed": seed,
                           "zero_flow_epe_moving_mm": 1e3 * final["all_zero_flow_epe_moving_m"]},

@@ -505,6 +505,13 @@ class EpisodeStore:
         """``(T, A)`` float32 (no frames are read)."""
         return np.asarray(self._open_episode(split, episode_id).actions, dtype=np.float32)
 
+    def body_poses(self, split: str, episode_id: str) -> np.ndarray | None:
+        """``(T+1, N, 4, 4)`` float64 body-to-world poses, or None where the episode has none (no frames are read)."""
+        opened = self._open_episode(split, episode_id)
+        if "body_poses" not in opened.arrays:
+            return None
+        return self._read(split, episode_id, opened.arrays, "body_poses")
+
     def read_episode(self, split: str, episode_id: str) -> Episode:
         """The whole episode (every field exactly as written)."""
         opened = self._open_episode(split, episode_id)

@@ -43,6 +43,7 @@ import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DataLoader, Sampler
 
+from backbones import FLOW_LOSSES
 from pcflow._checks import check_int
 from pcflow.data.actions import action_bounds
 from pcflow.data.batch import TransitionBatch
@@ -96,8 +97,9 @@ class TrainConfig:
         lr_decay: the rate after the warm-up: ``constant`` (the paper) or ``cosine`` (to 0 at ``steps``).
         grad_clip_norm: global gradient-norm clip (0: none).
         alpha: weight of the flow loss in ``L_diff + alpha L_flow``.
-        flow_loss: stage 1's loss: ``balanced`` (moving and static points averaged
-            separately; leaves the zero-flow plateau much sooner) or ``mse`` (the paper).
+        flow_loss: stage 1's loss: ``balanced`` (the squared error of moving and static
+            points averaged separately; leaves the zero-flow plateau much sooner),
+            ``balanced_epe`` (the same with the end-point error) or ``mse`` (the paper).
         action_normalization: how actions are mapped to ``[-1, 1]`` inside the model:
             ``bounds`` (the task's bounds recorded in the data, else the training
             actions' min/max), ``data`` (training min/max) or ``none`` (raw, the
@@ -163,7 +165,7 @@ class TrainConfig:
     lr_decay: Literal["constant", "cosine"] = "constant"
     grad_clip_norm: float = 1.0
     alpha: float = 1.0
-    flow_loss: Literal["balanced", "mse"] = "balanced"
+    flow_loss: Literal["balanced", "balanced_epe", "mse"] = "balanced"
     action_normalization: Literal["bounds", "data", "none"] = "bounds"
     action_history: int = 0
     context_noise_max: float = 0.0
@@ -211,8 +213,8 @@ class TrainConfig:
             raise ValueError("lr must be > 0 and weight_decay, grad_clip_norm, warmup_steps >= 0")
         if self.lr_decay not in LR_DECAYS:
             raise ValueError(f"lr_decay must be one of {LR_DECAYS}, got {self.lr_decay!r}")
-        if self.flow_loss not in ("balanced", "mse"):
-            raise ValueError(f"flow_loss must be 'balanced' or 'mse', got {self.flow_loss!r}")
+        if self.flow_loss not in FLOW_LOSSES:
+            raise ValueError(f"flow_loss must be one of {FLOW_LOSSES}, got {self.flow_loss!r}")
         if not self.time_budget_s >= 0:
             raise ValueError(f"time_budget_s must be >= 0 (0: no limit), got {self.time_budget_s!r}")
 

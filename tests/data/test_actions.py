@@ -74,22 +74,36 @@ def test_backbone_with_bounds_equals_the_raw_backbone_fed_normalised_actions():
     assert not torch.allclose(raw(batch.frame, batch.actions).flow, expected)
 
 
-def test_balanced_loss_averages_moving_and_static_points_separately():
+def test_balanced_losses_average_moving_and_static_points_separately():
     batch = push_batches(1, batch_size=2, image_size=16, seed=0)[0]
     torch.manual_seed(0)
     mse = make_backbone("unet2d", "tiny")
-    balanced = make_backbone("unet2d", "tiny", loss="balanced")
-    balanced.load_state_dict(mse.state_dict())
-    prediction = balanced(batch.frame, batch.actions)
+    prediction = mse(batch.frame, batch.actions)
     points = prediction.points
     target = batch.flow.reshape(2, 3, -1)[points.batch_idx, :, points.pixel_idx]
     valid = batch.flow_valid.reshape(2, -1)[points.batch_idx, points.pixel_idx]
-    squared = ((prediction.flow - target) * 100).square().mean(dim=1)[valid]
+    error = ((prediction.flow - target) * 100)[valid]
     moving = target[valid].norm(dim=1) > 1e-3
-    assert 0 < int(moving.sum()) < int(valid.sum()) // 4  # few points move: the case the loss is for
-    expected = squared[moving].mean() + squared[~moving].mean()
-    torch.testing.assert_close(balanced.loss(prediction, batch), expected)
-    torch.testing.assert_close(mse.loss(mse(batch.frame, batch.actions), batch), squared.mean())
+    assert 0 < int(moving.sum()) < int(valid.sum()) // 4  # few points move: the case the losses are for
+    squared, epe = error.square().mean(dim=1), error.norm(dim=1)
+    torch.testing.assert_close(mse.loss(prediction, batch), squared.mean())
+    for loss, per_point in (("balanced", squared), ("balanced_epe", epe)):
+        balanced = make_backbone("unet2d", "tiny", loss=loss)
+        balanced.load_state_dict(mse.state_dict())
+        expected = per_point[moving].mean() + per_point[~moving].mean()
+        torch.testing.assert_close(balanced.loss(balanced(batch.frame, batch.actions), batch), expected)
+
+
+def test_balanced_epe_loss_has_finite_gradients_where_the_error_is_zero():
+    batch = push_batches(1, batch_size=1, image_size=16, seed=0)[0]
+    torch.manual_seed(0)
+    backbone = make_backbone("unet2d", "tiny", loss="balanced_epe")
+    prediction = backbone(batch.frame, batch.actions)
+    # a prediction equal to the ground truth on every point: every norm's argument is 0
+    exact = prediction.points.sample_image(batch.flow).detach().requires_grad_(True)
+    prediction.points.attributes["flow"] = exact
+    backbone.loss(prediction, batch).backward()
+    assert torch.isfinite(exact.grad).all()
 
 
 def test_an_action_axis_that_never_varies_is_centred_not_blown_up(store):

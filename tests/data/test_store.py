@@ -38,6 +38,7 @@ def test_round_trip_is_exact(tmp_path, episode):
     window = reopened.read_window("val", "000007", 1, 2)
     assert np.array_equal(window.rgb, episode.rgb[1:4]) and np.array_equal(window.flow, episode.flow[1:3])
     assert np.array_equal(window.actions, episode.actions[1:3])
+    assert episode.body_poses is not None and np.array_equal(reopened.body_poses("val", "000007"), episode.body_poses)
     assert not (tmp_path / "s" / ".partial").exists() or not any((tmp_path / "s" / ".partial").iterdir())
 
 
@@ -48,6 +49,7 @@ def test_optional_fields_absent(tmp_path, episode):
     store = EpisodeStore(tmp_path / "s", mode="a")
     store.write_episode("train", "a", bare)
     assert_episodes_equal(store.read_episode("train", "a"), bare)
+    assert store.body_poses("train", "a") is None
 
 
 def test_splits_are_disjoint_proportional_and_prefix_stable():
