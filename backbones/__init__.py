@@ -10,6 +10,7 @@ is built). :func:`train_backbone` trains any of them on flow alone.
 from backbones.base import (
     BACKBONE_FORMAT,
     BACKBONES,
+    FLOW_LOSSES,
     BackboneConfig,
     FlowBackbone,
     FlowPrediction,
@@ -34,6 +35,7 @@ from backbones.unet2d import UNet2DFlow, UNet2DFlowConfig
 __all__ = [
     "BACKBONE_FORMAT",
     "BACKBONES",
+    "FLOW_LOSSES",
     "BackboneConfig",
     "FlowBackbone",
     "FlowPrediction",

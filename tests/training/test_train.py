@@ -267,6 +267,8 @@ def test_the_model_keeps_the_data_action_bounds_and_logs_moving_point_errors(dat
     model = WorldModel.from_pretrained(raw.model_dir)
     assert model.config.action_low is None and model.backbone.config.loss == "mse"
     assert model.backbone.config.use_rgb and not model.backbone.config.use_xyz
+    epe = train(tiny(data, tmp_path / "epe", steps=1, flow_loss="balanced_epe"))
+    assert WorldModel.from_pretrained(epe.model_dir).backbone.config.loss == "balanced_epe"
     geometry = train(tiny(data, tmp_path / "geometry", steps=1, stage1_rgb=False, stage1_xyz=True))
     model = WorldModel.from_pretrained(geometry.model_dir)
     assert not model.backbone.config.use_rgb and model.backbone.config.use_xyz
