@@ -90,25 +90,6 @@ def segment_maps(source, split: str, dataset: TransitionDataset) -> torch.Tensor
     return _per_transition(source, split, dataset, lambda episode: episode.segmentation.astype(np.int64))
 
 
-def moving_group_flags(source, split: str, dataset: TransitionDataset, prefixes: tuple[str, ...] = GROUPS["blocks"],
-                       threshold_m: float = 1e-3) -> torch.Tensor:
-    """``(N,)`` bool per transition of ``dataset``: a body whose name starts with one of ``prefixes`` moves
-    more than ``threshold_m`` in it (from the recorded body poses; no frames are read)."""
-    flags, cache = [], {}
-    for episode_id, start in dataset.index:
-        if episode_id not in cache:
-            poses = source.body_poses(split, episode_id) if hasattr(source, "body_poses") else None
-            if poses is None:
-                raise SystemExit(f"{split}/{episode_id} records no body poses: oversampling needs a store "
-                                 f"written by pcflow collect")
-            names = source.metadata(split, episode_id)["body_names"]
-            bodies = [i for i, name in enumerate(names) if name.startswith(prefixes)]
-            steps = np.linalg.norm(np.diff(poses[:, bodies][..., :3, 3], axis=0), axis=-1)  # (T, bodies)
-            cache = {episode_id: (steps > threshold_m).any(axis=1)}
-        flags.append(bool(cache[episode_id][start]))
-    return torch.tensor(flags)
-
-
 @torch.no_grad()
 def score(backbone, batches: list, groups: torch.Tensor, names=tuple(GROUPS),
           segments: torch.Tensor | None = None) -> dict[str, dict[str, float]]:
@@ -257,7 +238,7 @@ def main(
     elif block_oversample != 1.0:
         if not block_oversample > 0:
             raise SystemExit(f"block_oversample must be > 0, got {block_oversample}")
-        moving = moving_group_flags(source, "train", train_set)
+        moving = torch.from_numpy(train_set.moves_bodies(GROUPS["blocks"]))
         print(f"a block moves in {int(moving.sum())} of {len(moving)} train transitions, drawn "
               f"{block_oversample:g}x as often")
         sampler = WeightedRandomSampler(torch.where(moving, block_oversample, 1.0).double(), len(train_set),

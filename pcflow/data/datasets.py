@@ -270,6 +270,25 @@ class WindowDataset(Dataset):
                                                       self.action_history)
         return dataclasses.replace(window, **extras) if extras else window
 
+    def moves_bodies(self, prefixes: tuple[str, ...], threshold_m: float = 1e-3) -> np.ndarray:
+        """``(N,)`` bool per item: a body whose name starts with one of ``prefixes`` moves more than
+        ``threshold_m`` (its origin, metres) in one of the window's steps, from the recorded body poses
+        (no frames are read). For oversampling what rarely moves, e.g. the blocks of ``push``."""
+        body_poses = getattr(self.source, "body_poses", None)
+        moving, cache = [], {}
+        for episode_id, start in self.index:
+            if episode_id not in cache:
+                poses = None if body_poses is None else body_poses(self.split, episode_id)
+                if poses is None:
+                    raise ValueError(f"{self.split}/{episode_id} has no recorded body poses (an episode store "
+                                     f"written by pcflow collect has them)")
+                names = self.source.metadata(self.split, episode_id)["body_names"]
+                bodies = [i for i, name in enumerate(names) if name.startswith(tuple(prefixes))]
+                steps = np.linalg.norm(np.diff(poses[:, bodies][..., :3, 3], axis=0), axis=-1)  # (T, bodies)
+                cache = {episode_id: (steps > threshold_m).any(axis=1)}
+            moving.append(bool(cache[episode_id][start:start + self.length].any()))
+        return np.asarray(moving, dtype=bool)
+
     @staticmethod
     def collate(windows: list[Window]) -> WindowBatch:
         return collate_windows(windows)
