@@ -14,6 +14,8 @@ Run from the repository root (defaults: about 15 minutes on 2 CPU cores)::
     python benchmarks/stage1_learning.py --loss mse --action-normalization none --warmup-steps 0 \
         --lr-decay constant --no-use-xyz --no-previous-flow                    # the paper's set-up
     python benchmarks/stage1_learning.py --no-use-rgb --unroll 4                # on its own rollouts
+    python benchmarks/stage1_learning.py --data data/stage1_push64_1200 --init outputs/stage1_push1200_10k \
+        --block-oversample 4 --lr 3e-4 --steps 6000     # a warm restart, block transitions drawn 4x
 
 Stage 1 is also rolled out alone (:func:`backbones.own_rollout`: its flow moves
 the depth and carries the colours, as in a world model's rollout with
