@@ -222,7 +222,7 @@ def main(
             raise ValueError(f"{init} reads action_history={config.action_history}, previous_flow="
                              f"{config.use_previous_flow}: pass the same to load its inputs")
         loss, use_rgb, use_xyz = config.loss, config.use_rgb, config.use_xyz
-        options["base_channels"] = config.base_channels
+        options["base_channels"] = getattr(config, "base_channels", None)  # a U-Net's; None for other backbones
     rolled_out = rollout_window > 0
     if rolled_out:
         windows = WindowDataset(source, "test", length=rollout_window, stride=rollout_window, **loads)
