@@ -104,10 +104,10 @@ class BackboneConfig:
             the plain mean is dominated by the static scene and leaves a long
             plateau where predicting zero is optimal. ``"balanced_epe"``: the same
             two means of the end-point error (the L2 norm, what the metrics score)
-            instead of its square, so a point's pull grows with its error's direction
-            only, not its size: the pusher's large errors do not drown the blocks'
-            small ones.
-        moving_threshold_m: what ``"balanced"`` counts as moving, metres per step.
+            instead of its square, so each point's gradient has the same size
+            whatever its error and the many nearly right points are not drowned out
+            by a few far-off ones (docs/backbones.md).
+        moving_threshold_m: what the two balanced losses count as moving, metres per step.
         action_history: ``k``, the earlier actions each prediction also sees (``past_actions``;
             see :mod:`pcflow.data.actions`): the network's action input is ``A * (k + 1)`` wide.
         use_rgb: read the frame's colours (the paper). ``False`` predicts flow from geometry and
