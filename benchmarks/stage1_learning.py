@@ -152,6 +152,7 @@ def main(
     threads: int = 1,
     cache: bool = True,
     block_oversample: float = 1.0,
+    mirror: bool = False,
     init: Path | None = None,
     out: Path | None = None,
     save: Path | None = None,
@@ -182,6 +183,8 @@ def main(
             epoch a step reads no files, which halves the time per step on this machine.
         block_oversample: draw the train transitions in which a block moves this many times as often
             as the others (1: each once per epoch, in a shuffled order).
+        mirror: mirror a random half of each training batch in the task's symmetry plane
+            (:attr:`~pcflow.sim.TaskConfig.mirror`; push: ``x -> -x``, the action ``(-dx, dy)``).
         init: train on from this saved stage 1 (a ``save`` folder) instead of a new one, with a new
             warm-up and decay of ``lr`` over ``steps`` (a warm restart); its saved options (inputs,
             loss, widths, action bounds) replace the ones given here.
@@ -230,10 +233,19 @@ def main(
                         for i in range(0, len(windows), 8)]
     if unroll > 1 and block_oversample != 1.0:
         raise SystemExit("block_oversample draws single transitions: it does not combine with unroll > 1")
+    symmetry = None
+    if mirror:
+        from pcflow.sim import TASKS
+
+        symmetry = TASKS.config(task).mirror
+        if symmetry is None:
+            raise SystemExit(f"task {task!r} has no mirror symmetry: drop --mirror")
     if unroll > 1:
         train_windows = WindowDataset(source, "train", length=unroll, stride=1, cache=cache, **loads)
         window_loader = DataLoader(train_windows, batch_size=batch_size, shuffle=True, drop_last=True,
                                    collate_fn=train_windows.collate, generator=torch.Generator().manual_seed(seed))
+        if symmetry is not None:
+            window_loader = symmetry.randomly(window_loader, seed)
         # every epoch reshuffled, for as many steps as the run takes
         loader = rollout_batches(backbone, itertools.chain.from_iterable(itertools.repeat(window_loader)),
                                  torch.Generator().manual_seed(seed))
@@ -250,10 +262,12 @@ def main(
     else:
         loader = DataLoader(train_set, batch_size=batch_size, shuffle=True, drop_last=True,
                             collate_fn=train_set.collate, generator=torch.Generator().manual_seed(seed))
+    if symmetry is not None and unroll == 1:
+        loader = symmetry.randomly(loader, seed)
     print(f"stage 1 on {data}: {len(train_set)} train / {len(test_set)} test transitions, {steps} steps x batch "
           f"{batch_size}, lr {lr:g} (warm-up {warmup_steps}, {lr_decay}), loss {loss}, actions {action_normalization}, "
           f"use_rgb {use_rgb}, use_xyz {use_xyz}, action history {action_history}, previous flow {previous_flow}, "
-          f"unroll {unroll}, " + (f"from {init}, " if init is not None else "") +
+          f"unroll {unroll}, mirror {mirror}, " + (f"from {init}, " if init is not None else "") +
           f"{backbone.num_parameters() / 1e6:.2f} M parameters, seed {seed}")
     rollout_column = f" {rollout_window}-step rollout / zero |" if rolled_out else ""
     print(f"| step | s | moving EPE mm (all) | / zero | pusher / zero | blocks / zero | static EPE mm |{rollout_column}")
@@ -284,7 +298,7 @@ def main(
                           "action_normalization": action_normalization,
                           "use_rgb": use_rgb, "use_xyz": use_xyz, "base_channels": options["base_channels"],
                           "action_history": action_history, "previous_flow": previous_flow, "unroll": unroll,
-                          "rollout_window": rollout_window, "block_oversample": block_oversample,
+                          "rollout_window": rollout_window, "block_oversample": block_oversample, "mirror": mirror,
                           "init": None if init is None else str(init),
                           "seed": seed,
                           "zero_flow_epe_moving_mm": 1e3 * final["all_zero_flow_epe_moving_m"]},

@@ -154,6 +154,13 @@ class CameraIntrinsics:
             height=height,
         )
 
+    def flip_horizontal(self) -> CameraIntrinsics:
+        """The camera of ``image[..., ::-1]`` (columns reversed): pixel ``u`` becomes ``width - 1 - u``, so
+        ``cx`` becomes ``width - 1 - cx`` (a centred camera keeps its ``K``). Its camera frame is this one's
+        with ``x`` negated (:meth:`RGBDFrame.mirror`)."""
+        return CameraIntrinsics(fx=self.fx, fy=self.fy, cx=self.width - 1 - self.cx, cy=self.cy,
+                                width=self.width, height=self.height)
+
     def crop(self, left: int, top: int, width: int, height: int) -> CameraIntrinsics:
         """The camera of ``image[..., top:top+height, left:left+width]``."""
         left, top = check_int("crop left", left, 0), check_int("crop top", top, 0)

@@ -21,7 +21,7 @@ from pcflow.geometry.camera import CameraIntrinsics, check_intrinsics, pixel_ray
 from pcflow.geometry.points import PointCloud
 from pcflow.io import to_uint8
 
-__all__ = ["RGBDFrame", "unproject_valid_torch"]
+__all__ = ["RGBDFrame", "mirror_poses", "mirror_vector_image", "unproject_valid_torch", "world_reflection"]
 
 Intrinsics = CameraIntrinsics | tuple[CameraIntrinsics, ...]
 
@@ -51,6 +51,35 @@ def unproject_valid_torch(
     positions = rays.index_select(0, ray_idx) * flat_depth[valid][:, None]
     colors = None if rgb is None else rgb.reshape(B, 3, HW)[batch_idx, :, pixel_idx]
     return positions, colors, batch_idx, pixel_idx
+
+
+def world_reflection(world_normal) -> torch.Tensor:
+    """``(3, 3)`` float64 ``I - 2 n n^T``: the reflection in the plane ``n . x = 0`` (``n`` normalised here)."""
+    n = torch.as_tensor(world_normal, dtype=torch.float64)
+    if n.shape != (3,) or not torch.isfinite(n).all() or float(n.norm()) < 1e-9:
+        raise ValueError(f"world_normal must be a finite, non-zero 3-vector, got {n.tolist()}")
+    n = n / n.norm()
+    return torch.eye(3, dtype=torch.float64) - 2.0 * torch.outer(n, n)
+
+
+def mirror_poses(T_world_camera: torch.Tensor, world_normal) -> torch.Tensor:
+    """``(..., 4, 4)`` camera-to-world poses reflected in the world plane ``n . x = 0``: ``M T F``, with ``M``
+    the world's reflection and ``F = diag(-1, 1, 1, 1)`` the camera's ``x`` negated, so each is a rotation
+    again (the camera of :meth:`RGBDFrame.mirror`). Same dtype and device."""
+    M = torch.eye(4, dtype=torch.float64, device=T_world_camera.device)
+    M[:3, :3] = world_reflection(world_normal)
+    F = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64, device=T_world_camera.device))
+    return (M @ T_world_camera.double() @ F).to(T_world_camera.dtype)
+
+
+def mirror_vector_image(vectors: torch.Tensor) -> torch.Tensor:
+    """A ``(..., 3, H, W)`` image of camera-frame vectors (scene flow) as :meth:`RGBDFrame.mirror`'s camera
+    sees it: columns reversed and ``x`` negated (the mirrored camera's frame is this one's with ``x``
+    negated, whatever the world's mirror plane)."""
+    if vectors.ndim < 3 or vectors.shape[-3] != 3:
+        raise ValueError(f"vectors must be (..., 3, H, W), got {tuple(vectors.shape)}")
+    sign = torch.tensor([-1.0, 1.0, 1.0], dtype=vectors.dtype, device=vectors.device)[:, None, None]
+    return vectors.flip(-1) * sign
 
 
 @dataclass
@@ -248,6 +277,24 @@ class RGBDFrame:
 
     def to(self, device) -> RGBDFrame:
         return RGBDFrame(self.rgb.to(device), self.depth.to(device), self.intrinsics, self.T_world_camera.to(device),
+                         **self._options())
+
+    def mirror(self, world_normal) -> RGBDFrame:
+        """These frames of the world reflected in the plane ``n . x = 0`` (``n`` = ``world_normal``, world
+        frame), seen by the reflected cameras: a data augmentation for tasks whose scene and physics are
+        mirror-symmetric.
+
+        A reflected camera is right-handed again once its ``x`` axis is negated, so it sees the image with
+        its columns reversed: ``rgb`` and ``depth`` are flipped left to right, the intrinsics by
+        :meth:`CameraIntrinsics.flip_horizontal`, and ``T_world_camera`` becomes ``M T F`` (``M`` the
+        world's reflection, ``F = diag(-1, 1, 1, 1)``), a rotation again. Every point's camera-frame
+        coordinates have ``x`` negated (:func:`mirror_vector_image` does the same to flow), and its world
+        position is reflected by ``M``. A camera on the plane, looking along it (its ``x`` axis the plane's
+        normal), keeps its pose and, centred, its ``K``. Mirroring twice gives the frames back.
+        """
+        intrinsics = (self.intrinsics.flip_horizontal() if isinstance(self.intrinsics, CameraIntrinsics)
+                      else tuple(c.flip_horizontal() for c in self.intrinsics))
+        return RGBDFrame(self.rgb.flip(-1), self.depth.flip(-1), intrinsics, mirror_poses(self.T_world_camera, world_normal),
                          **self._options())
 
     # ------------------------------------------------------------- geometry

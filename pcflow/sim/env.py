@@ -13,6 +13,7 @@ from typing import ClassVar
 import numpy as np
 
 from pcflow._checks import check_int
+from pcflow.data.augment import Mirror
 from pcflow.registry import Registry
 from pcflow.sim._mujoco import import_mujoco
 from pcflow.sim.camera import MujocoRGBDCamera, SimFrame
@@ -54,6 +55,12 @@ class TaskConfig:
             raise ValueError(
                 f"control_dt ({self.control_dt}) must be a whole multiple of physics_dt ({self.physics_dt})"
             )
+
+    @property
+    def mirror(self) -> Mirror | None:
+        """The task's reflection symmetry as a data augmentation (:mod:`pcflow.data.augment`), or None
+        when its scene or physics are not mirror-symmetric."""
+        return None
 
     def build(self, image_size: int = 128) -> MujocoTaskEnv:
         """The environment, rendering ``image_size`` square frames (reset to seed 0)."""

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pcflow.data.augment import Mirror
 from pcflow.sim.env import TASKS, MujocoTaskEnv, TaskConfig
 
 __all__ = ["PushConfig", "PushEnv"]
@@ -51,6 +52,14 @@ class PushConfig(TaskConfig):
             raise ValueError(f"PushConfig.success_tolerance must be > 0, got {self.success_tolerance}")
         if not 0 <= self.min_goal_distance <= 0.2:
             raise ValueError(f"PushConfig.min_goal_distance must lie in [0, 0.2] m, got {self.min_goal_distance}")
+
+    @property
+    def mirror(self) -> Mirror:
+        """``x -> -x``: the board, its walls, the pusher's bounds and the layouts are symmetric in the
+        plane ``x = 0`` and friction is isotropic, so a reflected step is a step of the task with the
+        action ``(-dx, dy)``; both cameras lie on the plane, looking along it. The lights do not (a
+        mirrored frame's shadows fall to the other side)."""
+        return Mirror(world_normal=(1.0, 0.0, 0.0), action_signs=(-1.0, 1.0))
 
     def build(self, image_size: int = 128) -> PushEnv:
         """Build the environment (reset to seed 0)."""

@@ -147,3 +147,61 @@ def test_numpy_index_and_colour_dtype(rng):
     assert frame[np.int64(1)].batch_size == 1 and torch.equal(frame[np.int64(1)].depth, frame.depth[1:])
     wide = RGBDFrame(frame.rgb.double(), frame.depth, frame.intrinsics)
     assert wide.to_points().attribute("colors").dtype == torch.float64  # same on the fused and the torch path
+
+
+
+def _world_by_pixel(frame: RGBDFrame, flow=None, mirror_columns=False, reflection=None) -> dict:
+    """``{(b, v, u): world position}`` of each valid pixel's point, moved by ``flow`` ``(B, 3, H, W)`` when
+    given, optionally reflected by ``reflection`` and keyed by the mirrored column ``W - 1 - u``."""
+    cloud = frame.to_points()
+    if flow is not None:
+        cloud = cloud.offset(flow.permute(0, 2, 3, 1)[frame.valid_mask[:, 0]])
+    positions = cloud.to_world().positions.double()
+    if reflection is not None:
+        positions = positions @ reflection.T
+    W = frame.width
+    keys = [(int(b), int(p) // W, W - 1 - int(p) % W if mirror_columns else int(p) % W)
+            for b, p in zip(cloud.batch_idx, cloud.pixel_idx)]
+    return dict(zip(keys, positions))
+
+
+@pytest.mark.parametrize("world_normal", [(1.0, 0.0, 0.0), (0.3, -1.2, 0.5)])
+def test_mirror_reflects_every_point_in_the_world_plane(rng, world_normal):
+    from conftest import random_rigid
+
+    from pcflow.geometry.frames import mirror_poses, mirror_vector_image, world_reflection
+
+    frame = random_frame(rng, batch=2, height=24, width=32)  # an off-centre principal point
+    frame = RGBDFrame(frame.rgb, frame.depth, frame.intrinsics,
+                      torch.stack([random_rigid(rng), random_rigid(rng)]).float())
+    mirrored = frame.mirror(world_normal)
+    M = world_reflection(world_normal)
+    assert torch.allclose(M @ M, torch.eye(3, dtype=torch.float64)) and float(torch.det(M)) == pytest.approx(-1)
+    T = mirrored.T_world_camera.double()
+    assert torch.allclose(torch.det(T[:, :3, :3]), torch.ones(2, dtype=torch.float64), atol=1e-5)
+    assert mirrored.intrinsics.cx == pytest.approx(31 - frame.intrinsics.cx)
+
+    # the naive reference: each valid pixel (v, u), unprojected and reflected in the world, is the point
+    # of pixel (v, W-1-u) of the mirrored frame; moved by a flow image, the same holds for the mirrored flow
+    flow = torch.from_numpy(rng.normal(scale=0.05, size=(2, 3, 24, 32)).astype(np.float32))
+    for frame_flow, mirrored_flow in ((None, None), (flow, mirror_vector_image(flow))):
+        want = _world_by_pixel(frame, frame_flow, mirror_columns=True, reflection=M)
+        got = _world_by_pixel(mirrored, mirrored_flow)
+        assert want.keys() == got.keys()
+        assert max(float((want[k] - got[k]).abs().max()) for k in want) < 1e-4
+    assert torch.equal(mirrored.rgb, frame.rgb.flip(-1))
+
+    # twice gives the frames back; a camera on the plane looking along it keeps its pose
+    twice = mirrored.mirror(world_normal)
+    assert torch.equal(twice.rgb, frame.rgb) and torch.equal(twice.depth, frame.depth)
+    assert twice.intrinsics == frame.intrinsics
+    assert torch.allclose(twice.T_world_camera, frame.T_world_camera, atol=1e-6)
+    on_plane = torch.tensor([[1.0, 0, 0, 0], [0, 0, 1, -0.62], [0, -1, 0, 0.62], [0, 0, 0, 1]])  # x along the normal
+    assert torch.allclose(mirror_poses(on_plane, (1.0, 0.0, 0.0)), on_plane)
+
+
+def test_mirror_refuses_a_bad_plane(rng):
+    frame = random_frame(rng, batch=1)
+    for normal in [(0.0, 0.0, 0.0), (1.0, 0.0), (float("nan"), 1.0, 0.0)]:
+        with pytest.raises(ValueError, match="world_normal"):
+            frame.mirror(normal)

@@ -451,3 +451,56 @@ def test_bad_inputs_raise_clear_errors():
     with pytest.raises(ValueError, match="state must have shape"):
         env.set_state(np.zeros(3))
     env.close()
+
+
+def _mirrored_push_state(env, state: np.ndarray) -> np.ndarray:
+    """``state`` reflected in ``x = 0``: positions and linear velocities negate x, each block's rotation
+    ``R -> M R M`` (quaternion ``(w, x, y, z) -> (w, x, -y, -z)``), its angular velocity (a pseudo-vector)
+    ``(wx, wy, wz) -> (wx, -wy, -wz)``."""
+    state, where = state.copy(), env._state_slices()
+    for field in ("qpos", "qvel", "qacc_warmstart"):
+        block = state[where[field]].reshape(env.config.num_blocks, -1)  # one free joint per block
+        block *= (np.array([-1, 1, 1, 1, 1, -1, -1]) if field == "qpos" else np.array([-1, 1, 1, 1, -1, -1]))
+        state[where[field]] = block.ravel()
+    mocap = state[where["mocap_pos"]].reshape(-1, 3)
+    mocap[:, 0] *= -1
+    state[where["mocap_pos"]] = mocap.ravel()
+    return state
+
+
+def test_push_is_symmetric_in_its_mirror_plane():
+    """A push step from the reflected state with the reflected action is the reflected step, and the
+    reflected state renders the flipped depth and segmentation: what ``PushConfig.mirror`` claims."""
+    from pcflow.geometry.frames import world_reflection
+
+    mirror = TASKS.config("push").mirror
+    env = make_env("push", seed=5, image_size=32, num_blocks=2)
+    policy = make_policy("expert", seed=0)
+    blocks = [env.model.body(f"block{i}").id for i in range(2)]
+    for _ in range(60):  # until the expert is pushing a block
+        before = env.render().body_poses[blocks, :3, 3]
+        env.step(policy(env))
+        if np.linalg.norm(env.render().body_poses[blocks, :3, 3] - before, axis=1).max() > 0.005:
+            break
+    state, frame = env.get_state(), env.render()
+    actions, forward = [], []
+    for _ in range(3):
+        actions.append(policy(env))
+        env.step(actions[-1])
+        forward.append(env.render().body_poses)
+    moved = np.linalg.norm(forward[-1][blocks, :3, 3] - frame.body_poses[blocks, :3, 3], axis=1)
+    assert moved.max() > 0.01 and np.abs(np.stack(actions)[:, 0]).max() > 0.005  # pushed, not along the plane
+    env.set_state(_mirrored_push_state(env, state))
+    mirrored = env.render()
+    # the camera lies on the plane: the reflected scene is the flipped image, up to the lights' shading
+    np.testing.assert_allclose(mirrored.T_world_camera, frame.T_world_camera, atol=1e-12)
+    assert (np.abs(mirrored.depth - frame.depth[:, ::-1]) < 1e-4).mean() > 0.99
+    assert (mirrored.segmentation == frame.segmentation[:, ::-1]).mean() > 0.99
+    M = np.eye(4)
+    M[:3, :3] = world_reflection(mirror.world_normal).numpy()
+    for action, poses in zip(actions, forward):
+        env.step(np.asarray(mirror.action_signs) * action)
+        reflected = M @ poses @ M  # a pose T -> M T M: position reflected, rotation M R M
+        np.testing.assert_allclose(env.render().body_poses[:, :3, 3], reflected[:, :3, 3], atol=1e-6)
+        np.testing.assert_allclose(env.render().body_poses[:, :3, :3], reflected[:, :3, :3], atol=1e-5)
+    env.close()

@@ -1,0 +1,152 @@
+"""Mirror augmentation: a task's reflection symmetry as more training data.
+
+A scene whose layout, objects and physics are symmetric in a plane (push: the board is symmetric in
+``x = 0``, friction is isotropic) has a second valid transition for every recorded one: the world
+reflected in the plane, the action reflected with it. :class:`Mirror` builds it exactly from what a
+transition holds, without rendering: the frames through :meth:`~pcflow.geometry.frames.RGBDFrame.mirror`
+(images flipped left to right, the cameras reflected), the camera-frame flow through
+:func:`~pcflow.geometry.frames.mirror_vector_image`, and each action component multiplied by its sign
+under the reflection. What a transition does not hold is not reflected: lights placed off the plane
+cast their shadows on the same side in a mirrored frame, so a mirrored frame is a reflected world
+lit from the reflected side.
+
+Example::
+
+    mirror = Mirror(world_normal=(1.0, 0.0, 0.0), action_signs=(-1.0, 1.0))   # push: x -> -x, (dx, dy) -> (-dx, dy)
+    # or: mirror = TASKS.config("push").mirror
+    loader = DataLoader(train, batch_size=16, shuffle=True, collate_fn=train.collate)
+    batches = mirror.randomly(loader, seed=0)       # re-iterable: each batch with a random half mirrored
+    train_backbone(backbone, batches, steps=2500)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+
+import torch
+
+from pcflow.data.batch import TransitionBatch
+from pcflow.data.datasets import WindowBatch
+from pcflow.geometry.camera import CameraIntrinsics
+from pcflow.geometry.frames import RGBDFrame, mirror_poses, mirror_vector_image, world_reflection
+
+__all__ = ["Mirror", "MirroredBatches"]
+
+
+@dataclass(frozen=True)
+class Mirror:
+    """A reflection symmetry of a task's world and actions.
+
+    Attributes:
+        world_normal: the normal of the mirror plane ``n . x = 0``, world frame.
+        action_signs: ``(A,)`` each action component's sign under the reflection (an action whose
+            components are displacements along world axes: -1 for the axis along the normal, 1 for
+            the others).
+    """
+
+    world_normal: tuple[float, float, float]
+    action_signs: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        world_reflection(self.world_normal)  # refuses a zero or non-finite normal
+        if not self.action_signs or any(s not in (-1.0, 1.0) for s in self.action_signs):
+            raise ValueError(f"Mirror.action_signs must be a non-empty tuple of -1 and 1, got {self.action_signs}")
+
+    def _actions(self, actions: torch.Tensor | None) -> torch.Tensor | None:
+        if actions is None:
+            return None
+        if actions.shape[-1] != len(self.action_signs):
+            raise ValueError(f"this Mirror reflects {len(self.action_signs)}-dimensional actions, "
+                             f"got actions of shape {tuple(actions.shape)}")
+        return actions * torch.tensor(self.action_signs, dtype=actions.dtype, device=actions.device)
+
+    def transitions(self, batch: TransitionBatch, which: torch.Tensor | None = None) -> TransitionBatch:
+        """``batch`` with the transitions where ``which`` ``(B,)`` bool is set mirrored (all when None)."""
+        mirrored = TransitionBatch(batch.frame.mirror(self.world_normal), self._actions(batch.actions),
+                                   mirror_vector_image(batch.flow), batch.flow_valid.flip(-1),
+                                   batch.next_frame.mirror(self.world_normal), self._actions(batch.past_actions),
+                                   None if batch.previous_flow is None else mirror_vector_image(batch.previous_flow))
+        if which is None:
+            return mirrored
+        which = _check_which(which, batch.batch_size)
+        return TransitionBatch(
+            _select_frame(which, mirrored.frame, batch.frame), _select(which, mirrored.actions, batch.actions),
+            _select(which, mirrored.flow, batch.flow), _select(which, mirrored.flow_valid, batch.flow_valid),
+            _select_frame(which, mirrored.next_frame, batch.next_frame),
+            *(None if new is None else _select(which, new, old) for new, old in
+              ((mirrored.past_actions, batch.past_actions), (mirrored.previous_flow, batch.previous_flow))))
+
+    def windows(self, batch: WindowBatch, which: torch.Tensor | None = None) -> WindowBatch:
+        """``batch`` with the windows where ``which`` ``(B,)`` bool is set mirrored (all when None)."""
+        mirrored = {
+            "rgb": batch.rgb.flip(-1), "depth": batch.depth.flip(-1), "flow": mirror_vector_image(batch.flow),
+            "flow_valid": batch.flow_valid.flip(-1), "actions": self._actions(batch.actions),
+            "T_world_camera": mirror_poses(batch.T_world_camera, self.world_normal),
+            "past_actions": self._actions(batch.past_actions),
+            "previous_flow": None if batch.previous_flow is None else mirror_vector_image(batch.previous_flow)}
+        flipped = _flip_intrinsics(batch.intrinsics)
+        if which is None:
+            return dataclasses.replace(batch, **mirrored, intrinsics=flipped)
+        which = _check_which(which, batch.batch_size)
+        picked = {name: None if new is None else _select(which, new, getattr(batch, name))
+                  for name, new in mirrored.items()}
+        return dataclasses.replace(batch, **picked, intrinsics=_select_intrinsics(which, flipped, batch.intrinsics))
+
+    def randomly(self, batches: Iterable, seed: int = 0, probability: float = 0.5) -> MirroredBatches:
+        """``batches`` (of transitions or windows) with each item mirrored with ``probability``,
+        re-iterable (a training loop can cycle it); the same ``seed`` mirrors the same items."""
+        return MirroredBatches(self, batches, seed, probability)
+
+
+class MirroredBatches:
+    """An iterable over ``batches`` with each item mirrored by ``mirror`` with ``probability``.
+
+    One generator, seeded once, draws the items over every pass, so a second pass over a cycled
+    loader mirrors other items than the first.
+    """
+
+    def __init__(self, mirror: Mirror, batches: Iterable, seed: int = 0, probability: float = 0.5) -> None:
+        if not 0.0 <= probability <= 1.0:
+            raise ValueError(f"probability must lie in [0, 1], got {probability}")
+        self.mirror, self.batches, self.probability = mirror, batches, probability
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def __iter__(self) -> Iterator:
+        for batch in self.batches:
+            if not isinstance(batch, (TransitionBatch, WindowBatch)):
+                raise TypeError(f"Mirror augments TransitionBatch and WindowBatch, got {type(batch).__name__}")
+            which = torch.rand(batch.batch_size, generator=self.generator) < self.probability
+            yield (self.mirror.transitions if isinstance(batch, TransitionBatch) else self.mirror.windows)(batch, which)
+
+
+def _check_which(which: torch.Tensor, batch_size: int) -> torch.Tensor:
+    if which.dtype != torch.bool or which.shape != (batch_size,):
+        raise ValueError(f"which must be a ({batch_size},) bool tensor, got {which.dtype} {tuple(which.shape)}")
+    return which
+
+
+def _select(which: torch.Tensor, new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
+    """``new`` where ``which`` (over the first dimension), else ``old``."""
+    return torch.where(which.to(new.device).view(-1, *[1] * (new.ndim - 1)), new, old)
+
+
+def _flip_intrinsics(intrinsics):
+    if isinstance(intrinsics, CameraIntrinsics):
+        return intrinsics.flip_horizontal()
+    return tuple(c.flip_horizontal() for c in intrinsics)
+
+
+def _select_intrinsics(which: torch.Tensor, new, old):
+    if isinstance(new, CameraIntrinsics) and new == old:  # a centred camera: flipping keeps it
+        return old
+    count = len(which)
+    per_item = [(n if isinstance(n, tuple) else (n,) * count) for n in (new, old)]
+    return tuple(per_item[0][i] if bool(which[i]) else per_item[1][i] for i in range(count))
+
+
+def _select_frame(which: torch.Tensor, new: RGBDFrame, old: RGBDFrame) -> RGBDFrame:
+    return RGBDFrame(_select(which, new.rgb, old.rgb), _select(which, new.depth, old.depth),
+                     _select_intrinsics(which, new.intrinsics, old.intrinsics),
+                     _select(which, new.T_world_camera, old.T_world_camera), **old._options())
