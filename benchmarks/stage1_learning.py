@@ -183,8 +183,9 @@ def main(
             epoch a step reads no files, which halves the time per step on this machine.
         block_oversample: draw the train transitions in which a block moves this many times as often
             as the others (1: each once per epoch, in a shuffled order).
-        mirror: mirror a random half of each training batch in the task's symmetry plane
-            (:attr:`~pcflow.sim.TaskConfig.mirror`; push: ``x -> -x``, the action ``(-dx, dy)``).
+        mirror: mirror a random half of each training batch in the symmetry plane of the task that
+            collected ``data`` (:func:`~pcflow.sim.episode_mirror`; push: ``x -> -x``, the action
+            ``(-dx, dy)``).
         init: train on from this saved stage 1 (a ``save`` folder) instead of a new one, with a new
             warm-up and decay of ``lr`` over ``steps`` (a warm restart); its saved options (inputs,
             loss, widths, action bounds) replace the ones given here.
@@ -235,11 +236,13 @@ def main(
         raise SystemExit("block_oversample draws single transitions: it does not combine with unroll > 1")
     symmetry = None
     if mirror:
-        from pcflow.sim import TASKS
+        from pcflow.sim import episode_mirror
 
-        symmetry = TASKS.config(task).mirror
+        metadata = source.metadata("train", source.episode_ids("train")[0])
+        symmetry = episode_mirror(metadata)
         if symmetry is None:
-            raise SystemExit(f"task {task!r} has no mirror symmetry: drop --mirror")
+            raise SystemExit(f"{data} comes from task {metadata.get('task')!r}, which has no mirror symmetry: "
+                             "drop --mirror")
     if unroll > 1:
         train_windows = WindowDataset(source, "train", length=unroll, stride=1, cache=cache, **loads)
         window_loader = DataLoader(train_windows, batch_size=batch_size, shuffle=True, drop_last=True,

@@ -94,6 +94,18 @@ class Mirror:
                   for name, new in mirrored.items()}
         return dataclasses.replace(batch, **picked, intrinsics=_select_intrinsics(which, flipped, batch.intrinsics))
 
+    def apply(self, batch: TransitionBatch | WindowBatch, which: torch.Tensor | None = None):
+        """:meth:`transitions` or :meth:`windows`, by the type of ``batch``."""
+        if isinstance(batch, TransitionBatch):
+            return self.transitions(batch, which)
+        if isinstance(batch, WindowBatch):
+            return self.windows(batch, which)
+        raise TypeError(f"Mirror augments TransitionBatch and WindowBatch, got {type(batch).__name__}")
+
+    def draw(self, batch_size: int, generator: torch.Generator, probability: float = 0.5) -> torch.Tensor:
+        """``(batch_size,)`` bool: which items to mirror, each with ``probability``."""
+        return torch.rand(batch_size, generator=generator) < probability
+
     def randomly(self, batches: Iterable, seed: int = 0, probability: float = 0.5) -> MirroredBatches:
         """``batches`` (of transitions or windows) with each item mirrored with ``probability``,
         re-iterable (a training loop can cycle it); the same ``seed`` mirrors the same items."""
@@ -116,9 +128,8 @@ class MirroredBatches:
     def __iter__(self) -> Iterator:
         for batch in self.batches:
             if not isinstance(batch, (TransitionBatch, WindowBatch)):
-                raise TypeError(f"Mirror augments TransitionBatch and WindowBatch, got {type(batch).__name__}")
-            which = torch.rand(batch.batch_size, generator=self.generator) < self.probability
-            yield (self.mirror.transitions if isinstance(batch, TransitionBatch) else self.mirror.windows)(batch, which)
+                self.mirror.apply(batch)  # refuses it, naming the types it takes
+            yield self.mirror.apply(batch, self.mirror.draw(batch.batch_size, self.generator, self.probability))
 
 
 def _check_which(which: torch.Tensor, batch_size: int) -> torch.Tensor:

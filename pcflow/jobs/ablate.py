@@ -77,6 +77,8 @@ class AblationConfig:
         stage1_rgb_noise: stage 1's colour-noise augmentation (``pcflow train --stage1-rgb-noise``).
         stage1_previous_flow: stage 1 also reads the previous step's flow (``pcflow train
             --stage1-previous-flow``; variants with a stage 1 only, the others train as usual).
+        mirror: train every variant on items mirrored at random in the task's symmetry plane
+            (``pcflow train --mirror``; push only).
         stage1_unroll: train a jointly trained stage 1 on its own rollouts of up to this many steps too
             (``pcflow train --stage1-unroll``; 1: teacher forcing, the paper). Variants without one train as usual.
         carry_stage1_colors: evaluate with stage 1 reading the colours carried along its own flow
@@ -124,6 +126,7 @@ class AblationConfig:
     stage1_rgb_noise: float = 0.0
     stage1_previous_flow: bool = False
     stage1_unroll: int = 1
+    mirror: bool = False
     carry_stage1_colors: bool = False
     time_budget_s: float = 0.0
     context_noise_max: float = 0.0
@@ -217,6 +220,7 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
                                stage1_xyz=config.stage1_xyz, stage1_rgb_noise=config.stage1_rgb_noise,
                                stage1_previous_flow=config.stage1_previous_flow and VARIANTS[variant].has_backbone,
                                stage1_unroll=config.stage1_unroll if VARIANTS[variant].joint else 1,
+                               mirror=config.mirror,
                                context_noise_max=config.context_noise_max,
                                context_noise_sample=config.context_noise_sample,
                                warped_context=config.warped_context and VARIANTS[variant].uses_flow,
@@ -438,6 +442,7 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
              f"{f', stage 1 also trained on its {config.stage1_unroll}-step rollouts' if config.stage1_unroll > 1 else ''}"
              f"{', stage 1 reading carried colours in the rollouts' if carried else ''}"
              f"{', stage 2 reading the flow-warped frame' if config.warped_context else ''}"
+             f"{', trained on mirrored items too' if config.mirror else ''}"
              f"{f', context noise {config.context_noise_max:g}' if config.context_noise_max else ''}"
              f"{f' (sampled at {config.context_noise_sample:g})' if config.context_noise_max else ''}\n",
              f"Test split, {next(iter(records.values()))[0]['metrics']['windows']} rollout windows of {config.window} "

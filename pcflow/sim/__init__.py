@@ -23,14 +23,14 @@ from pcflow._checks import check_int
 from pcflow.data.episode import Episode
 from pcflow.sim.camera import MujocoRGBDCamera, SimFrame, body_poses, scene_flow
 from pcflow.sim.drawer import DrawerConfig, DrawerEnv
-from pcflow.sim.env import TASKS, MujocoTaskEnv, TaskConfig
+from pcflow.sim.env import TASKS, MujocoTaskEnv, TaskConfig, episode_mirror
 from pcflow.sim.policies import POLICIES, ExpertPolicy, MixedPolicy, RandomPolicy, make_policy
 from pcflow.sim.push import PushConfig, PushEnv
 
 __all__ = [
     "SIM_VERSION", "TASKS", "DrawerConfig", "DrawerEnv", "ExpertPolicy", "MixedPolicy", "MujocoRGBDCamera",
     "MujocoTaskEnv", "POLICIES", "PushConfig", "PushEnv", "RandomPolicy", "SimFrame", "TaskConfig",
-    "body_poses", "collect_episode", "record_episode", "make_env", "make_policy", "scene_flow",
+    "body_poses", "collect_episode", "episode_mirror", "record_episode", "make_env", "make_policy", "scene_flow",
 ]
 
 #: Version of the task definitions (scenes, randomisation, policies). Bump it

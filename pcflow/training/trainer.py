@@ -46,6 +46,7 @@ from torch.utils.data import DataLoader, Sampler
 from backbones import FLOW_LOSSES
 from pcflow._checks import check_int
 from pcflow.data.actions import action_bounds
+from pcflow.data.augment import Mirror
 from pcflow.data.batch import TransitionBatch
 from pcflow.data.datasets import TransitionDataset, WindowBatch, WindowDataset, open_source
 from pcflow.errors import CheckpointError, OutputFolderError, PcflowError, file_message
@@ -130,7 +131,11 @@ class TrainConfig:
             true frame ``k`` and on its own ``k``-step rollout (``WorldModel.training_step``). 1: teacher
             forcing only (the paper). The saved model then rolls out the way it was trained for, with
             ``carry_stage1_colors`` on (``pcflow eval --carry-stage1-colors False`` turns it off).
-        seed: model initialisation, data order and diffusion noise.
+        mirror: mirror each training item with probability 1/2 in the symmetry plane of the task that
+            collected ``data`` (:func:`pcflow.sim.episode_mirror`; push: ``x -> -x``, the action
+            ``(-dx, dy)``), for both stages (:mod:`pcflow.data.augment`). Off: the paper. Refused for data
+            of a task without a symmetry.
+        seed: model initialisation, data order, diffusion noise and which items are mirrored.
         precision: ``auto`` = bf16 autocast on CUDA, fp32 elsewhere.
         device: ``auto`` = the local CUDA device of the rank if there is one, else CPU.
         threads: CPU threads of torch's intra-op pool (0: torch's default). On a busy or shared
@@ -177,6 +182,7 @@ class TrainConfig:
     stage1_rgb_noise: float = 0.0
     stage1_previous_flow: bool = False
     stage1_unroll: int = 1
+    mirror: bool = False
     seed: int = 0
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     device: str = "auto"
@@ -391,7 +397,8 @@ REUSE_MAY_CHANGE = _RESUME_MAY_CHANGE - {"steps", "time_budget_s"}
 _OPTIONS_BEFORE_THEY_EXISTED = {"flow_loss": "mse", "action_normalization": "none", "context_noise_max": 0.0,
                                 "context_noise_sample": 0.0, "lr_decay": "constant", "action_history": 0,
                                 "stage1_rgb": True, "stage1_xyz": False, "stage1_rgb_noise": 0.0,
-                                "stage1_unroll": 1, "warped_context": False, "stage1_previous_flow": False}
+                                "stage1_unroll": 1, "warped_context": False, "stage1_previous_flow": False,
+                                "mirror": False}
 
 
 def config_changes(recorded: dict, current: dict, ignore: set[str] = frozenset()) -> str:
@@ -604,12 +611,31 @@ def _build_model(config: TrainConfig, source, action_dim: int):
     return WorldModel(wm_config)
 
 
-def _stage1(model, dataset, config: TrainConfig, device: torch.device, rank: int, world_size: int) -> None:
+def _data_mirror(config: TrainConfig, source) -> Mirror:
+    """The symmetry of the task that collected ``config.data`` (``--mirror``), or a clear refusal."""
+    from pcflow.sim import episode_mirror
+
+    metadata = source.metadata("train", source.episode_ids("train")[0])
+    mirror = episode_mirror(metadata)
+    if mirror is None:
+        raise PcflowError(f"--mirror: {config.data} comes from task {metadata.get('task')!r}, which has no mirror "
+                          "symmetry (only push has one): drop --mirror", config.data)
+    return mirror
+
+
+#: offset of the mirror draws' seeds from the diffusion noise's (:func:`micro_batch_seed`)
+_MIRROR_STREAM = 1 << 20
+
+
+def _stage1(model, dataset, config: TrainConfig, device: torch.device, rank: int, world_size: int,
+            mirror: Mirror | None) -> None:
     """SepTrain's first stage, before any checkpoint exists (a kill here repeats it on restart)."""
     steps = config.stage1_steps or config.steps
     # a different seed than stage 2's data order, so stage 1 is not the same sample sequence
     sampler = StepBatchSampler(len(dataset), config.batch_size, config.seed + 1, 0, steps, rank, world_size)
     loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=dataset.collate, num_workers=config.num_workers)
+    if mirror is not None:
+        loader = mirror.randomly(loader, seed=micro_batch_seed(config.seed + 1, 0, _MIRROR_STREAM + rank))
     batches = (b.to(device) for b in loader)
     model.train_stage1(batches, steps, lr=config.lr, seed=config.seed)
     if world_size > 1:
@@ -657,6 +683,7 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
         raise PcflowError(f"--data {config.data} has no training transitions ({len(source.episode_ids('train'))} "
                           "train episodes): collect more episodes, or give the train split a share "
                           "(pcflow collect --split-fractions)", config.data)
+    mirror = _data_mirror(config, source) if config.mirror else None
     action_dim = int(dataset[0].actions.shape[-1])
     model = _build_model(config, source, action_dim).to(device)
     train_ids = source.episode_ids("train")
@@ -674,7 +701,7 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(out / RUN_CONFIG, json.dumps(config.to_dict(), indent=2).encode())
     if checkpoint is None and model.frozen_stage1:
-        _stage1(model, dataset, config, device, rank, world_size)
+        _stage1(model, dataset, config, device, rank, world_size, mirror)
     end = config.steps if not config.max_steps_this_run else min(config.steps, start + config.max_steps_this_run)
 
     step_module = _StepModule(model)
@@ -696,6 +723,9 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
             if step == start + 1:
                 timed_from = time.perf_counter()  # the first step pays for allocation and worker start-up
             batch = batch.to(device)
+            if mirror is not None:  # drawn from (seed, step, rank), so a resumed run mirrors the same items
+                draws = torch.Generator().manual_seed(micro_batch_seed(config.seed, step, _MIRROR_STREAM + rank))
+                batch = mirror.apply(batch, mirror.draw(batch.batch_size, draws))
             optimizer.zero_grad(set_to_none=True)
             parts: list[dict[str, float]] = []
             for j in range(config.grad_accum):

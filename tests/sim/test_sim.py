@@ -504,3 +504,12 @@ def test_push_is_symmetric_in_its_mirror_plane():
         np.testing.assert_allclose(env.render().body_poses[:, :3, 3], reflected[:, :3, 3], atol=1e-6)
         np.testing.assert_allclose(env.render().body_poses[:, :3, :3], reflected[:, :3, :3], atol=1e-5)
     env.close()
+
+
+def test_episode_mirror_names_the_collecting_tasks_symmetry():
+    from pcflow.sim import episode_mirror
+
+    push = episode_mirror({"task": "push", "config": {"num_blocks": 1, "max_delta": 0.02}})
+    assert push == TASKS.config("push").mirror and push.action_signs == (-1.0, 1.0)
+    assert episode_mirror({"task": "drawer", "config": {}}) is None  # declares none
+    assert episode_mirror({"task": "recording"}) is None and episode_mirror({}) is None

@@ -311,3 +311,25 @@ def test_a_cosine_run_refuses_another_step_count_on_resume(tmp_path):
     # runs recorded before the option existed resume as constant-rate runs
     old = {k: v for k, v in options(steps=10).items() if k != "lr_decay"}
     _check_resumable(old, TrainConfig(data=tmp_path / "data", out=tmp_path / "run", steps=20), checkpoint)
+
+
+def test_mirror_trains_on_reflected_push_items_resumes_exactly_and_refuses_asymmetric_data(data, tmp_path):
+    from pcflow.jobs.collect import CollectConfig, collect
+
+    push = tmp_path / "push"
+    collect(CollectConfig(out=push, task="push", episodes=2, steps=5, seed=0, workers=1, image_size=32,
+                          split_fractions=(1.0, 0.0, 0.0), progress=False))
+    options = dict(batch_size=4, stage1_previous_flow=True, action_history=1)
+    reference = train(tiny(push, tmp_path / "mirrored", mirror=True, **options))
+    plain = train(tiny(push, tmp_path / "plain", **options))
+    assert reference.finished and [h["flow"] for h in reference.history] != [h["flow"] for h in plain.history]
+    resumed = tiny(push, tmp_path / "resumed", mirror=True, **options)
+    train(dataclasses.replace(resumed, max_steps_this_run=2))
+    train(resumed)  # the same items mirrored at steps 3 and 4 as in the uninterrupted run
+    expected, got = weights(reference.out), weights(resumed.out)
+    for key in expected:
+        torch.testing.assert_close(got[key], expected[key], rtol=0, atol=1e-6, msg=key)
+    assert train(tiny(push, tmp_path / "septrain", preset="septrain", stage1_steps=2, mirror=True, **options)).finished
+    with pytest.raises(PcflowError, match="no mirror symmetry"):
+        train(tiny(data, tmp_path / "raycast", mirror=True))
+    assert not (tmp_path / "raycast").exists()
