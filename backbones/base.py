@@ -36,9 +36,10 @@ from torch import nn
 
 from pcflow._checks import check_int, check_tensor
 from pcflow.data.actions import check_action_bounds, network_actions, require_past_actions
+from pcflow.data.augment import Mirror
 from pcflow.data.batch import TransitionBatch, require_previous_flow
 from pcflow.errors import CheckpointError, file_message
-from pcflow.geometry.frames import RGBDFrame
+from pcflow.geometry.frames import RGBDFrame, mirror_vector_image
 from pcflow.geometry.points import PointCloud
 from pcflow.io import PRETRAINED_CONFIG, load_safetensors, read_pretrained, write_pretrained
 from pcflow.registry import Registry
@@ -124,6 +125,13 @@ class BackboneConfig:
             not show. Datasets load it with ``previous_flow=True``
             (:func:`~pcflow.data.datasets.carried_flows`); rollouts carry the predicted flow along
             (:func:`~pcflow.geometry.depth.carry_flow`).
+        mirror_normal, mirror_action_signs: mirror averaging over a task's reflection symmetry (both set,
+            as a :class:`~pcflow.data.augment.Mirror`'s fields; None: off, the paper). In eval mode each
+            prediction is the mean of the network's on the input and, reflected back, on the input's
+            mirror image (the frame flipped, the action and the previous flow reflected), so it is exactly
+            equivariant to the reflection, at two network passes. Training mode runs one pass: train
+            with the mirror augmentation so that both views are in distribution. Set it on a trained
+            backbone with :meth:`FlowBackbone.set_mirror_average` (docs/backbones.md).
     """
 
     #: the registered name (set by :func:`register_backbone`).
@@ -141,6 +149,8 @@ class BackboneConfig:
     use_rgb: bool = True
     rgb_noise_max: float = 0.0
     use_previous_flow: bool = False
+    mirror_normal: tuple[float, float, float] | None = None
+    mirror_action_signs: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         self.action_dim = check_int("action_dim", self.action_dim)
@@ -154,6 +164,20 @@ class BackboneConfig:
             raise ValueError(f"moving_threshold_m must be >= 0, got {self.moving_threshold_m!r}")
         if not 0 <= self.rgb_noise_max < float("inf"):
             raise ValueError(f"rgb_noise_max must be a finite number >= 0, got {self.rgb_noise_max!r}")
+        if (self.mirror_normal is None) != (self.mirror_action_signs is None):
+            raise ValueError("mirror_normal and mirror_action_signs are set together (mirror averaging) or not at all")
+        if self.mirror is not None:
+            self.mirror_normal, self.mirror_action_signs = self.mirror.world_normal, self.mirror.action_signs
+            if len(self.mirror_action_signs) != self.action_dim:
+                raise ValueError(f"mirror_action_signs must have action_dim = {self.action_dim} entries, got "
+                                 f"{len(self.mirror_action_signs)}")
+
+    @property
+    def mirror(self) -> Mirror | None:
+        """The reflection of mirror averaging (JSON gives lists: they become tuples), or None when off."""
+        if self.mirror_normal is None:
+            return None
+        return Mirror(tuple(float(x) for x in self.mirror_normal), tuple(float(x) for x in self.mirror_action_signs))
 
     def build(self) -> FlowBackbone:
         """A freshly initialised module (seed torch's RNG first for a reproducible init); each backbone's
@@ -209,13 +233,31 @@ class FlowBackbone(nn.Module):
         points = self.check_inputs(frame, actions, points)
         if self.training and self.config.use_rgb and self.config.rgb_noise_max > 0:
             frame = self._noised_colours(frame)
-        actions = network_actions(actions, past_actions, self.config.action_history, self.config.action_low,
-                                  self.config.action_high)
-        flow = self.predict_scaled(frame, actions, points, self._previous_flow(frame, previous_flow))
+        flow = self._scaled_flow(frame, actions, points, past_actions, previous_flow)
+        mirror = self.config.mirror
+        if mirror is not None and not self.training:
+            n = mirror.world_normal
+            reflected = self._scaled_flow(frame.mirror(n), mirror.actions(actions), points.mirror(n),
+                                          mirror.actions(past_actions),
+                                          None if previous_flow is None else mirror_vector_image(previous_flow))
+            flow = 0.5 * (flow + reflected * reflected.new_tensor([-1.0, 1.0, 1.0]))  # back in this camera's x
         flow = flow / self.config.flow_scale
         points = points.with_attributes(flow=flow)
         image, mask = points.splat("flow")
         return FlowPrediction(points=points, image=image, mask=mask)
+
+    def _scaled_flow(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud,
+                     past_actions: torch.Tensor | None, previous_flow: torch.Tensor | None) -> torch.Tensor:
+        """``(P, 3)`` the network's flow x ``flow_scale`` for robot-unit actions and metre previous flow."""
+        actions = network_actions(actions, past_actions, self.config.action_history, self.config.action_low,
+                                  self.config.action_high)
+        return self.predict_scaled(frame, actions, points, self._previous_flow(frame, previous_flow))
+
+    def set_mirror_average(self, mirror: Mirror | None) -> None:
+        """Turn mirror averaging (:attr:`BackboneConfig.mirror_normal`) on with ``mirror``'s reflection, or
+        off with None; checked as the config checks it, and saved with the backbone."""
+        normal, signs = (None, None) if mirror is None else (mirror.world_normal, mirror.action_signs)
+        self.config = dataclasses.replace(self.config, mirror_normal=normal, mirror_action_signs=signs)
 
     def _previous_flow(self, frame: RGBDFrame, previous_flow: torch.Tensor | None) -> torch.Tensor | None:
         """The network's previous-flow input, ``(B, 3, H, W)`` in scaled units (None without the option)."""

@@ -153,6 +153,7 @@ def main(
     cache: bool = True,
     block_oversample: float = 1.0,
     mirror: bool = False,
+    mirror_average: bool = False,
     init: Path | None = None,
     out: Path | None = None,
     save: Path | None = None,
@@ -186,6 +187,9 @@ def main(
         mirror: mirror a random half of each training batch in the symmetry plane of the task that
             collected ``data`` (:func:`~pcflow.sim.episode_mirror`; push: ``x -> -x``, the action
             ``(-dx, dy)``).
+        mirror_average: score stage 1 with mirror averaging (``FlowBackbone.set_mirror_average``: the mean
+            of its flow and, reflected back, its flow on the mirrored input; training is unchanged), and
+            save it so.
         init: train on from this saved stage 1 (a ``save`` folder) instead of a new one, with a new
             warm-up and decay of ``lr`` over ``steps`` (a warm restart); its saved options (inputs,
             loss, widths, action bounds) replace the ones given here.
@@ -235,19 +239,21 @@ def main(
     if unroll > 1 and block_oversample != 1.0:
         raise SystemExit("block_oversample draws single transitions: it does not combine with unroll > 1")
     symmetry = None
-    if mirror:
+    if mirror or mirror_average:
         from pcflow.sim import episode_mirror
 
         metadata = source.metadata("train", source.episode_ids("train")[0])
         symmetry = episode_mirror(metadata)
         if symmetry is None:
             raise SystemExit(f"{data} comes from task {metadata.get('task')!r}, which has no mirror symmetry: "
-                             "drop --mirror")
+                             "drop --mirror and --mirror-average")
+    if mirror_average:
+        backbone.set_mirror_average(symmetry)
     if unroll > 1:
         train_windows = WindowDataset(source, "train", length=unroll, stride=1, cache=cache, **loads)
         window_loader = DataLoader(train_windows, batch_size=batch_size, shuffle=True, drop_last=True,
                                    collate_fn=train_windows.collate, generator=torch.Generator().manual_seed(seed))
-        if symmetry is not None:
+        if mirror:
             window_loader = symmetry.randomly(window_loader, seed)
         # every epoch reshuffled, for as many steps as the run takes
         loader = rollout_batches(backbone, itertools.chain.from_iterable(itertools.repeat(window_loader)),
@@ -265,12 +271,13 @@ def main(
     else:
         loader = DataLoader(train_set, batch_size=batch_size, shuffle=True, drop_last=True,
                             collate_fn=train_set.collate, generator=torch.Generator().manual_seed(seed))
-    if symmetry is not None and unroll == 1:
+    if mirror and unroll == 1:
         loader = symmetry.randomly(loader, seed)
     print(f"stage 1 on {data}: {len(train_set)} train / {len(test_set)} test transitions, {steps} steps x batch "
           f"{batch_size}, lr {lr:g} (warm-up {warmup_steps}, {lr_decay}), loss {loss}, actions {action_normalization}, "
           f"use_rgb {use_rgb}, use_xyz {use_xyz}, action history {action_history}, previous flow {previous_flow}, "
-          f"unroll {unroll}, mirror {mirror}, " + (f"from {init}, " if init is not None else "") +
+          f"unroll {unroll}, mirror {mirror}, mirror average {mirror_average}, " +
+          (f"from {init}, " if init is not None else "") +
           f"{backbone.num_parameters() / 1e6:.2f} M parameters, seed {seed}")
     rollout_column = f" {rollout_window}-step rollout / zero |" if rolled_out else ""
     print(f"| step | s | moving EPE mm (all) | / zero | pusher / zero | blocks / zero | static EPE mm |{rollout_column}")
@@ -302,6 +309,7 @@ def main(
                           "use_rgb": use_rgb, "use_xyz": use_xyz, "base_channels": options["base_channels"],
                           "action_history": action_history, "previous_flow": previous_flow, "unroll": unroll,
                           "rollout_window": rollout_window, "block_oversample": block_oversample, "mirror": mirror,
+                          "mirror_average": mirror_average,
                           "init": None if init is None else str(init),
                           "seed": seed,
                           "zero_flow_epe_moving_mm": 1e3 * final["all_zero_flow_epe_moving_m"]},

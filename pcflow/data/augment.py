@@ -29,8 +29,8 @@ import torch
 
 from pcflow.data.batch import TransitionBatch
 from pcflow.data.datasets import WindowBatch
-from pcflow.geometry.camera import CameraIntrinsics
-from pcflow.geometry.frames import RGBDFrame, mirror_poses, mirror_vector_image, world_reflection
+from pcflow.geometry.camera import CameraIntrinsics, mirror_poses, world_reflection
+from pcflow.geometry.frames import RGBDFrame, mirror_vector_image
 
 __all__ = ["Mirror", "MirroredBatches"]
 
@@ -54,7 +54,8 @@ class Mirror:
         if not self.action_signs or any(s not in (-1.0, 1.0) for s in self.action_signs):
             raise ValueError(f"Mirror.action_signs must be a non-empty tuple of -1 and 1, got {self.action_signs}")
 
-    def _actions(self, actions: torch.Tensor | None) -> torch.Tensor | None:
+    def actions(self, actions: torch.Tensor | None) -> torch.Tensor | None:
+        """``(..., A)`` actions reflected (each component times its sign); None stays None."""
         if actions is None:
             return None
         if actions.shape[-1] != len(self.action_signs):
@@ -64,9 +65,9 @@ class Mirror:
 
     def transitions(self, batch: TransitionBatch, which: torch.Tensor | None = None) -> TransitionBatch:
         """``batch`` with the transitions where ``which`` ``(B,)`` bool is set mirrored (all when None)."""
-        mirrored = TransitionBatch(batch.frame.mirror(self.world_normal), self._actions(batch.actions),
+        mirrored = TransitionBatch(batch.frame.mirror(self.world_normal), self.actions(batch.actions),
                                    mirror_vector_image(batch.flow), batch.flow_valid.flip(-1),
-                                   batch.next_frame.mirror(self.world_normal), self._actions(batch.past_actions),
+                                   batch.next_frame.mirror(self.world_normal), self.actions(batch.past_actions),
                                    None if batch.previous_flow is None else mirror_vector_image(batch.previous_flow))
         if which is None:
             return mirrored
@@ -82,9 +83,9 @@ class Mirror:
         """``batch`` with the windows where ``which`` ``(B,)`` bool is set mirrored (all when None)."""
         mirrored = {
             "rgb": batch.rgb.flip(-1), "depth": batch.depth.flip(-1), "flow": mirror_vector_image(batch.flow),
-            "flow_valid": batch.flow_valid.flip(-1), "actions": self._actions(batch.actions),
+            "flow_valid": batch.flow_valid.flip(-1), "actions": self.actions(batch.actions),
             "T_world_camera": mirror_poses(batch.T_world_camera, self.world_normal),
-            "past_actions": self._actions(batch.past_actions),
+            "past_actions": self.actions(batch.past_actions),
             "previous_flow": None if batch.previous_flow is None else mirror_vector_image(batch.previous_flow)}
         flipped = _flip_intrinsics(batch.intrinsics)
         if which is None:

@@ -19,7 +19,8 @@ import torch
 
 from pcflow._checks import check_finite, check_int, check_positive, check_tensor
 
-__all__ = ["CameraIntrinsics", "check_intrinsics", "pixel_rays", "unproject_depth", "project_points"]
+__all__ = ["CameraIntrinsics", "check_intrinsics", "mirror_poses", "pixel_rays", "project_points", "unproject_depth",
+           "world_reflection"]
 
 _FLIPPED_AXIS_HINT = (" (a negative focal length usually means another axis convention: pcflow cameras are OpenCV, "
                       "x right, y down, z forward; flip the image or the pose instead)")
@@ -157,7 +158,7 @@ class CameraIntrinsics:
     def flip_horizontal(self) -> CameraIntrinsics:
         """The camera of ``image[..., ::-1]`` (columns reversed): pixel ``u`` becomes ``width - 1 - u``, so
         ``cx`` becomes ``width - 1 - cx`` (a centred camera keeps its ``K``). Its camera frame is this one's
-        with ``x`` negated (:meth:`RGBDFrame.mirror`)."""
+        with ``x`` negated (:meth:`~pcflow.geometry.frames.RGBDFrame.mirror`)."""
         return CameraIntrinsics(fx=self.fx, fy=self.fy, cx=self.width - 1 - self.cx, cy=self.cy,
                                 width=self.width, height=self.height)
 
@@ -287,3 +288,22 @@ def project_points(points: torch.Tensor, K: torch.Tensor, eps: float = 1e-9) -> 
     u = K[..., 0, 0] * points[..., 0] / safe_z + K[..., 0, 2]
     v = K[..., 1, 1] * points[..., 1] / safe_z + K[..., 1, 2]
     return torch.stack([u, v], dim=-1), z
+
+
+def world_reflection(world_normal) -> torch.Tensor:
+    """``(3, 3)`` float64 ``I - 2 n n^T``: the reflection in the plane ``n . x = 0`` (``n`` normalised here)."""
+    n = torch.as_tensor(world_normal, dtype=torch.float64)
+    if n.shape != (3,) or not torch.isfinite(n).all() or float(n.norm()) < 1e-9:
+        raise ValueError(f"world_normal must be a finite, non-zero 3-vector, got {n.tolist()}")
+    n = n / n.norm()
+    return torch.eye(3, dtype=torch.float64) - 2.0 * torch.outer(n, n)
+
+
+def mirror_poses(T_world_camera: torch.Tensor, world_normal) -> torch.Tensor:
+    """``(..., 4, 4)`` camera-to-world poses reflected in the world plane ``n . x = 0``: ``M T F``, with ``M``
+    the world's reflection and ``F = diag(-1, 1, 1, 1)`` the camera's ``x`` negated, so each is a rotation
+    again (the camera of :meth:`~pcflow.geometry.frames.RGBDFrame.mirror`). Same dtype and device."""
+    M = torch.eye(4, dtype=torch.float64, device=T_world_camera.device)
+    M[:3, :3] = world_reflection(world_normal)
+    F = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64, device=T_world_camera.device))
+    return (M @ T_world_camera.double() @ F).to(T_world_camera.dtype)

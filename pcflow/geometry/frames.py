@@ -17,11 +17,11 @@ from pcflow._checks import (
     integer_depth_error,
 )
 from pcflow.geometry import _kernels
-from pcflow.geometry.camera import CameraIntrinsics, check_intrinsics, pixel_rays
+from pcflow.geometry.camera import CameraIntrinsics, check_intrinsics, mirror_poses, pixel_rays
 from pcflow.geometry.points import PointCloud
 from pcflow.io import to_uint8
 
-__all__ = ["RGBDFrame", "mirror_poses", "mirror_vector_image", "unproject_valid_torch", "world_reflection"]
+__all__ = ["RGBDFrame", "mirror_vector_image", "unproject_valid_torch"]
 
 Intrinsics = CameraIntrinsics | tuple[CameraIntrinsics, ...]
 
@@ -51,25 +51,6 @@ def unproject_valid_torch(
     positions = rays.index_select(0, ray_idx) * flat_depth[valid][:, None]
     colors = None if rgb is None else rgb.reshape(B, 3, HW)[batch_idx, :, pixel_idx]
     return positions, colors, batch_idx, pixel_idx
-
-
-def world_reflection(world_normal) -> torch.Tensor:
-    """``(3, 3)`` float64 ``I - 2 n n^T``: the reflection in the plane ``n . x = 0`` (``n`` normalised here)."""
-    n = torch.as_tensor(world_normal, dtype=torch.float64)
-    if n.shape != (3,) or not torch.isfinite(n).all() or float(n.norm()) < 1e-9:
-        raise ValueError(f"world_normal must be a finite, non-zero 3-vector, got {n.tolist()}")
-    n = n / n.norm()
-    return torch.eye(3, dtype=torch.float64) - 2.0 * torch.outer(n, n)
-
-
-def mirror_poses(T_world_camera: torch.Tensor, world_normal) -> torch.Tensor:
-    """``(..., 4, 4)`` camera-to-world poses reflected in the world plane ``n . x = 0``: ``M T F``, with ``M``
-    the world's reflection and ``F = diag(-1, 1, 1, 1)`` the camera's ``x`` negated, so each is a rotation
-    again (the camera of :meth:`RGBDFrame.mirror`). Same dtype and device."""
-    M = torch.eye(4, dtype=torch.float64, device=T_world_camera.device)
-    M[:3, :3] = world_reflection(world_normal)
-    F = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64, device=T_world_camera.device))
-    return (M @ T_world_camera.double() @ F).to(T_world_camera.dtype)
 
 
 def mirror_vector_image(vectors: torch.Tensor) -> torch.Tensor:

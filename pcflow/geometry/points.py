@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from pcflow._checks import check_int, check_tensor, check_transforms
-from pcflow.geometry.camera import CameraIntrinsics, check_intrinsics
+from pcflow.geometry.camera import CameraIntrinsics, check_intrinsics, mirror_poses, world_reflection
 from pcflow.geometry.splat import splat_pixels, splat_zbuffer
 from pcflow.io import to_uint8
 
@@ -279,6 +279,27 @@ class PointCloud:
         fields.update(changes)
         geometry_changed = bool({"positions", "batch_idx", "batch_size"} & changes.keys())
         return PointCloud(**fields, check_invariants=geometry_changed)
+
+    def mirror(self, world_normal) -> PointCloud:
+        """This cloud as the reflected cameras of :meth:`~pcflow.geometry.frames.RGBDFrame.mirror` see it: the
+        world reflected in the plane ``n . x = 0``. Camera-frame ``x`` is negated, ``pixel_idx`` moves to
+        the mirrored column ``W - 1 - u``, the intrinsics flip (``CameraIntrinsics.flip_horizontal``) and
+        ``T_world_camera`` becomes :func:`~pcflow.geometry.camera.mirror_poses`'s (kept None when None). The
+        point order and the attributes are kept as they are: reflect a vector attribute (flow) yourself."""
+        world_reflection(world_normal)  # refuses a bad plane even for a cloud without poses
+        positions = self.positions * self.positions.new_tensor([-1.0, 1.0, 1.0])
+        pixel_idx = None
+        if self.pixel_idx is not None:
+            W = self.image_size[1]
+            pixel_idx = self.pixel_idx - self.pixel_idx % W + (W - 1 - self.pixel_idx % W)
+        intrinsics = self.intrinsics
+        if isinstance(intrinsics, CameraIntrinsics):
+            intrinsics = intrinsics.flip_horizontal()
+        elif intrinsics is not None:
+            intrinsics = tuple(c.flip_horizontal() for c in intrinsics)
+        T = None if self.T_world_camera is None else mirror_poses(self.T_world_camera, world_normal)
+        return PointCloud(positions, self.batch_idx, self.batch_size, pixel_idx, self.image_size, dict(self.attributes),
+                          intrinsics, T, check_invariants=False, check_rigid=self.check_rigid)
 
     def with_attributes(self, **attributes: torch.Tensor) -> PointCloud:
         """A copy with attributes added or replaced."""

@@ -374,3 +374,38 @@ def test_lr_schedule_warms_up_then_follows_the_cosine_to_zero():
         lr_schedule(optimizer, 0, 10, "linear")
     with pytest.raises(ValueError, match="warmup_steps"):
         lr_schedule(optimizer, 10, 10, "cosine")
+
+
+@pytest.mark.parametrize("name,options", CASES)
+def test_mirror_averaging_is_exactly_equivariant_in_eval_and_one_pass_in_training(name, options, pushes, tmp_path):
+    """With mirror averaging the flow of the mirrored input is the mirrored flow of the input (every
+    input reflected: frame, action, action history, previous flow); training runs the plain network."""
+    from pcflow.data.augment import Mirror
+    from pcflow.geometry.frames import mirror_vector_image
+
+    mirror = Mirror(world_normal=(1.0, 0.0, 0.0), action_signs=(-1.0, 1.0))
+    backbone = build(name, action_history=1, use_previous_flow=True, **options)
+    generator = torch.Generator().manual_seed(0)
+    batch = dataclasses.replace(pushes[0], previous_flow=0.02 * torch.randn(pushes[0].flow.shape, generator=generator),
+                                past_actions=torch.rand(4, 1, 2, generator=generator) - 0.5)
+    train_backbone(backbone, [batch], steps=2, lr=1e-2)  # non-zero FiLM weights
+    reflected = mirror.transitions(batch)
+    backbone.eval()
+    with torch.no_grad():
+        plain = backbone.predict_transitions(batch).image
+        assert not torch.allclose(backbone.predict_transitions(reflected).image, mirror_vector_image(plain), atol=1e-4)
+        backbone.set_mirror_average(mirror)
+        direct, mirrored = backbone.predict_transitions(batch), backbone.predict_transitions(reflected)
+        torch.testing.assert_close(mirrored.image, mirror_vector_image(direct.image), atol=1e-6, rtol=0)
+        assert not torch.allclose(direct.image, plain, atol=1e-5)  # the average is not one pass
+        backbone.train()
+        one_pass = backbone.predict_transitions(batch).flow
+        backbone.set_mirror_average(None)
+        assert torch.equal(one_pass, backbone.predict_transitions(batch).flow)
+    backbone.set_mirror_average(mirror)
+    loaded = load_backbone(backbone.save_pretrained(tmp_path / "mirrored"))
+    assert loaded.config == backbone.config and loaded.config.mirror == mirror
+    with pytest.raises(ValueError, match="set together"):
+        backbone_config(name, preset="tiny", mirror_normal=(1.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="action_dim = 2 entries"):
+        backbone.set_mirror_average(Mirror((1.0, 0.0, 0.0), (-1.0, 1.0, 1.0)))

@@ -169,7 +169,8 @@ def _world_by_pixel(frame: RGBDFrame, flow=None, mirror_columns=False, reflectio
 def test_mirror_reflects_every_point_in_the_world_plane(rng, world_normal):
     from conftest import random_rigid
 
-    from pcflow.geometry.frames import mirror_poses, mirror_vector_image, world_reflection
+    from pcflow.geometry.camera import mirror_poses, world_reflection
+    from pcflow.geometry.frames import mirror_vector_image
 
     frame = random_frame(rng, batch=2, height=24, width=32)  # an off-centre principal point
     frame = RGBDFrame(frame.rgb, frame.depth, frame.intrinsics,
@@ -190,6 +191,15 @@ def test_mirror_reflects_every_point_in_the_world_plane(rng, world_normal):
         assert want.keys() == got.keys()
         assert max(float((want[k] - got[k]).abs().max()) for k in want) < 1e-4
     assert torch.equal(mirrored.rgb, frame.rgb.flip(-1))
+
+    # the cloud's own mirror is the mirrored frame's cloud, point for point by pixel
+    cloud, cloud_of_mirror = frame.to_points().mirror(world_normal), mirrored.to_points()
+    by_pixel = {(int(b), int(p)): x for b, p, x in zip(cloud.batch_idx, cloud.pixel_idx, cloud.positions)}
+    assert len(by_pixel) == len(cloud_of_mirror.positions)
+    for b, p, x in zip(cloud_of_mirror.batch_idx, cloud_of_mirror.pixel_idx, cloud_of_mirror.positions):
+        assert torch.allclose(by_pixel[(int(b), int(p))], x, atol=1e-6)
+    assert cloud.intrinsics == cloud_of_mirror.intrinsics
+    assert torch.allclose(cloud.T_world_camera, cloud_of_mirror.T_world_camera)
 
     # twice gives the frames back; a camera on the plane looking along it keeps its pose
     twice = mirrored.mirror(world_normal)

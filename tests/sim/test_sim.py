@@ -471,7 +471,7 @@ def _mirrored_push_state(env, state: np.ndarray) -> np.ndarray:
 def test_push_is_symmetric_in_its_mirror_plane():
     """A push step from the reflected state with the reflected action is the reflected step, and the
     reflected state renders the flipped depth and segmentation: what ``PushConfig.mirror`` claims."""
-    from pcflow.geometry.frames import world_reflection
+    from pcflow.geometry.camera import world_reflection
 
     mirror = TASKS.config("push").mirror
     env = make_env("push", seed=5, image_size=32, num_blocks=2)
