@@ -52,6 +52,7 @@ from backbones import (  # noqa: E402
     train_backbone,
 )
 from pcflow.data.actions import action_bounds  # noqa: E402
+from pcflow.data.augment import Mirror  # noqa: E402
 from pcflow.data.datasets import TransitionDataset, WindowDataset, open_source  # noqa: E402
 from pcflow.geometry.flow import fit_segment_motion  # noqa: E402
 from pcflow.metrics import FlowErrors  # noqa: E402
@@ -185,7 +186,7 @@ def main(
         block_oversample: draw the train transitions in which a block moves this many times as often
             as the others (1: each once per epoch, in a shuffled order).
         mirror: mirror a random half of each training batch in the symmetry plane of the task that
-            collected ``data`` (:func:`~pcflow.sim.episode_mirror`; push: ``x -> -x``, the action
+            collected ``data`` (``Mirror.from_metadata``; push: ``x -> -x``, the action
             ``(-dx, dy)``).
         mirror_average: score stage 1 with mirror averaging (``FlowBackbone.set_mirror_average``: the mean
             of its flow and, reflected back, its flow on the mirrored input; training is unchanged), and
@@ -240,13 +241,11 @@ def main(
         raise SystemExit("block_oversample draws single transitions: it does not combine with unroll > 1")
     symmetry = None
     if mirror or mirror_average:
-        from pcflow.sim import episode_mirror
-
         metadata = source.metadata("train", source.episode_ids("train")[0])
-        symmetry = episode_mirror(metadata)
+        symmetry = Mirror.from_metadata(metadata)
         if symmetry is None:
-            raise SystemExit(f"{data} comes from task {metadata.get('task')!r}, which has no mirror symmetry: "
-                             "drop --mirror and --mirror-average")
+            raise SystemExit(f"{data} records no mirror symmetry (task {metadata.get('task')!r}; stores collected "
+                             "before 2026-12-22 do not record it: collect again): drop --mirror and --mirror-average")
     if mirror_average:
         backbone.set_mirror_average(symmetry)
     if unroll > 1:

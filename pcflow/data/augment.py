@@ -13,7 +13,7 @@ lit from the reflected side.
 Example::
 
     mirror = Mirror(world_normal=(1.0, 0.0, 0.0), action_signs=(-1.0, 1.0))   # push: x -> -x, (dx, dy) -> (-dx, dy)
-    # or: mirror = TASKS.config("push").mirror
+    # or what the task recorded in its episodes: Mirror.from_metadata(source.metadata("train", episode_id))
     loader = DataLoader(train, batch_size=16, shuffle=True, collate_fn=train.collate)
     batches = mirror.randomly(loader, seed=0)       # re-iterable: each batch with a random half mirrored
     train_backbone(backbone, batches, steps=2500)
@@ -53,6 +53,20 @@ class Mirror:
         world_reflection(self.world_normal)  # refuses a zero or non-finite normal
         if not self.action_signs or any(s not in (-1.0, 1.0) for s in self.action_signs):
             raise ValueError(f"Mirror.action_signs must be a non-empty tuple of -1 and 1, got {self.action_signs}")
+
+    def to_dict(self) -> dict:
+        """JSON-able fields (what collection records in each episode's metadata as ``"mirror"``)."""
+        return {"world_normal": list(self.world_normal), "action_signs": list(self.action_signs)}
+
+    @classmethod
+    def from_metadata(cls, metadata: dict) -> Mirror | None:
+        """The symmetry an episode's task declared (its metadata's ``"mirror"``, which :mod:`pcflow.sim`
+        records from :attr:`~pcflow.sim.TaskConfig.mirror`), or None: a task without one, a recording,
+        or a store collected before the record existed (re-collecting gives the same episodes with it)."""
+        record = metadata.get("mirror")
+        if record is None:
+            return None
+        return cls(tuple(float(x) for x in record["world_normal"]), tuple(float(x) for x in record["action_signs"]))
 
     def actions(self, actions: torch.Tensor | None) -> torch.Tensor | None:
         """``(..., A)`` actions reflected (each component times its sign); None stays None."""

@@ -23,14 +23,14 @@ from pcflow._checks import check_int
 from pcflow.data.episode import Episode
 from pcflow.sim.camera import MujocoRGBDCamera, SimFrame, body_poses, scene_flow
 from pcflow.sim.drawer import DrawerConfig, DrawerEnv
-from pcflow.sim.env import TASKS, MujocoTaskEnv, TaskConfig, episode_mirror
+from pcflow.sim.env import TASKS, MujocoTaskEnv, TaskConfig
 from pcflow.sim.policies import POLICIES, ExpertPolicy, MixedPolicy, RandomPolicy, make_policy
 from pcflow.sim.push import PushConfig, PushEnv
 
 __all__ = [
     "SIM_VERSION", "TASKS", "DrawerConfig", "DrawerEnv", "ExpertPolicy", "MixedPolicy", "MujocoRGBDCamera",
     "MujocoTaskEnv", "POLICIES", "PushConfig", "PushEnv", "RandomPolicy", "SimFrame", "TaskConfig",
-    "body_poses", "collect_episode", "episode_mirror", "record_episode", "make_env", "make_policy", "scene_flow",
+    "body_poses", "collect_episode", "record_episode", "make_env", "make_policy", "scene_flow",
 ]
 
 #: Version of the task definitions (scenes, randomisation, policies). Bump it
@@ -114,7 +114,8 @@ def record_episode(env: MujocoTaskEnv, frames: list[SimFrame], states: list[np.n
         states: the ``T + 1`` simulator states beside them.
         actions: the ``T`` actions.
         metadata: what produced the episode (at least ``task`` and ``seed``); the task's config, goal,
-            success, body names, bounds and versions are added.
+            success, body names, bounds, mirror symmetry (:meth:`~pcflow.data.augment.Mirror.from_metadata`)
+            and versions are added.
     """
     if not (len(frames) == len(states) == len(actions) + 1):
         raise ValueError(f"an episode of {len(actions)} actions needs {len(actions) + 1} frames and states, "
@@ -144,6 +145,7 @@ def record_episode(env: MujocoTaskEnv, frames: list[SimFrame], states: list[np.n
             "action_low": env.action_low.tolist(),
             "action_high": env.action_high.tolist(),
             "control_dt": env.config.control_dt,
+            "mirror": None if env.config.mirror is None else env.config.mirror.to_dict(),
             "pcflow_version": _package_version("pcflow"),
             "mujoco_version": _package_version("mujoco"),
         },

@@ -18,7 +18,7 @@ from pcflow.registry import Registry
 from pcflow.sim._mujoco import import_mujoco
 from pcflow.sim.camera import MujocoRGBDCamera, SimFrame
 
-__all__ = ["TASKS", "TaskConfig", "MujocoTaskEnv", "episode_mirror"]
+__all__ = ["TASKS", "TaskConfig", "MujocoTaskEnv"]
 
 
 #: task name -> its config dataclass; ``TASKS.config(name, **options).build(image_size)`` makes the env
@@ -65,16 +65,6 @@ class TaskConfig:
     def build(self, image_size: int = 128) -> MujocoTaskEnv:
         """The environment, rendering ``image_size`` square frames (reset to seed 0)."""
         raise NotImplementedError(f"{type(self).__name__} must implement build()")
-
-
-def episode_mirror(metadata: dict) -> Mirror | None:
-    """The mirror symmetry (:attr:`TaskConfig.mirror`) of the built-in task an episode was collected in,
-    from its metadata's ``task`` and ``config``; None for a task without one, or for data that no
-    built-in task made (recordings, other simulators)."""
-    name = metadata.get("task")
-    if name not in TASKS:
-        return None
-    return TASKS.config(name, **metadata.get("config", {})).mirror
 
 
 class MujocoTaskEnv:

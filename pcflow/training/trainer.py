@@ -132,7 +132,7 @@ class TrainConfig:
             forcing only (the paper). The saved model then rolls out the way it was trained for, with
             ``carry_stage1_colors`` on (``pcflow eval --carry-stage1-colors False`` turns it off).
         mirror: mirror each training item with probability 1/2 in the symmetry plane of the task that
-            collected ``data`` (:func:`pcflow.sim.episode_mirror`; push: ``x -> -x``, the action
+            collected ``data`` (recorded in its episodes: ``Mirror.from_metadata``; push: ``x -> -x``, the action
             ``(-dx, dy)``), for both stages (:mod:`pcflow.data.augment`). Off: the paper. Refused for data
             of a task without a symmetry.
         seed: model initialisation, data order, diffusion noise and which items are mirrored.
@@ -613,13 +613,12 @@ def _build_model(config: TrainConfig, source, action_dim: int):
 
 def _data_mirror(config: TrainConfig, source) -> Mirror:
     """The symmetry of the task that collected ``config.data`` (``--mirror``), or a clear refusal."""
-    from pcflow.sim import episode_mirror
-
     metadata = source.metadata("train", source.episode_ids("train")[0])
-    mirror = episode_mirror(metadata)
+    mirror = Mirror.from_metadata(metadata)
     if mirror is None:
-        raise PcflowError(f"--mirror: {config.data} comes from task {metadata.get('task')!r}, which has no mirror "
-                          "symmetry (only push has one): drop --mirror", config.data)
+        raise PcflowError(f"--mirror: {config.data} records no mirror symmetry (task {metadata.get('task')!r}; push "
+                          "has one, and stores collected before 2026-12-22 do not record it: collect again, the "
+                          "episodes are the same): drop --mirror", config.data)
     return mirror
 
 

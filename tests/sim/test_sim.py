@@ -506,10 +506,11 @@ def test_push_is_symmetric_in_its_mirror_plane():
     env.close()
 
 
-def test_episode_mirror_names_the_collecting_tasks_symmetry():
-    from pcflow.sim import episode_mirror
+def test_collection_records_the_tasks_mirror_symmetry():
+    from pcflow.data.augment import Mirror
 
-    push = episode_mirror({"task": "push", "config": {"num_blocks": 1, "max_delta": 0.02}})
-    assert push == TASKS.config("push").mirror and push.action_signs == (-1.0, 1.0)
-    assert episode_mirror({"task": "drawer", "config": {}}) is None  # declares none
-    assert episode_mirror({"task": "recording"}) is None and episode_mirror({}) is None
+    push = collect_episode("push", seed=0, num_steps=1, image_size=16, policy="random", num_blocks=1)
+    assert Mirror.from_metadata(json.loads(json.dumps(push.metadata))) == TASKS.config("push").mirror
+    drawer = collect_episode("drawer", seed=0, num_steps=1, image_size=16, policy="random")
+    assert drawer.metadata["mirror"] is None and Mirror.from_metadata(drawer.metadata) is None  # declares none
+    assert Mirror.from_metadata({"task": "push"}) is None  # collected before the record existed
