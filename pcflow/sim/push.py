@@ -58,7 +58,8 @@ class PushConfig(TaskConfig):
         """``x -> -x``: the board, its walls, the pusher's bounds and the layouts are symmetric in the
         plane ``x = 0`` and friction is isotropic, so a reflected step is a step of the task with the
         action ``(-dx, dy)``; both cameras lie on the plane, looking along it. The lights do not (a
-        mirrored frame's shadows fall to the other side)."""
+        mirrored frame's shadows fall to the other side). Exact to round-off on MuJoCo 4; MuJoCo 3.3's
+        contacts are symmetric to a few mm over a push."""
         return Mirror(world_normal=(1.0, 0.0, 0.0), action_signs=(-1.0, 1.0))
 
     def build(self, image_size: int = 128) -> PushEnv:

@@ -498,11 +498,15 @@ def test_push_is_symmetric_in_its_mirror_plane():
     assert (mirrored.segmentation == frame.segmentation[:, ::-1]).mean() > 0.99
     M = np.eye(4)
     M[:3, :3] = world_reflection(mirror.world_normal).numpy()
+    # MuJoCo 4's contacts are symmetric to round-off (1e-16 here); 3.3's are not quite: a pushed block
+    # lands up to a few mm and 0.07 (rotation entries) off its reflection after 3 steps. Leaving the
+    # action unreflected puts it 0.045 m off.
+    exact = int(mujoco.__version__.split(".")[0]) >= 4
     for action, poses in zip(actions, forward):
         env.step(np.asarray(mirror.action_signs) * action)
         reflected = M @ poses @ M  # a pose T -> M T M: position reflected, rotation M R M
-        np.testing.assert_allclose(env.render().body_poses[:, :3, 3], reflected[:, :3, 3], atol=1e-6)
-        np.testing.assert_allclose(env.render().body_poses[:, :3, :3], reflected[:, :3, :3], atol=1e-5)
+        np.testing.assert_allclose(env.render().body_poses[:, :3, 3], reflected[:, :3, 3], atol=1e-6 if exact else 0.015)
+        np.testing.assert_allclose(env.render().body_poses[:, :3, :3], reflected[:, :3, :3], atol=1e-6 if exact else 0.2)
     env.close()
 
 
