@@ -14,6 +14,7 @@ Run from the repository root (defaults: about 15 minutes on 2 CPU cores)::
     python benchmarks/stage1_learning.py --loss mse --action-normalization none --warmup-steps 0 \
         --lr-decay constant --no-use-xyz --no-previous-flow                    # the paper's set-up
     python benchmarks/stage1_learning.py --no-use-rgb --unroll 4                # on its own rollouts
+    python benchmarks/stage1_learning.py --mirror --mirror-average   # push's symmetry: augment, then average
     python benchmarks/stage1_learning.py --data data/stage1_push64_1200 --init outputs/stage1_push1200_10k \
         --block-oversample 4 --lr 3e-4 --steps 6000     # a warm restart, block transitions drawn 4x
 
@@ -302,6 +303,12 @@ def main(
     record(0)
     train_backbone(backbone, loader, steps, lr=lr, seed=seed, warmup_steps=warmup_steps, lr_decay=lr_decay, on_step=record)
     final = curve[-1]
+    plain = None
+    if mirror_average:  # the same weights with one pass, for the ratio the averaging makes
+        backbone.set_mirror_average(None)
+        plain = {f"{name}_{key}": value for name, summary in score(backbone, test_batches, groups).items()
+                 for key, value in summary.items()}
+        backbone.set_mirror_average(symmetry)
     result = {"options": {"data": str(data), "steps": steps, "batch_size": batch_size, "lr": lr,
                           "warmup_steps": warmup_steps, "lr_decay": lr_decay, "loss": loss,
                           "action_normalization": action_normalization,
@@ -312,12 +319,16 @@ def main(
                           "init": None if init is None else str(init),
                           "seed": seed,
                           "zero_flow_epe_moving_mm": 1e3 * final["all_zero_flow_epe_moving_m"]},
-              "curve": curve}
+              "curve": curve, "final_without_mirror_average": plain}
     if out is not None:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(result, indent=2))
     if save is not None:
         backbone.save_pretrained(save)
+    if plain is not None:
+        print(f"without mirror averaging (the same weights, one pass): all {plain['all_moving_ratio']:.3f}, pusher "
+              f"{plain['pusher_moving_ratio']:.3f}, blocks {plain['blocks_moving_ratio']:.3f}; averaged / one pass, "
+              f"blocks: {final['blocks_moving_ratio'] / plain['blocks_moving_ratio']:.3f}")
     print(f"pusher moving-point EPE / zero flow: {final['pusher_moving_ratio']:.3f}; "
           f"blocks: {final['blocks_moving_ratio']:.3f}")
     if rolled_out:
