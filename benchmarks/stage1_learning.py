@@ -7,14 +7,17 @@ scores it on the test episodes: the end-point error on *moving* points
 (ground-truth flow > 1 mm), for all of them and separately for the pusher's and
 the blocks' points (from segmentation), each as a ratio to predicting zero
 flow on the same points (1.0 = learnt nothing), beside the static-point EPE.
+On data whose task records a mirror symmetry (push), stage 1 trains on items
+mirrored at random too and is scored with mirror averaging (docs/backbones.md),
+the last score also without it.
 
 Run from the repository root (defaults: about 15 minutes on 2 CPU cores)::
 
     python benchmarks/stage1_learning.py
     python benchmarks/stage1_learning.py --loss mse --action-normalization none --warmup-steps 0 \
-        --lr-decay constant --no-use-xyz --no-previous-flow                    # the paper's set-up
+        --lr-decay constant --no-use-xyz --no-previous-flow --no-mirror --no-mirror-average   # the paper's
     python benchmarks/stage1_learning.py --no-use-rgb --unroll 4                # on its own rollouts
-    python benchmarks/stage1_learning.py --mirror --mirror-average   # push's symmetry: augment, then average
+    python benchmarks/stage1_learning.py --no-mirror --no-mirror-average    # without push's mirror symmetry
     python benchmarks/stage1_learning.py --data data/stage1_push64_1200 --init outputs/stage1_push1200_10k \
         --block-oversample 4 --lr 3e-4 --steps 6000     # a warm restart, block transitions drawn 4x
 
@@ -154,8 +157,8 @@ def main(
     threads: int = 1,
     cache: bool = True,
     block_oversample: float = 1.0,
-    mirror: bool = False,
-    mirror_average: bool = False,
+    mirror: bool = True,
+    mirror_average: bool = True,
     init: Path | None = None,
     out: Path | None = None,
     save: Path | None = None,
@@ -187,11 +190,11 @@ def main(
         block_oversample: draw the train transitions in which a block moves this many times as often
             as the others (1: each once per epoch, in a shuffled order).
         mirror: mirror a random half of each training batch in the symmetry plane of the task that
-            collected ``data`` (``Mirror.from_metadata``; push: ``x -> -x``, the action
-            ``(-dx, dy)``).
+            collected ``data``, when it records one (``Mirror.from_metadata``; push: ``x -> -x``, the action
+            ``(-dx, dy)``; ``--no-mirror``: never).
         mirror_average: score stage 1 with mirror averaging (``FlowBackbone.set_mirror_average``: the mean
             of its flow and, reflected back, its flow on the mirrored input; training is unchanged), and
-            save it so.
+            save it so, when the data records a symmetry; the last score is also given for one pass.
         init: train on from this saved stage 1 (a ``save`` folder) instead of a new one, with a new
             warm-up and decay of ``lr`` over ``steps`` (a warm restart); its saved options (inputs,
             loss, widths, action bounds) replace the ones given here.
@@ -240,13 +243,12 @@ def main(
                         for i in range(0, len(windows), 8)]
     if unroll > 1 and block_oversample != 1.0:
         raise SystemExit("block_oversample draws single transitions: it does not combine with unroll > 1")
-    symmetry = None
-    if mirror or mirror_average:
-        metadata = source.metadata("train", source.episode_ids("train")[0])
-        symmetry = Mirror.from_metadata(metadata)
-        if symmetry is None:
-            raise SystemExit(f"{data} records no mirror symmetry (task {metadata.get('task')!r}; stores collected "
-                             "before 2026-12-22 do not record it: collect again): drop --mirror and --mirror-average")
+    metadata = source.metadata("train", source.episode_ids("train")[0])
+    symmetry = Mirror.from_metadata(metadata)
+    if symmetry is None and (mirror or mirror_average):
+        print(f"{data} records no mirror symmetry (task {metadata.get('task')!r}; push stores collected before "
+              "2026-12-22 do not record theirs: collect again): training and scoring without it")
+        mirror = mirror_average = False
     if mirror_average:
         backbone.set_mirror_average(symmetry)
     if unroll > 1:
