@@ -29,7 +29,7 @@ import torch
 
 from pcflow.data.batch import TransitionBatch
 from pcflow.data.datasets import WindowBatch
-from pcflow.geometry.camera import CameraIntrinsics, mirror_poses, world_reflection
+from pcflow.geometry.camera import CameraIntrinsics, flip_horizontal, mirror_poses, world_reflection
 from pcflow.geometry.frames import RGBDFrame, mirror_vector_image
 
 __all__ = ["Mirror", "MirroredBatches"]
@@ -101,7 +101,7 @@ class Mirror:
             "T_world_camera": mirror_poses(batch.T_world_camera, self.world_normal),
             "past_actions": self.actions(batch.past_actions),
             "previous_flow": None if batch.previous_flow is None else mirror_vector_image(batch.previous_flow)}
-        flipped = _flip_intrinsics(batch.intrinsics)
+        flipped = flip_horizontal(batch.intrinsics)
         if which is None:
             return dataclasses.replace(batch, **mirrored, intrinsics=flipped)
         which = _check_which(which, batch.batch_size)
@@ -111,11 +111,8 @@ class Mirror:
 
     def apply(self, batch: TransitionBatch | WindowBatch, which: torch.Tensor | None = None):
         """:meth:`transitions` or :meth:`windows`, by the type of ``batch``."""
-        if isinstance(batch, TransitionBatch):
-            return self.transitions(batch, which)
-        if isinstance(batch, WindowBatch):
-            return self.windows(batch, which)
-        raise TypeError(f"Mirror augments TransitionBatch and WindowBatch, got {type(batch).__name__}")
+        _check_batch(batch)
+        return (self.transitions if isinstance(batch, TransitionBatch) else self.windows)(batch, which)
 
     def draw(self, batch_size: int, generator: torch.Generator, probability: float = 0.5) -> torch.Tensor:
         """``(batch_size,)`` bool: which items to mirror, each with ``probability``."""
@@ -142,9 +139,13 @@ class MirroredBatches:
 
     def __iter__(self) -> Iterator:
         for batch in self.batches:
-            if not isinstance(batch, (TransitionBatch, WindowBatch)):
-                self.mirror.apply(batch)  # refuses it, naming the types it takes
+            _check_batch(batch)
             yield self.mirror.apply(batch, self.mirror.draw(batch.batch_size, self.generator, self.probability))
+
+
+def _check_batch(batch) -> None:
+    if not isinstance(batch, (TransitionBatch, WindowBatch)):
+        raise TypeError(f"Mirror augments TransitionBatch and WindowBatch, got {type(batch).__name__}")
 
 
 def _check_which(which: torch.Tensor, batch_size: int) -> torch.Tensor:
@@ -156,12 +157,6 @@ def _check_which(which: torch.Tensor, batch_size: int) -> torch.Tensor:
 def _select(which: torch.Tensor, new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
     """``new`` where ``which`` (over the first dimension), else ``old``."""
     return torch.where(which.to(new.device).view(-1, *[1] * (new.ndim - 1)), new, old)
-
-
-def _flip_intrinsics(intrinsics):
-    if isinstance(intrinsics, CameraIntrinsics):
-        return intrinsics.flip_horizontal()
-    return tuple(c.flip_horizontal() for c in intrinsics)
 
 
 def _select_intrinsics(which: torch.Tensor, new, old):

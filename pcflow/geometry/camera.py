@@ -19,8 +19,8 @@ import torch
 
 from pcflow._checks import check_finite, check_int, check_positive, check_tensor
 
-__all__ = ["CameraIntrinsics", "check_intrinsics", "mirror_poses", "pixel_rays", "project_points", "unproject_depth",
-           "world_reflection"]
+__all__ = ["CameraIntrinsics", "check_intrinsics", "flip_horizontal", "mirror_poses", "pixel_rays", "project_points",
+           "unproject_depth", "world_reflection"]
 
 _FLIPPED_AXIS_HINT = (" (a negative focal length usually means another axis convention: pcflow cameras are OpenCV, "
                       "x right, y down, z forward; flip the image or the pose instead)")
@@ -297,6 +297,13 @@ def world_reflection(world_normal) -> torch.Tensor:
         raise ValueError(f"world_normal must be a finite, non-zero 3-vector, got {n.tolist()}")
     n = n / n.norm()
     return torch.eye(3, dtype=torch.float64) - 2.0 * torch.outer(n, n)
+
+
+def flip_horizontal(intrinsics: CameraIntrinsics | tuple[CameraIntrinsics, ...]):
+    """:meth:`CameraIntrinsics.flip_horizontal` of one camera or of each of a tuple of them."""
+    if isinstance(intrinsics, CameraIntrinsics):
+        return intrinsics.flip_horizontal()
+    return tuple(c.flip_horizontal() for c in intrinsics)
 
 
 def mirror_poses(T_world_camera: torch.Tensor, world_normal) -> torch.Tensor:

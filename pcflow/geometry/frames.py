@@ -17,7 +17,7 @@ from pcflow._checks import (
     integer_depth_error,
 )
 from pcflow.geometry import _kernels
-from pcflow.geometry.camera import CameraIntrinsics, check_intrinsics, mirror_poses, pixel_rays
+from pcflow.geometry.camera import CameraIntrinsics, check_intrinsics, flip_horizontal, mirror_poses, pixel_rays
 from pcflow.geometry.points import PointCloud
 from pcflow.io import to_uint8
 
@@ -273,10 +273,8 @@ class RGBDFrame:
         position is reflected by ``M``. A camera on the plane, looking along it (its ``x`` axis the plane's
         normal), keeps its pose and, centred, its ``K``. Mirroring twice gives the frames back.
         """
-        intrinsics = (self.intrinsics.flip_horizontal() if isinstance(self.intrinsics, CameraIntrinsics)
-                      else tuple(c.flip_horizontal() for c in self.intrinsics))
-        return RGBDFrame(self.rgb.flip(-1), self.depth.flip(-1), intrinsics, mirror_poses(self.T_world_camera, world_normal),
-                         **self._options())
+        return RGBDFrame(self.rgb.flip(-1), self.depth.flip(-1), flip_horizontal(self.intrinsics),
+                         mirror_poses(self.T_world_camera, world_normal), **self._options())
 
     # ------------------------------------------------------------- geometry
     def to_points(self, with_colors: bool = True) -> PointCloud:

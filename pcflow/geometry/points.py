@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from pcflow._checks import check_int, check_tensor, check_transforms
-from pcflow.geometry.camera import CameraIntrinsics, check_intrinsics, mirror_poses, world_reflection
+from pcflow.geometry.camera import CameraIntrinsics, check_intrinsics, flip_horizontal, mirror_poses, world_reflection
 from pcflow.geometry.splat import splat_pixels, splat_zbuffer
 from pcflow.io import to_uint8
 
@@ -292,11 +292,7 @@ class PointCloud:
         if self.pixel_idx is not None:
             W = self.image_size[1]
             pixel_idx = self.pixel_idx - self.pixel_idx % W + (W - 1 - self.pixel_idx % W)
-        intrinsics = self.intrinsics
-        if isinstance(intrinsics, CameraIntrinsics):
-            intrinsics = intrinsics.flip_horizontal()
-        elif intrinsics is not None:
-            intrinsics = tuple(c.flip_horizontal() for c in intrinsics)
+        intrinsics = None if self.intrinsics is None else flip_horizontal(self.intrinsics)
         T = None if self.T_world_camera is None else mirror_poses(self.T_world_camera, world_normal)
         return PointCloud(positions, self.batch_idx, self.batch_size, pixel_idx, self.image_size, dict(self.attributes),
                           intrinsics, T, check_invariants=False, check_rigid=self.check_rigid)
