@@ -56,7 +56,7 @@ from backbones import (  # noqa: E402
     train_backbone,
 )
 from pcflow.data.actions import action_bounds  # noqa: E402
-from pcflow.data.augment import Mirror  # noqa: E402
+from pcflow.data.augment import Mirror, MovingCrops  # noqa: E402
 from pcflow.data.datasets import TransitionDataset, WindowDataset, open_source  # noqa: E402
 from pcflow.geometry.flow import fit_segment_motion  # noqa: E402
 from pcflow.metrics import FlowErrors  # noqa: E402
@@ -159,6 +159,8 @@ def main(
     block_oversample: float = 1.0,
     mirror: bool = True,
     mirror_average: bool = True,
+    crop_size: int = 0,
+    whole_frame_steps: int = 500,
     init: Path | None = None,
     out: Path | None = None,
     save: Path | None = None,
@@ -195,6 +197,11 @@ def main(
         mirror_average: score stage 1 with mirror averaging (``FlowBackbone.set_mirror_average``: the mean
             of its flow and, reflected back, its flow on the mirrored input; training is unchanged), and
             save it so, when the data records a symmetry; the last score is also given for one pass.
+        crop_size: train on square crops of this side around moving pixels
+            (:class:`~pcflow.data.augment.MovingCrops`; 0: whole frames), a quarter of a step's cost at 32
+            of 64, except for the last ``whole_frame_steps``, on whole frames (a network trained on crops
+            alone is miscalibrated on whole frames: its GroupNorm saw crops).
+        whole_frame_steps: with ``crop_size``, the steps on whole frames at the end.
         init: train on from this saved stage 1 (a ``save`` folder) instead of a new one, with a new
             warm-up and decay of ``lr`` over ``steps`` (a warm restart); its saved options (inputs,
             loss, widths, action bounds) replace the ones given here.
@@ -241,8 +248,11 @@ def main(
         windows = WindowDataset(source, "test", length=rollout_window, stride=rollout_window, **loads)
         test_windows = [windows.collate([windows[j] for j in range(i, min(i + 8, len(windows)))])
                         for i in range(0, len(windows), 8)]
-    if unroll > 1 and block_oversample != 1.0:
-        raise SystemExit("block_oversample draws single transitions: it does not combine with unroll > 1")
+    if unroll > 1 and (block_oversample != 1.0 or crop_size):
+        raise SystemExit("block_oversample and crop_size act on single transitions: they do not combine with "
+                         "unroll > 1")
+    if crop_size and not 0 <= whole_frame_steps <= steps:
+        raise SystemExit(f"whole_frame_steps must lie in [0, steps={steps}], got {whole_frame_steps}")
     metadata = source.metadata("train", source.episode_ids("train")[0])
     symmetry = Mirror.from_metadata(metadata)
     if symmetry is None and (mirror or mirror_average):
@@ -275,10 +285,13 @@ def main(
                             collate_fn=train_set.collate, generator=torch.Generator().manual_seed(seed))
     if mirror and unroll == 1:
         loader = symmetry.randomly(loader, seed)
+    if crop_size:
+        loader = MovingCrops(crop_size).randomly(loader, seed, crop_batches=steps - whole_frame_steps)
     print(f"stage 1 on {data}: {len(train_set)} train / {len(test_set)} test transitions, {steps} steps x batch "
           f"{batch_size}, lr {lr:g} (warm-up {warmup_steps}, {lr_decay}), loss {loss}, actions {action_normalization}, "
           f"use_rgb {use_rgb}, use_xyz {use_xyz}, action history {action_history}, previous flow {previous_flow}, "
           f"unroll {unroll}, mirror {mirror}, mirror average {mirror_average}, " +
+          (f"{crop_size}x{crop_size} crops but the last {whole_frame_steps} steps, " if crop_size else "") +
           (f"from {init}, " if init is not None else "") +
           f"{backbone.num_parameters() / 1e6:.2f} M parameters, seed {seed}")
     rollout_column = f" {rollout_window}-step rollout / zero |" if rolled_out else ""
@@ -317,7 +330,8 @@ def main(
                           "use_rgb": use_rgb, "use_xyz": use_xyz, "base_channels": options["base_channels"],
                           "action_history": action_history, "previous_flow": previous_flow, "unroll": unroll,
                           "rollout_window": rollout_window, "block_oversample": block_oversample, "mirror": mirror,
-                          "mirror_average": mirror_average,
+                          "mirror_average": mirror_average, "crop_size": crop_size,
+                          "whole_frame_steps": whole_frame_steps,
                           "init": None if init is None else str(init),
                           "seed": seed,
                           "zero_flow_epe_moving_mm": 1e3 * final["all_zero_flow_epe_moving_m"]},

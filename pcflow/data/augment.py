@@ -1,4 +1,4 @@
-"""Mirror augmentation: a task's reflection symmetry as more training data.
+"""Training-data augmentation: a task's reflection symmetry as more data, crops around what moves.
 
 A scene whose layout, objects and physics are symmetric in a plane (push: the board is symmetric in
 ``x = 0``, friction is isotropic) has a second valid transition for every recorded one: the world
@@ -17,6 +17,17 @@ Example::
     loader = DataLoader(train, batch_size=16, shuffle=True, collate_fn=train.collate)
     batches = mirror.randomly(loader, seed=0)       # re-iterable: each batch with a random half mirrored
     train_backbone(backbone, batches, steps=2500)
+
+:class:`MovingCrops` spends a step's compute where the flow is. In push 0.35 % of a frame's pixels
+move; a ``32 x 32`` crop centred near one of them costs a quarter of the ``64 x 64`` frame and keeps
+the pusher and the blocks it touches. A convolutional stage 1 trains on crops as on frames (each
+crop comes with its cropped camera, so its point map is the frame's), but GroupNorm normalises over
+the whole image it is given, so a network that saw only crops is miscalibrated on whole frames:
+train the last steps on whole frames (``randomly(..., crop_batches=N)``)::
+
+    crops = MovingCrops(size=32)
+    batches = crops.randomly(mirror.randomly(loader, seed=0), seed=0, crop_batches=7500)
+    train_backbone(backbone, batches, steps=8000)   # 7500 steps on crops, the last 500 on whole frames
 """
 
 from __future__ import annotations
@@ -27,12 +38,13 @@ from dataclasses import dataclass
 
 import torch
 
+from pcflow._checks import check_int
 from pcflow.data.batch import TransitionBatch
 from pcflow.data.datasets import WindowBatch
 from pcflow.geometry.camera import CameraIntrinsics, flip_horizontal, mirror_poses, world_reflection
 from pcflow.geometry.frames import RGBDFrame, mirror_vector_image
 
-__all__ = ["Mirror", "MirroredBatches"]
+__all__ = ["CroppedBatches", "Mirror", "MirroredBatches", "MovingCrops"]
 
 
 @dataclass(frozen=True)
@@ -171,3 +183,84 @@ def _select_frame(which: torch.Tensor, new: RGBDFrame, old: RGBDFrame) -> RGBDFr
     return RGBDFrame(_select(which, new.rgb, old.rgb), _select(which, new.depth, old.depth),
                      _select_intrinsics(which, new.intrinsics, old.intrinsics),
                      _select(which, new.T_world_camera, old.T_world_camera), **old._options())
+
+
+@dataclass(frozen=True)
+class MovingCrops:
+    """Square crops of training transitions, each around a pixel that moves.
+
+    Attributes:
+        size: the crop's side in pixels (a multiple of 16 suits the U-Net's four poolings; at most the
+            frame's smaller side).
+        jitter: the crop's centre lies up to this many pixels (each axis) from a moving pixel drawn at
+            random, so a body is not always at the centre; None: ``size // 4``.
+        uniform_probability: the probability of a crop anywhere in the frame instead (the static scene,
+            the walls far from the pusher); a transition in which nothing moves always gets one.
+        moving_threshold_m: a pixel moves when its ground-truth flow is valid and longer than this.
+    """
+
+    size: int = 32
+    jitter: int | None = None
+    uniform_probability: float = 0.1
+    moving_threshold_m: float = 1e-3
+
+    def __post_init__(self) -> None:
+        check_int("MovingCrops.size", self.size)
+        if self.jitter is not None:
+            check_int("MovingCrops.jitter", self.jitter, 0)
+        if not 0.0 <= self.uniform_probability <= 1.0:
+            raise ValueError(f"MovingCrops.uniform_probability must lie in [0, 1], got {self.uniform_probability}")
+        if not self.moving_threshold_m >= 0:
+            raise ValueError(f"MovingCrops.moving_threshold_m must be >= 0, got {self.moving_threshold_m}")
+
+    def boxes(self, batch: TransitionBatch, generator: torch.Generator) -> tuple[list[int], list[int]]:
+        """The crops' top-left pixels, ``(left, top)``: ``B`` columns and ``B`` rows, drawn with ``generator``."""
+        H, W, S = batch.frame.height, batch.frame.width, self.size
+        if S > min(H, W):
+            raise ValueError(f"MovingCrops.size ({S}) exceeds the {W}x{H} frames")
+        jitter = S // 4 if self.jitter is None else self.jitter
+        moving = ((batch.flow.norm(dim=1) > self.moving_threshold_m) & batch.flow_valid[:, 0]).flatten(1).cpu()
+        left, top = [], []
+        for row in moving:
+            pixels = row.nonzero()[:, 0]
+            anywhere = float(torch.rand((), generator=generator)) < self.uniform_probability
+            if anywhere or not len(pixels):
+                y, x = (int(torch.randint(n, (), generator=generator)) for n in (H, W))
+            else:
+                pixel = int(pixels[torch.randint(len(pixels), (), generator=generator)])
+                y, x = (c + int(torch.randint(-jitter, jitter + 1, (), generator=generator))
+                        for c in divmod(pixel, W))
+            left.append(min(max(x - S // 2, 0), W - S))
+            top.append(min(max(y - S // 2, 0), H - S))
+        return left, top
+
+    def apply(self, batch: TransitionBatch, generator: torch.Generator) -> TransitionBatch:
+        """``batch`` with each transition cut to a crop of :meth:`boxes` (:meth:`TransitionBatch.crop`)."""
+        if not isinstance(batch, TransitionBatch):
+            raise TypeError(f"MovingCrops crops TransitionBatch, got {type(batch).__name__}")
+        return batch.crop(*self.boxes(batch, generator), self.size, self.size)
+
+    def randomly(self, batches: Iterable[TransitionBatch], seed: int = 0,
+                 crop_batches: int | None = None) -> CroppedBatches:
+        """``batches`` cropped (re-iterable), the first ``crop_batches`` yielded over all passes (None:
+        every one), whole ones after; the same ``seed`` gives the same crops."""
+        return CroppedBatches(self, batches, seed, crop_batches)
+
+
+class CroppedBatches:
+    """An iterable over ``batches`` that crops (:meth:`MovingCrops.apply`) the first ``crop_batches``
+    it yields, counted over every pass of a cycled loader, and passes the rest whole."""
+
+    def __init__(self, crops: MovingCrops, batches: Iterable[TransitionBatch], seed: int = 0,
+                 crop_batches: int | None = None) -> None:
+        if crop_batches is not None:
+            check_int("crop_batches", crop_batches, 0)
+        self.crops, self.batches, self.crop_batches = crops, batches, crop_batches
+        self.generator = torch.Generator().manual_seed(seed)
+        self.yielded = 0
+
+    def __iter__(self) -> Iterator[TransitionBatch]:
+        for batch in self.batches:
+            cropped = self.crop_batches is None or self.yielded < self.crop_batches
+            self.yielded += 1
+            yield self.crops.apply(batch, self.generator) if cropped else batch

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 
 from pcflow._checks import check_tensor
-from pcflow.geometry.frames import RGBDFrame
+from pcflow.geometry.frames import RGBDFrame, crop_images
 
 __all__ = ["TransitionBatch", "require_previous_flow"]
 
@@ -61,6 +61,15 @@ class TransitionBatch:
         return TransitionBatch(self.frame[index], self.actions[index], self.flow[index], self.flow_valid[index],
                                self.next_frame[index], *(None if extra is None else extra[index]
                                                          for extra in (self.past_actions, self.previous_flow)))
+
+    def crop(self, left, top, width: int, height: int) -> TransitionBatch:
+        """Each transition cut to its own ``width x height`` box at column ``left[i]``, row ``top[i]``:
+        both frames (:meth:`RGBDFrame.crop`), the flow, its mask and the previous flow alike."""
+        def cut(images: torch.Tensor | None) -> torch.Tensor | None:
+            return None if images is None else crop_images(images, left, top, width, height)
+        return TransitionBatch(self.frame.crop(left, top, width, height), self.actions, cut(self.flow),
+                               cut(self.flow_valid), self.next_frame.crop(left, top, width, height),
+                               self.past_actions, cut(self.previous_flow))
 
     def to(self, device) -> TransitionBatch:
         return TransitionBatch(self.frame.to(device), self.actions.to(device), self.flow.to(device),

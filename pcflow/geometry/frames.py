@@ -10,6 +10,7 @@ import torch
 
 from pcflow._checks import (
     check_depth,
+    check_int,
     check_positive,
     check_rgb,
     check_tensor,
@@ -21,7 +22,7 @@ from pcflow.geometry.camera import CameraIntrinsics, check_intrinsics, flip_hori
 from pcflow.geometry.points import PointCloud
 from pcflow.io import to_uint8
 
-__all__ = ["RGBDFrame", "mirror_vector_image", "unproject_valid_torch"]
+__all__ = ["RGBDFrame", "crop_images", "mirror_vector_image", "unproject_valid_torch"]
 
 Intrinsics = CameraIntrinsics | tuple[CameraIntrinsics, ...]
 
@@ -61,6 +62,23 @@ def mirror_vector_image(vectors: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"vectors must be (..., 3, H, W), got {tuple(vectors.shape)}")
     sign = torch.tensor([-1.0, 1.0, 1.0], dtype=vectors.dtype, device=vectors.device)[:, None, None]
     return vectors.flip(-1) * sign
+
+
+def crop_images(images: torch.Tensor, left, top, width: int, height: int) -> torch.Tensor:
+    """``(B, C, height, width)``: each image of ``images`` ``(B, C, H, W)`` cut to its own box, whose
+    top-left pixel is column ``left[i]``, row ``top[i]`` (``left``, ``top``: ``B`` ints each)."""
+    if images.ndim != 4:
+        raise ValueError(f"images must be (B, C, H, W), got {tuple(images.shape)}")
+    B, _, H, W = images.shape
+    width, height = check_int("crop width", width), check_int("crop height", height)
+    left, top = [check_int("crop left", x, 0) for x in left], [check_int("crop top", y, 0) for y in top]
+    if len(left) != B or len(top) != B:
+        raise ValueError(f"crop boxes: need {B} left and top offsets (one per image), got {len(left)} and {len(top)}")
+    for x, y in zip(left, top):
+        if x + width > W or y + height > H:
+            raise ValueError(f"crop box (left={x}, top={y}, width={width}, height={height}) exceeds the "
+                             f"{W}x{H} image")
+    return torch.stack([image[:, y:y + height, x:x + width] for image, x, y in zip(images, left, top)])
 
 
 @dataclass
@@ -275,6 +293,15 @@ class RGBDFrame:
         """
         return RGBDFrame(self.rgb.flip(-1), self.depth.flip(-1), flip_horizontal(self.intrinsics),
                          mirror_poses(self.T_world_camera, world_normal), **self._options())
+
+    def crop(self, left, top, width: int, height: int) -> RGBDFrame:
+        """Each frame cut to its own ``width x height`` box at column ``left[i]``, row ``top[i]``
+        (:func:`crop_images`), seen by its camera cropped alike (:meth:`CameraIntrinsics.crop`): every
+        kept pixel unprojects to the point it did in the whole frame; the poses are unchanged."""
+        depth = crop_images(self.depth, left, top, width, height)  # checks the boxes first
+        cameras = tuple(self.camera(i).crop(int(x), int(y), width, height) for i, (x, y) in enumerate(zip(left, top)))
+        return RGBDFrame(crop_images(self.rgb, left, top, width, height), depth, cameras, self.T_world_camera,
+                         **self._options())
 
     # ------------------------------------------------------------- geometry
     def to_points(self, with_colors: bool = True) -> PointCloud:

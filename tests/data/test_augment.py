@@ -1,5 +1,7 @@
 """Mirror augmentation of transitions and windows: one reflection on both paths, exact selection, seeds."""
 
+import itertools
+
 import pytest
 import torch
 from conftest import raycast_store
@@ -84,3 +86,34 @@ def test_bad_mirrors_and_batches_are_refused(store):
         MIRROR.transitions(batch, torch.tensor([1, 0]))
     with pytest.raises(TypeError, match="TransitionBatch and WindowBatch"):
         list(MIRROR.randomly([torch.zeros(2, 3)]))
+
+
+def test_moving_crops_centre_on_what_moves_and_end_whole(store):
+    from pcflow.data.augment import MovingCrops
+
+    train = TransitionDataset(store, "train", previous_flow=True)
+    loader = DataLoader(train, batch_size=4, shuffle=False, collate_fn=train.collate)
+    batch = next(iter(loader))
+    moving = (batch.flow.norm(dim=1) > 1e-3) & batch.flow_valid[:, 0]
+    assert moving.flatten(1).any(1).all()
+    crops = MovingCrops(size=8, jitter=2, uniform_probability=0.0)
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        left, top = crops.boxes(batch, generator)
+        cropped = batch.crop(left, top, 8, 8)
+        # a moving pixel within `jitter` of the centre lies in the box: each crop holds moving pixels
+        assert (cropped.flow.norm(dim=1) > 1e-3).flatten(1).any(1).all()
+        for i, (x, y) in enumerate(zip(left, top)):
+            assert torch.equal(cropped.previous_flow[i], batch.previous_flow[i, :, y:y + 8, x:x + 8])
+            assert torch.equal(cropped.next_frame.depth[i], batch.next_frame.depth[i, :, y:y + 8, x:x + 8])
+    # the same seed, the same crops; the first `crop_batches` cropped over the passes, whole ones after
+    sizes = [b.frame.width for b in MovingCrops(size=8).randomly(itertools.chain(loader, loader), crop_batches=3)]
+    assert sizes[:3] == [8] * 3 and set(sizes[3:]) == {batch.frame.width} and len(sizes) > 3
+    first, again = (list(MovingCrops(size=8).randomly(loader, seed=1)) for _ in range(2))
+    assert all(torch.equal(a.flow, b.flow) for a, b in zip(first, again))
+    with pytest.raises(ValueError, match="exceeds"):
+        MovingCrops(size=batch.frame.width + 16).boxes(batch, generator)
+    with pytest.raises(ValueError, match="uniform_probability"):
+        MovingCrops(uniform_probability=2.0)
+    with pytest.raises(TypeError, match="crops TransitionBatch"):
+        list(MovingCrops(size=8).randomly([torch.zeros(2)]))

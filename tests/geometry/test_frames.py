@@ -215,3 +215,24 @@ def test_mirror_refuses_a_bad_plane(rng):
     for normal in [(0.0, 0.0, 0.0), (1.0, 0.0), (float("nan"), 1.0, 0.0)]:
         with pytest.raises(ValueError, match="world_normal"):
             frame.mirror(normal)
+
+
+def test_crop_keeps_every_pixel_at_its_point(rng):
+    from conftest import random_rigid
+
+    frame = random_frame(rng, batch=3, height=24, width=32)  # an off-centre principal point
+    frame = RGBDFrame(frame.rgb, frame.depth, frame.intrinsics, torch.stack([random_rigid(rng) for _ in range(3)]).float())
+    left, top = [0, 13, 17], [5, 0, 10]
+    crop = frame.crop(left, top, 15, 14)
+    assert (crop.height, crop.width) == (14, 15) and len(crop.intrinsics) == 3
+    # the naive reference: pixel (v, u) of crop i is pixel (v + top[i], u + left[i]) of frame i, world point and colour
+    whole = _world_by_pixel(frame)
+    got = _world_by_pixel(crop)
+    assert got and all(torch.allclose(x, whole[(b, v + top[b], u + left[b])], atol=1e-5) for (b, v, u), x in got.items())
+    assert len(got) == int((crop.depth > 0).sum())
+    for i in range(3):
+        assert torch.equal(crop.rgb[i], frame.rgb[i, :, top[i]:top[i] + 14, left[i]:left[i] + 15])
+    with pytest.raises(ValueError, match="exceeds the 32x24 image"):
+        frame.crop([18, 0, 0], [0, 0, 0], 15, 14)
+    with pytest.raises(ValueError, match="one per image"):
+        frame.crop([0, 0], [0, 0], 15, 14)
