@@ -9,17 +9,22 @@ the blocks' points (from segmentation), each as a ratio to predicting zero
 flow on the same points (1.0 = learnt nothing), beside the static-point EPE.
 On data whose task records a mirror symmetry (push), stage 1 trains on items
 mirrored at random too and is scored with mirror averaging (docs/backbones.md),
-the last score also without it.
+the last score also without it. Stage 1 trains on 32x32 crops around moving
+pixels (a quarter of a whole frame's cost, :class:`~pcflow.data.augment.MovingCrops`)
+but for its last ``whole_frame_steps``, on whole frames (docs/data.md, "Crops
+around what moves").
 
 Run from the repository root (defaults: about 15 minutes on 2 CPU cores)::
 
     python benchmarks/stage1_learning.py
     python benchmarks/stage1_learning.py --loss mse --action-normalization none --warmup-steps 0 \
-        --lr-decay constant --no-use-xyz --no-previous-flow --no-mirror --no-mirror-average   # the paper's
-    python benchmarks/stage1_learning.py --no-use-rgb --unroll 4                # on its own rollouts
+        --lr-decay constant --no-use-xyz --no-previous-flow --no-mirror --no-mirror-average \
+        --crop-size 0 --steps 1500                                              # the paper's
+    python benchmarks/stage1_learning.py --no-use-rgb --unroll 4 --crop-size 0 --steps 2500   # on its own rollouts
     python benchmarks/stage1_learning.py --no-mirror --no-mirror-average    # without push's mirror symmetry
+    python benchmarks/stage1_learning.py --crop-size 0 --steps 2500          # whole frames only (before 2026-12-22)
     python benchmarks/stage1_learning.py --data data/stage1_push64_1200 --init outputs/stage1_push1200_10k \
-        --block-oversample 4 --lr 3e-4 --steps 6000     # a warm restart, block transitions drawn 4x
+        --block-oversample 4 --lr 3e-4 --steps 6000 --crop-size 0     # a warm restart, block transitions drawn 4x
 
 Stage 1 is also rolled out alone (:func:`backbones.own_rollout`: its flow moves
 the depth and carries the colours, as in a world model's rollout with
@@ -137,7 +142,7 @@ def main(
     episodes: int = 100,
     episode_steps: int = 30,
     collect_workers: int = 2,
-    steps: int = 2500,
+    steps: int = 5500,
     batch_size: int = 16,
     lr: float = 1e-3,
     warmup_steps: int = 100,
@@ -159,8 +164,8 @@ def main(
     block_oversample: float = 1.0,
     mirror: bool = True,
     mirror_average: bool = True,
-    crop_size: int = 0,
-    whole_frame_steps: int = 500,
+    crop_size: int = 32,
+    whole_frame_steps: int = 1500,
     init: Path | None = None,
     out: Path | None = None,
     save: Path | None = None,
@@ -249,8 +254,8 @@ def main(
         test_windows = [windows.collate([windows[j] for j in range(i, min(i + 8, len(windows)))])
                         for i in range(0, len(windows), 8)]
     if unroll > 1 and (block_oversample != 1.0 or crop_size):
-        raise SystemExit("block_oversample and crop_size act on single transitions: they do not combine with "
-                         "unroll > 1")
+        raise SystemExit("block_oversample and crop_size act on single transitions: with unroll > 1 pass "
+                         "--crop-size 0 (and --steps 2500, the whole-frame budget)")
     if crop_size and not 0 <= whole_frame_steps <= steps:
         raise SystemExit(f"whole_frame_steps must lie in [0, steps={steps}], got {whole_frame_steps}")
     metadata = source.metadata("train", source.episode_ids("train")[0])
@@ -294,6 +299,9 @@ def main(
           (f"{crop_size}x{crop_size} crops but the last {whole_frame_steps} steps, " if crop_size else "") +
           (f"from {init}, " if init is not None else "") +
           f"{backbone.num_parameters() / 1e6:.2f} M parameters, seed {seed}")
+    if crop_size:
+        print(f"(the scores before step {steps - whole_frame_steps} rate on whole frames a network that has seen only "
+              "crops: its GroupNorm is calibrated to crops until the whole-frame steps)")
     rollout_column = f" {rollout_window}-step rollout / zero |" if rolled_out else ""
     print(f"| step | s | moving EPE mm (all) | / zero | pusher / zero | blocks / zero | static EPE mm |{rollout_column}")
     print("|---:|---:|---:|---:|---:|---:|---:|" + ("---:|" if rolled_out else ""))
