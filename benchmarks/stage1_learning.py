@@ -14,7 +14,7 @@ pixels (a quarter of a whole frame's cost, :class:`~pcflow.data.augment.MovingCr
 but for its last ``whole_frame_steps``, on whole frames (docs/data.md, "Crops
 around what moves").
 
-Run from the repository root (defaults: about 15 minutes on 2 CPU cores)::
+Run from the repository root (defaults: about 17 minutes on 2 CPU cores, 1 of them collecting)::
 
     python benchmarks/stage1_learning.py
     python benchmarks/stage1_learning.py --loss mse --action-normalization none --warmup-steps 0 \
@@ -159,7 +159,7 @@ def main(
     eval_every: int = 500,
     max_test_transitions: int = 480,
     seed: int = 0,
-    threads: int = 1,
+    threads: int | None = None,
     cache: bool = True,
     block_oversample: float = 1.0,
     mirror: bool = True,
@@ -191,7 +191,7 @@ def main(
         eval_every: steps between scores on the test transitions.
         max_test_transitions: score at most this many test transitions (in order).
         seed: model initialisation and data order.
-        threads: torch CPU threads.
+        threads: torch CPU threads (None: torch's default, one per core; 1 to run two side by side).
         cache: keep the train transitions in memory once read (220 KB each at 64x64): after the first
             epoch a step reads no files, which halves the time per step on this machine.
         block_oversample: draw the train transitions in which a block moves this many times as often
@@ -214,7 +214,8 @@ def main(
         save: also save the trained stage 1 here (``FlowBackbone.save_pretrained``; it plans with
             ``pcflow plan --model SAVE --cost flow``).
     """
-    torch.set_num_threads(threads)
+    if threads is not None:
+        torch.set_num_threads(threads)
     from pcflow.data.store import is_store
 
     if not is_store(data):
