@@ -1,4 +1,5 @@
-"""Mirror augmentation of transitions and windows: one reflection on both paths, exact selection, seeds."""
+"""Mirror augmentation of transitions and windows (one reflection on both paths, exact selection, seeds);
+crops around moving pixels."""
 
 import itertools
 
