@@ -258,7 +258,8 @@ def main(
         raise SystemExit("block_oversample and crop_size act on single transitions: with unroll > 1 pass "
                          "--crop-size 0 (and --steps 2500, the whole-frame budget)")
     if crop_size and not 0 <= whole_frame_steps <= steps:
-        raise SystemExit(f"whole_frame_steps must lie in [0, steps={steps}], got {whole_frame_steps}")
+        raise SystemExit(f"whole_frame_steps must lie in [0, steps={steps}], got {whole_frame_steps}: pass a "
+                         "smaller --whole-frame-steps, or --crop-size 0 to train on whole frames only")
     metadata = source.metadata("train", source.episode_ids("train")[0])
     symmetry = Mirror.from_metadata(metadata)
     if symmetry is None and (mirror or mirror_average):
