@@ -214,6 +214,12 @@ def main(
         save: also save the trained stage 1 here (``FlowBackbone.save_pretrained``; it plans with
             ``pcflow plan --model SAVE --cost flow``).
     """
+    if unroll > 1 and (block_oversample != 1.0 or crop_size):
+        raise SystemExit("block_oversample and crop_size act on single transitions: with unroll > 1 pass "
+                         "--crop-size 0 (and --steps 2500, the whole-frame budget)")
+    if crop_size and not 0 <= whole_frame_steps <= steps:
+        raise SystemExit(f"whole_frame_steps must lie in [0, steps={steps}], got {whole_frame_steps}: pass a "
+                         "smaller --whole-frame-steps, or --crop-size 0 to train on whole frames only")
     if threads is not None:
         torch.set_num_threads(threads)
     from pcflow.data.store import is_store
@@ -254,12 +260,6 @@ def main(
         windows = WindowDataset(source, "test", length=rollout_window, stride=rollout_window, **loads)
         test_windows = [windows.collate([windows[j] for j in range(i, min(i + 8, len(windows)))])
                         for i in range(0, len(windows), 8)]
-    if unroll > 1 and (block_oversample != 1.0 or crop_size):
-        raise SystemExit("block_oversample and crop_size act on single transitions: with unroll > 1 pass "
-                         "--crop-size 0 (and --steps 2500, the whole-frame budget)")
-    if crop_size and not 0 <= whole_frame_steps <= steps:
-        raise SystemExit(f"whole_frame_steps must lie in [0, steps={steps}], got {whole_frame_steps}: pass a "
-                         "smaller --whole-frame-steps, or --crop-size 0 to train on whole frames only")
     metadata = source.metadata("train", source.episode_ids("train")[0])
     symmetry = Mirror.from_metadata(metadata)
     if symmetry is None and (mirror or mirror_average):
