@@ -12,17 +12,19 @@ mirrored at random too and is scored with mirror averaging (docs/backbones.md),
 the last score also without it. Stage 1 trains on 32x32 crops around moving
 pixels (a quarter of a whole frame's cost, :class:`~pcflow.data.augment.MovingCrops`)
 but for its last ``whole_frame_steps``, on whole frames (docs/data.md, "Crops
-around what moves").
+around what moves"), and draws the transitions in which a block moves (16 % of
+push's) ``block_oversample`` times as often as the others.
 
-Run from the repository root (defaults: about 17 minutes on 2 CPU cores, 1 of them collecting)::
+Run from the repository root (defaults: about 14 minutes on 2 CPU cores, collection included)::
 
     python benchmarks/stage1_learning.py
     python benchmarks/stage1_learning.py --loss mse --action-normalization none --warmup-steps 0 \
         --lr-decay constant --no-use-xyz --no-previous-flow --no-mirror --no-mirror-average \
-        --crop-size 0 --steps 1500                                              # the paper's
-    python benchmarks/stage1_learning.py --no-use-rgb --unroll 4 --crop-size 0 --steps 2500   # on its own rollouts
+        --crop-size 0 --block-oversample 1 --steps 1500                         # the paper's
+    python benchmarks/stage1_learning.py --no-use-rgb --unroll 4 --crop-size 0 --block-oversample 1 \
+        --steps 2500                                                            # on its own rollouts
     python benchmarks/stage1_learning.py --no-mirror --no-mirror-average    # without push's mirror symmetry
-    python benchmarks/stage1_learning.py --crop-size 0 --steps 2500          # whole frames only (before 2026-12-22)
+    python benchmarks/stage1_learning.py --crop-size 0 --block-oversample 1 --steps 2500   # whole frames, uniform
     python benchmarks/stage1_learning.py --data data/stage1_push64_1200 --init outputs/stage1_push1200_10k \
         --block-oversample 4 --lr 3e-4 --steps 6000 --crop-size 0     # a warm restart, block transitions drawn 4x
 
@@ -103,6 +105,14 @@ def segment_maps(source, split: str, dataset: TransitionDataset) -> torch.Tensor
 
 
 @torch.no_grad()
+def blocks_moving(train_set) -> torch.Tensor:
+    """``(N,)`` bool: a block moves in train transition ``i`` (from the store's recorded body poses)."""
+    try:
+        return torch.from_numpy(train_set.moves_bodies(GROUPS["blocks"]))
+    except ValueError as error:
+        raise SystemExit(f"{error}; or pass --block-oversample 1 to draw every transition alike") from None
+
+
 def score(backbone, batches: list, groups: torch.Tensor, names=tuple(GROUPS),
           segments: torch.Tensor | None = None) -> dict[str, dict[str, float]]:
     """:class:`FlowErrors` summaries on all points and per group (``names[k - 1]`` for code ``k`` of the
@@ -142,7 +152,7 @@ def main(
     episodes: int = 100,
     episode_steps: int = 30,
     collect_workers: int = 2,
-    steps: int = 5500,
+    steps: int = 4500,
     batch_size: int = 16,
     lr: float = 1e-3,
     warmup_steps: int = 100,
@@ -161,11 +171,11 @@ def main(
     seed: int = 0,
     threads: int | None = None,
     cache: bool = True,
-    block_oversample: float = 1.0,
+    block_oversample: float = 4.0,
     mirror: bool = True,
     mirror_average: bool = True,
     crop_size: int = 32,
-    whole_frame_steps: int = 1500,
+    whole_frame_steps: int = 1000,
     init: Path | None = None,
     out: Path | None = None,
     save: Path | None = None,
@@ -195,7 +205,8 @@ def main(
         cache: keep the train transitions in memory once read (220 KB each at 64x64): after the first
             epoch a step reads no files, which halves the time per step on this machine.
         block_oversample: draw the train transitions in which a block moves this many times as often
-            as the others (1: each once per epoch, in a shuffled order).
+            as the others, with replacement (1: each once per epoch, in a shuffled order; data in which
+            no block moves, e.g. drawer's, is always drawn so).
         mirror: mirror a random half of each training batch in the symmetry plane of the task that
             collected ``data``, when it records one (``Mirror.from_metadata``; push: ``x -> -x``, the action
             ``(-dx, dy)``; ``--no-mirror``: never).
@@ -216,7 +227,9 @@ def main(
     """
     if unroll > 1 and (block_oversample != 1.0 or crop_size):
         raise SystemExit("block_oversample and crop_size act on single transitions: with unroll > 1 pass "
-                         "--crop-size 0 (and --steps 2500, the whole-frame budget)")
+                         "--block-oversample 1 --crop-size 0 (and --steps 2500, the whole-frame budget)")
+    if not block_oversample > 0:
+        raise SystemExit(f"block_oversample must be > 0, got {block_oversample}")
     if crop_size and not 0 <= whole_frame_steps <= steps:
         raise SystemExit(f"whole_frame_steps must lie in [0, steps={steps}], got {whole_frame_steps}: pass a "
                          "smaller --whole-frame-steps, or --crop-size 0 to train on whole frames only")
@@ -277,10 +290,7 @@ def main(
         # every epoch reshuffled, for as many steps as the run takes
         loader = rollout_batches(backbone, itertools.chain.from_iterable(itertools.repeat(window_loader)),
                                  torch.Generator().manual_seed(seed))
-    elif block_oversample != 1.0:
-        if not block_oversample > 0:
-            raise SystemExit(f"block_oversample must be > 0, got {block_oversample}")
-        moving = torch.from_numpy(train_set.moves_bodies(GROUPS["blocks"]))
+    elif block_oversample != 1.0 and (moving := blocks_moving(train_set)).any():
         print(f"a block moves in {int(moving.sum())} of {len(moving)} train transitions, drawn "
               f"{block_oversample:g}x as often")
         sampler = WeightedRandomSampler(torch.where(moving, block_oversample, 1.0).double(), len(train_set),

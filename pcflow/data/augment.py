@@ -26,8 +26,8 @@ the whole image it is given, so a network that saw only crops is miscalibrated o
 train the last steps on whole frames (``randomly(..., crop_batches=N)``)::
 
     crops = MovingCrops(size=32)
-    batches = crops.randomly(mirror.randomly(loader, seed=0), seed=0, crop_batches=4000)
-    train_backbone(backbone, batches, steps=5500)   # 4000 steps on crops, the last 1500 on whole frames
+    batches = crops.randomly(mirror.randomly(loader, seed=0), seed=0, crop_batches=3500)
+    train_backbone(backbone, batches, steps=4500)   # 3500 steps on crops, the last 1000 on whole frames
 """
 
 from __future__ import annotations
