@@ -104,7 +104,6 @@ def segment_maps(source, split: str, dataset: TransitionDataset) -> torch.Tensor
     return _per_transition(source, split, dataset, lambda episode: episode.segmentation.astype(np.int64))
 
 
-@torch.no_grad()
 def blocks_moving(train_set) -> torch.Tensor:
     """``(N,)`` bool: a block moves in train transition ``i`` (from the store's recorded body poses)."""
     try:
@@ -113,6 +112,7 @@ def blocks_moving(train_set) -> torch.Tensor:
         raise SystemExit(f"{error}; or pass --block-oversample 1 to draw every transition alike") from None
 
 
+@torch.no_grad()
 def score(backbone, batches: list, groups: torch.Tensor, names=tuple(GROUPS),
           segments: torch.Tensor | None = None) -> dict[str, dict[str, float]]:
     """:class:`FlowErrors` summaries on all points and per group (``names[k - 1]`` for code ``k`` of the
