@@ -168,6 +168,7 @@ def main(
     rollout_window: int = 15,
     eval_every: int = 500,
     max_test_transitions: int = 480,
+    test_data: Path | None = None,
     seed: int = 0,
     threads: int | None = None,
     cache: bool = True,
@@ -200,6 +201,9 @@ def main(
         rollout_window: also score stage 1 rolled out alone over test windows of this many steps (0: not).
         eval_every: steps between scores on the test transitions.
         max_test_transitions: score at most this many test transitions (in order).
+        test_data: score on this store's test episodes instead of ``data``'s (not collected here), e.g. to
+            compare stores of different sizes on the same transitions: the test split of a larger store
+            collected with the same seed holds more episodes, and scores differ with them.
         seed: model initialisation and data order.
         threads: torch CPU threads (None: torch's default, one per core; 1 to run two side by side).
         cache: keep the train transitions in memory once read (220 KB each at 64x64): after the first
@@ -237,17 +241,20 @@ def main(
         torch.set_num_threads(threads)
     from pcflow.data.store import is_store
 
+    if test_data is not None and not is_store(test_data):
+        raise SystemExit(f"--test-data {test_data} is not an episode store")
     if not is_store(data):
         from pcflow.jobs.collect import CollectConfig, collect
 
         collect(CollectConfig(out=data, task=task, episodes=episodes, steps=episode_steps, seed=0,
                               workers=collect_workers, image_size=image_size, split_fractions=(0.8, 0.1, 0.1)))
     source = open_source(data)
+    test_source = source if test_data is None else open_source(test_data)
     loads = {"action_history": action_history, "previous_flow": previous_flow}
     train_set = TransitionDataset(source, "train", cache=cache, **loads)
-    test_set = TransitionDataset(source, "test", **loads)
+    test_set = TransitionDataset(test_source, "test", **loads)
     test_set.index = test_set.index[:max_test_transitions]
-    groups = group_maps(source, "test", test_set)
+    groups = group_maps(test_source, "test", test_set)
     test_batches = [test_set.collate([test_set[j] for j in range(i, min(i + 32, len(test_set)))])
                     for i in range(0, len(test_set), 32)]
     low, high = action_bounds(source, "train", action_normalization)
@@ -270,7 +277,7 @@ def main(
         options["base_channels"] = getattr(config, "base_channels", None)  # a U-Net's; None for other backbones
     rolled_out = rollout_window > 0
     if rolled_out:
-        windows = WindowDataset(source, "test", length=rollout_window, stride=rollout_window, **loads)
+        windows = WindowDataset(test_source, "test", length=rollout_window, stride=rollout_window, **loads)
         test_windows = [windows.collate([windows[j] for j in range(i, min(i + 8, len(windows)))])
                         for i in range(0, len(windows), 8)]
     metadata = source.metadata("train", source.episode_ids("train")[0])
@@ -304,7 +311,8 @@ def main(
         loader = symmetry.randomly(loader, seed)
     if crop_size:
         loader = MovingCrops(crop_size).randomly(loader, seed, crop_batches=steps - whole_frame_steps)
-    print(f"stage 1 on {data}: {len(train_set)} train / {len(test_set)} test transitions, {steps} steps x batch "
+    print(f"stage 1 on {data}: {len(train_set)} train / {len(test_set)} test transitions"
+          f"{'' if test_data is None else f' (of {test_data})'}, {steps} steps x batch "
           f"{batch_size}, lr {lr:g} (warm-up {warmup_steps}, {lr_decay}), loss {loss}, actions {action_normalization}, "
           f"use_rgb {use_rgb}, use_xyz {use_xyz}, action history {action_history}, previous flow {previous_flow}, "
           f"unroll {unroll}, mirror {mirror}, mirror average {mirror_average}, " +
@@ -344,7 +352,8 @@ def main(
         plain = {f"{name}_{key}": value for name, summary in score(backbone, test_batches, groups).items()
                  for key, value in summary.items()}
         backbone.set_mirror_average(symmetry)
-    result = {"options": {"data": str(data), "steps": steps, "batch_size": batch_size, "lr": lr,
+    result = {"options": {"data": str(data), "test_data": None if test_data is None else str(test_data),
+                          "steps": steps, "batch_size": batch_size, "lr": lr,
                           "warmup_steps": warmup_steps, "lr_decay": lr_decay, "loss": loss,
                           "action_normalization": action_normalization,
                           "use_rgb": use_rgb, "use_xyz": use_xyz, "base_channels": options["base_channels"],
