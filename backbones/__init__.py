@@ -26,9 +26,11 @@ from backbones.minkunet import MinkUNet34BFlow, MinkUNet34BFlowConfig
 from backbones.training import (
     evaluate_backbone,
     evaluate_backbone_rollout,
+    moving_point_errors,
     own_rollout,
     rollout_batches,
     train_backbone,
+    unrolled_flow_loss,
 )
 from backbones.unet2d import UNet2DFlow, UNet2DFlowConfig
 
@@ -48,6 +50,7 @@ __all__ = [
     "end_point_error",
     "evaluate_backbone",
     "evaluate_backbone_rollout",
+    "moving_point_errors",
     "own_rollout",
     "rollout_batches",
     "load_backbone",
@@ -55,4 +58,5 @@ __all__ = [
     "point_errors",
     "register_backbone",
     "train_backbone",
+    "unrolled_flow_loss",
 ]

@@ -14,7 +14,8 @@ from pcflow.geometry.frames import RGBDFrame
 from pcflow.metrics import FlowErrors
 from pcflow.optim import optimise
 
-__all__ = ["evaluate_backbone", "evaluate_backbone_rollout", "own_rollout", "rollout_batches", "train_backbone"]
+__all__ = ["evaluate_backbone", "evaluate_backbone_rollout", "moving_point_errors", "own_rollout", "rollout_batches",
+           "train_backbone", "unrolled_flow_loss"]
 
 
 def train_backbone(
@@ -126,6 +127,27 @@ def own_rollout(backbone: FlowBackbone, windows: WindowBatch, last_step: int
             if previous_flow is not None:
                 previous_flow = carry_flow(points, prediction.flow)
     return steps, predictions
+
+
+def unrolled_flow_loss(backbone: FlowBackbone, windows: WindowBatch, step: int, true_loss: torch.Tensor) -> torch.Tensor:
+    """Stage 1's loss when it trains on its own rollouts: the mean of ``true_loss`` (its loss on the true
+    frame of ``step``) and its loss on its own ``step``-step rollout from the windows' first frame
+    (:func:`own_rollout`; the rollout itself runs without gradients). ``step`` 0 is the true frame."""
+    if not step:
+        return true_loss
+    unrolled = own_rollout(backbone, windows, step)[0][step]
+    return 0.5 * (true_loss + backbone.loss(backbone.predict_transitions(unrolled), unrolled))
+
+
+@torch.no_grad()
+def moving_point_errors(prediction: FlowPrediction, batch: TransitionBatch,
+                        moving_threshold_m: float) -> dict[str, torch.Tensor]:
+    """For a training log: ``flow_epe_moving_mm`` and ``zero_flow_epe_moving_mm``, the batch's end-point
+    error on moving points and that of predicting no motion (NaN when nothing moves)."""
+    error, valid = point_errors(prediction, batch)
+    summary = FlowErrors(moving_threshold_m).update(prediction.flow, prediction.flow - error, valid).summary()
+    return {"flow_epe_moving_mm": torch.tensor(1e3 * summary["epe_moving_m"]),
+            "zero_flow_epe_moving_mm": torch.tensor(1e3 * summary["zero_flow_epe_moving_m"])}
 
 
 def rollout_batches(backbone: FlowBackbone, windows: Iterable[WindowBatch], generator: torch.Generator

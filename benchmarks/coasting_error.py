@@ -26,25 +26,86 @@ if __package__ in (None, ""):  # run as a file, this folder would come first and
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from backbones import BACKBONE_FORMAT, load_backbone  # noqa: E402
-from benchmarks.stage1_learning import group_maps, score, segment_maps  # noqa: E402
+from backbones import FlowBackbone, point_errors  # noqa: E402
 from pcflow.data.datasets import TransitionDataset, open_source  # noqa: E402
-from pcflow.io import pretrained_format  # noqa: E402
-from pcflow.training.checkpoints import load_checkpoint_model  # noqa: E402
+from pcflow.geometry.flow import fit_segment_motion  # noqa: E402
+from pcflow.metrics import FlowErrors  # noqa: E402
+from pcflow.training.checkpoints import load_model  # noqa: E402
 
 
 def _stage1(model: Path):
-    """The backbone of a world model (run folder or ``model/``) or a stage 1 saved alone (None: vanilla)."""
-    if pretrained_format(model) == BACKBONE_FORMAT:
-        return load_backbone(model)
-    return load_checkpoint_model(model).backbone
+    """The backbone of a world model (run folder or ``model/``) or a stage 1 trained alone (None: vanilla)."""
+    loaded = load_model(model)
+    return loaded if isinstance(loaded, FlowBackbone) else loaded.backbone
+
+
+def _per_transition(source, split: str, dataset: TransitionDataset, read) -> torch.Tensor:
+    """``(N, H, W)``: ``read(episode)`` ``(T + 1, H, W)`` at each transition's first frame, read once per episode."""
+    maps, cache = [], {}
+    for episode_id, start in dataset.index:
+        if episode_id not in cache:
+            cache = {episode_id: read(source.read_episode(split, episode_id))}
+        maps.append(torch.from_numpy(cache[episode_id][start]))
+    return torch.stack(maps)
+
+
+def group_maps(source, split: str, dataset: TransitionDataset, groups: dict[str, tuple[str, ...]]) -> torch.Tensor:
+    """``(N, H, W)`` int8 per transition of ``dataset``: ``k`` = a pixel of a body whose name starts with one
+    of the prefixes of the ``k``-th group (from 1), 0 = anything else."""
+    def read(episode):
+        names = episode.metadata["body_names"]
+        lookup = np.zeros(len(names) + 1, dtype=np.int8)  # index -1 (no body) -> the last entry, 0
+        for code, prefixes in enumerate(groups.values(), start=1):
+            for body, name in enumerate(names):
+                if name.startswith(prefixes):
+                    lookup[body] = code
+        return lookup[episode.segmentation]
+    return _per_transition(source, split, dataset, read)
+
+
+def segment_maps(source, split: str, dataset: TransitionDataset) -> torch.Tensor:
+    """``(N, H, W)`` int64 per transition of ``dataset``: the body index of each pixel, -1 for none."""
+    return _per_transition(source, split, dataset, lambda episode: episode.segmentation.astype(np.int64))
+
+
+@torch.no_grad()
+def score(backbone, batches: list, groups: torch.Tensor, names: tuple[str, ...],
+          segments: torch.Tensor | None = None) -> dict[str, dict[str, float]]:
+    """:class:`FlowErrors` summaries on all points and per group (``names[k - 1]`` for code ``k`` of the
+    :func:`group_maps` ``groups``), over the fixed test batches.
+
+    ``segments`` ``(N, H, W)`` int64 (the transitions' segmentation, -1 for none): score each segment's
+    flow replaced by its best rigid motion (:func:`~pcflow.geometry.flow.fit_segment_motion`), as
+    planning's ``FlowAdvection`` uses it, instead of the flow point by point."""
+    backbone.eval()
+    errors = {"all": FlowErrors(), **{name: FlowErrors() for name in names}}
+    offset = 0
+    per_frame = int(segments.max()) + 2 if segments is not None else 0  # the bodies and "none"
+    for batch in batches:
+        prediction = backbone.predict_transitions(batch)
+        error, valid = point_errors(prediction, batch)
+        target = prediction.flow - error
+        flow = prediction.flow
+        points = prediction.points
+        rows = slice(offset, offset + batch.batch_size)
+        if segments is not None:
+            labels = segments[rows].flatten(1)[points.batch_idx, points.pixel_idx] + 1
+            flow = fit_segment_motion(points.positions, flow, points.batch_idx * per_frame + labels,
+                                      batch.batch_size * per_frame)
+        group = groups[rows].flatten(1)[points.batch_idx, points.pixel_idx]
+        errors["all"].update(flow, target, valid)
+        for code, name in enumerate(names, start=1):
+            errors[name].update(flow, target, valid & (group == code))
+        offset += batch.batch_size
+    backbone.train()
+    return {name: e.summary() for name, e in errors.items()}
 
 
 def main(model: Path, data: Path = Path("data/drawer64"), split: str = "test", body: str = "drawer",
          effector: str = "effector", rigid_bodies: bool = False, batch_size: int = 32,
          threads: int = 1) -> dict[str, dict[str, float]]:
     """Score and print (see the module docstring); returns ``{group: FlowErrors summary}``
-    (:func:`benchmarks.stage1_learning.score`).
+    (:func:`score`).
 
     Args:
         model: a world model (run folder or ``model/``) or a saved stage 1.

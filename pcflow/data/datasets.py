@@ -29,6 +29,7 @@ from torch.utils.data import Dataset
 from pcflow._checks import check_int
 from pcflow.data.actions import previous_actions
 from pcflow.data.batch import TransitionBatch
+from pcflow.data.bodies import object_bodies
 from pcflow.data.paper import PaperFormat, is_paper_format
 from pcflow.data.store import SPLITS, EpisodeStore, EpisodeStoreError, is_store
 from pcflow.data.window import EpisodeSource, Window
@@ -246,6 +247,11 @@ class WindowDataset(Dataset):
     def __len__(self) -> int:
         return len(self.index)
 
+    def enable_cache(self) -> None:
+        """Keep every item in memory once read (``cache=True``), from now on."""
+        if self._cache is None:
+            self._cache = {}
+
     def __getitem__(self, i: int) -> Window:
         if self._cache is None:
             return self._read(*self.index[i])
@@ -270,10 +276,11 @@ class WindowDataset(Dataset):
                                                       self.action_history)
         return dataclasses.replace(window, **extras) if extras else window
 
-    def moves_bodies(self, prefixes: tuple[str, ...], threshold_m: float = 1e-3) -> np.ndarray:
-        """``(N,)`` bool per item: a body whose name starts with one of ``prefixes`` moves more than
-        ``threshold_m`` (its origin, metres) in one of the window's steps, from the recorded body poses
-        (no frames are read). For oversampling what rarely moves, e.g. the blocks of ``push``."""
+    def moves_objects(self, threshold_m: float = 1e-3) -> np.ndarray:
+        """``(N,)`` bool per item: an object (a body other than the effector's, :mod:`pcflow.data.bodies`)
+        moves more than ``threshold_m`` (its origin, metres) in one of the window's steps, from the
+        recorded body poses (no frames are read). For drawing what rarely moves more often, e.g. the
+        blocks of ``push`` (``pcflow train --object-oversample``)."""
         body_poses = getattr(self.source, "body_poses", None)
         moving, cache = [], {}
         for episode_id, start in self.index:
@@ -282,8 +289,7 @@ class WindowDataset(Dataset):
                 if poses is None:
                     raise ValueError(f"{self.split}/{episode_id} has no recorded body poses (an episode store "
                                      f"written by pcflow collect has them)")
-                names = self.source.metadata(self.split, episode_id)["body_names"]
-                bodies = [i for i, name in enumerate(names) if name.startswith(tuple(prefixes))]
+                bodies = object_bodies(self.source.metadata(self.split, episode_id))
                 steps = np.linalg.norm(np.diff(poses[:, bodies][..., :3, 3], axis=0), axis=-1)  # (T, bodies)
                 cache = {episode_id: (steps > threshold_m).any(axis=1)}
             moving.append(bool(cache[episode_id][start:start + self.length].any()))

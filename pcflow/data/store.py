@@ -512,6 +512,11 @@ class EpisodeStore:
             return None
         return self._read(split, episode_id, opened.arrays, "body_poses")
 
+    def segmentation(self, split: str, episode_id: str, frames: slice = slice(None)) -> np.ndarray:
+        """``(F, H, W)`` int32 body index per pixel of the ``frames`` (-1: no body), reading only those chunks."""
+        opened = self._open_episode(split, episode_id)
+        return self._read(split, episode_id, opened.arrays, "segmentation", frames)
+
     def read_episode(self, split: str, episode_id: str) -> Episode:
         """The whole episode (every field exactly as written)."""
         opened = self._open_episode(split, episode_id)

@@ -102,13 +102,18 @@ class TrainCommand:
 
 
 def train(command: tyro.conf.OmitArgPrefixes[TrainCommand]) -> None:
-    """Train a world model variant on an episode store (resumable; multi-process under torchrun).
+    """Train a world model variant, or with --stage1-only its stage 1 alone, on an episode store (resumable;
+    multi-process under torchrun).
 
-    Re-running the same command resumes from OUT/checkpoints/latest. For
+    Options left unset come from --recipe: pcflow (what measured best; the default) or paper (the
+    FlowDreamer paper's set-up). Re-running the same command resumes from OUT/checkpoints/latest. For
     several processes or machines: torchrun --nproc-per-node N -m pcflow train ...
     (see docs/training.md).
     """
     config, options = command.config, command.live
+    if options.view and config.stage1_only:
+        raise ValueError("--view shows the world model's predicted frames; stage 1 alone has none: drop --view "
+                         "(pcflow eval --ckpt OUT scores it afterwards)")
     live = None
     if options.view and int(os.environ.get("RANK", "0")) == 0:  # under torchrun, one viewer: rank 0's
 
@@ -117,8 +122,10 @@ def train(command: tyro.conf.OmitArgPrefixes[TrainCommand]) -> None:
     try:
         result = run_train(config, step_callback=live)
         if result.model_dir is not None:
-            print(f"trained {config.preset} for {result.step} steps ({result.samples_per_second:.2f} samples/s): "
-                  f"{result.model_dir.resolve()}; evaluate with: pcflow eval --ckpt {config.out} --data {config.data}")
+            what = f"{config.preset}'s stage 1 alone" if config.stage1_only else config.preset
+            print(f"trained {what} for {result.step} steps ({result.samples_per_second:.2f} samples/s): "
+                  f"{result.model_dir.resolve()}; evaluate with: pcflow eval --ckpt {config.out} --data {config.data}"
+                  + (f"; plan with: pcflow plan --model {config.out} --cost flow" if config.stage1_only else ""))
         if live is not None:
             live.serve_forever()
     finally:
@@ -127,14 +134,16 @@ def train(command: tyro.conf.OmitArgPrefixes[TrainCommand]) -> None:
 
 
 def evaluate(config: tyro.conf.OmitArgPrefixes[EvalConfig]) -> None:
-    """Evaluate a trained world model by the paper's protocol (one context frame, 15-step rollouts, test split).
+    """Evaluate a trained world model by the paper's protocol (one context frame, 15-step rollouts, test split),
+    or a stage 1 trained alone on its flow (true frames and its own rollouts).
 
     Writes OUT/metrics.json, OUT/metrics.md (the paper's table), rollout GIFs
     (GT | prediction | GT flow | predicted flow) and OUT/rollouts (pcflow view it).
     """
-    run_evaluate(config)
+    metrics = run_evaluate(config)
     print((config.out / "metrics.md").read_text())
-    print(f"report: {config.out.resolve()}; predicted clouds and flow: pcflow view {config.out / 'rollouts'}")
+    print(f"report: {config.out.resolve()}" + ("" if metrics["variant"] == "stage1" else
+                                               f"; predicted clouds and flow: pcflow view {config.out / 'rollouts'}"))
 
 
 def ablate(config: tyro.conf.OmitArgPrefixes[AblationConfig]) -> None:

@@ -42,7 +42,9 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from backbones import FlowBackbone
 from pcflow._checks import check_positive
+from pcflow.data.bodies import BODY_GROUPS, group_maps
 from pcflow.data.datasets import WindowDataset, open_source
 from pcflow.data.episode import Episode
 from pcflow.data.store import EpisodeStore, replace_job_store
@@ -61,7 +63,7 @@ from pcflow.metrics import (
     ssim,
 )
 from pcflow.progress import progress_bar
-from pcflow.training.checkpoints import load_checkpoint_model
+from pcflow.training.checkpoints import load_model
 from viz import save_flow_legend
 
 __all__ = ["EvalConfig", "evaluate", "flow_valid", "rollout_windows", "metrics_table", "METRIC_COLUMNS", "score_next_frame"]
@@ -342,17 +344,15 @@ def _is_earlier_rollout_store(store) -> bool:
 
 
 def _prepare_report_folder(out: Path) -> None:
-    """Check ``out`` can take the report and start ``out/rollouts`` afresh, deleting only what eval wrote.
-
-    ``out`` must not be a file, nor hold report files (metrics.json, ...) that are not an earlier eval report's;
-    an existing ``out/rollouts`` is deleted only when it is eval's rollout store (else refused, untouched).
-    """
+    """Check ``out`` can take the report, and create it: ``out`` must not be a file, nor hold report files
+    (metrics.json, ...) that are not an earlier eval report's."""
     check_output_dir(out)
     if out.is_dir():
         earlier = (out / "metrics.json").is_file()
         if earlier:
             try:
-                earlier = {"per_window", "copy_frame"} <= set(read_json(out / "metrics.json", ""))
+                keys = set(read_json(out / "metrics.json", ""))  # a world model's report, or a stage 1's
+                earlier = {"per_window", "copy_frame"} <= keys or {"variant", "flow_moving_ratio_per_step"} <= keys
             except ValueError:
                 earlier = False
         foreign = [name for name in _REPORT_FILES if (out / name).exists()] if not earlier else []
@@ -361,8 +361,117 @@ def _prepare_report_folder(out: Path) -> None:
                                     "eval metrics.json); eval would overwrite them, so it refuses: pass a new or "
                                     "empty --out folder", out)
     out.mkdir(parents=True, exist_ok=True)
-    replace_job_store(out / "rollouts", ROLLOUT_STORE_MARK, "pcflow eval", "rollout store",
-                      is_own=_is_earlier_rollout_store)
+
+
+def _update_groups(errors: dict[tuple[str, bool], FlowErrors], flows: torch.Tensor, targets: torch.Tensor,
+                   valid: torch.Tensor, groups: torch.Tensor) -> None:
+    """Add ``(B, L, 3, H, W)`` predicted and true flows on ``(B, L, 1, H, W)`` ``valid`` pixels to the
+    :data:`~pcflow.data.bodies.BODY_GROUPS` errors of every step (``(name, False)``) and of the first
+    (``(name, True)``), the pixels told apart by ``(B, L, H, W)`` group codes."""
+    for code, name in enumerate(BODY_GROUPS, start=1):
+        mask = valid & (groups[:, :, None] == code).to(valid.device)
+        errors[name, False].update(flows.flatten(0, 1), targets.flatten(0, 1), mask.flatten(0, 1))
+        errors[name, True].update(flows[:, 0], targets[:, 0], mask[:, 0])
+
+
+def _group_reports(errors: dict[tuple[str, bool], FlowErrors], every_step: str = "",
+                   first_step: str | None = "_first_step") -> dict[str, float | None]:
+    """metrics.json's per-body flow keys of :func:`_update_groups`' errors, every step's under
+    ``flow_moving_ratio{every_step}_effector`` etc., the first step's under ``first_step``'s suffix (None:
+    left out)."""
+    report: dict[str, float | None] = {}
+    for (name, first), group in errors.items():
+        if not first or first_step is not None:
+            report.update(_flow_report(group, f"{first_step if first else every_step}_{name}"))
+    return report
+
+
+def _body_table(metrics: dict[str, Any], columns: tuple[tuple[str, str], ...]) -> str:
+    """Moving-point EPE (mm) and its ratio to zero flow, for all moving points and per body group (rows),
+    at each ``(suffix, header)`` of ``columns`` (e.g. ``("_first_step", "first step")``)."""
+    def cell(key: str, suffix: str) -> str:
+        epe, ratio = metrics.get(f"flow_epe_moving{suffix}{key}_cm"), metrics.get(f"flow_moving_ratio{suffix}{key}")
+        return "–" if epe is None or ratio is None else f"{10 * epe:.2f} mm ({ratio:.3f}x)"
+    rows = [[label, *(cell(key, suffix) for suffix, _ in columns)]
+            for key, label in (("", "all moving points"), *((f"_{g}", g) for g in BODY_GROUPS))]
+    return markdown_table(["Points", *(f"EPE moving ({header}; / zero flow)" for _, header in columns)], rows)
+
+
+@torch.no_grad()
+def evaluate_stage1(config: EvalConfig, backbone, progress: bool = True) -> dict[str, Any]:
+    """Stage 1 trained alone (a :class:`~backbones.FlowBackbone`), on the windows :func:`evaluate` rolls out.
+
+    Scores its flow on moving points beside zero flow, for all of them and per body group
+    (:mod:`pcflow.data.bodies`): on the true frame of every step (``_true_frames``: teacher forced, each
+    test transition once), on each window's first step, and rolled out alone over the window from its
+    first frame (:func:`backbones.own_rollout`: its flow moves the depth and carries the colours, as a
+    world model's rollout with ``carry_stage1_colors``; the keys without a suffix, and per step). A stage
+    1 that reads the previous flow starts each window from the true one. Writes ``metrics.json`` and
+    ``metrics.md``; ``progress``: show a progress bar.
+    """
+    from backbones import own_rollout
+
+    dataset = WindowDataset(open_source(config.data), config.split, length=config.window, stride=config.window,
+                            action_history=backbone.config.action_history,
+                            previous_flow=backbone.config.use_previous_flow)
+    count = len(dataset) if not config.max_windows else min(config.max_windows, len(dataset))
+    if count == 0:
+        raise ValueError(f"no {config.split} episode of {config.data} has {config.window} steps: "
+                         "collect longer episodes or lower --window")
+    out = Path(config.out)
+    _prepare_report_folder(out)
+    device = next(backbone.parameters()).device
+    was_training = backbone.training
+    backbone.eval()
+    true_frames, rollout, first_step = FlowErrors(), FlowErrors(), FlowErrors()
+    per_step = [FlowErrors() for _ in range(config.window)]
+    groups_true, groups_rollout = ({(name, first): FlowErrors() for name in BODY_GROUPS for first in (False, True)}
+                                   for _ in range(2))
+    for begin in progress_bar(range(0, count, config.batch_size), desc=f"eval stage 1 ({backbone.config.name})",
+                              unit="batch", disable=not progress):
+        windows = dataset.collate([dataset[j] for j in range(begin, min(begin + config.batch_size, count))]).to(device)
+        steps, predictions = own_rollout(backbone, windows, config.window - 1)
+        predictions.append(backbone.predict_transitions(steps[-1]))  # the step the rollout ends on
+        rolled = torch.stack([p.image for p in predictions], 1)
+        forced = torch.stack([backbone.predict_transitions(windows.transition(t)).image
+                              for t in range(config.window)], 1)
+        valid = flow_valid(windows)
+        rollout.update(rolled.flatten(0, 1), windows.flow.flatten(0, 1), valid.flatten(0, 1))
+        true_frames.update(forced.flatten(0, 1), windows.flow.flatten(0, 1), valid.flatten(0, 1))
+        first_step.update(forced[:, 0], windows.flow[:, 0], valid[:, 0])
+        for t, errors in enumerate(per_step):
+            errors.update(rolled[:, t], windows.flow[:, t], valid[:, t])
+        groups = group_maps(dataset.source, config.split, windows.episode_ids, windows.starts, config.window)
+        if groups is not None:
+            _update_groups(groups_rollout, rolled, windows.flow, valid, groups)
+            _update_groups(groups_true, forced, windows.flow, valid, groups)
+    metrics: dict[str, Any] = {
+        "name": config.name or f"{backbone.config.name} stage 1",
+        "variant": "stage1",
+        "backbone": backbone.config.name,
+        **_flow_report(rollout),
+        **_group_reports(groups_rollout, first_step=None),
+        **_flow_report(true_frames, "_true_frames"),
+        **_flow_report(first_step, "_first_step"),
+        **_group_reports(groups_true, every_step="_true_frames"),
+        "flow_moving_ratio_per_step": [_finite_or_none(e.summary()["moving_ratio"]) for e in per_step],
+        "windows": count,
+        "split": config.split,
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()
+                   if k != "metrics"},
+    }
+    backbone.train(was_training)
+    atomic_write_bytes(out / "metrics.json", json.dumps(metrics, indent=2, default=str).encode())
+    per_step_ratios = metrics["flow_moving_ratio_per_step"]
+    shown = sorted({1, 5, config.window} & set(range(1, config.window + 1)))
+    report = [f"# {metrics['name']}: scene flow on {config.split} windows of {config.window} steps ({count})\n",
+              _body_table(metrics, (("_true_frames", "true frames"), ("", f"{config.window}-step rollout"))),
+              "True frames: every step from its ground-truth frame. Rollout: stage 1 alone from each window's "
+              "first frame, its flow moving the depth and carrying the colours.\n",
+              markdown_table(["Step", "EPE / zero flow (moving), rollout"],
+                             [[f"t+{k}", _format(per_step_ratios[k - 1], "{:.3f}")] for k in shown])]
+    atomic_write_bytes(out / "metrics.md", "\n".join(report).encode())
+    return metrics
 
 
 def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
@@ -372,8 +481,10 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     """
     device = torch.device(config.device if config.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))
     if model is None:
-        model = load_checkpoint_model(config.ckpt, device)
+        model = load_model(config.ckpt, device)
     model = model.to(device).eval()
+    if isinstance(model, FlowBackbone):
+        return evaluate_stage1(config, model)
     copy_static = None if config.copy_static_mm is None else config.copy_static_mm / 1e3
     if copy_static is not None and not model.spec.uses_flow:
         raise ValueError(f"--copy-static-mm needs a model with flow; the {model.variant} model has none")
@@ -388,6 +499,9 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
                          "collect longer episodes or lower --window")
     out = Path(config.out)
     _prepare_report_folder(out)
+    # an existing out/rollouts is deleted only when it is eval's rollout store (else refused, untouched)
+    replace_job_store(out / "rollouts", ROLLOUT_STORE_MARK, "pcflow eval", "rollout store",
+                      is_own=_is_earlier_rollout_store)
     features = FeatureMetrics(config.metrics, device) if config.metrics.any else None
     has_stage1 = model.backbone is not None
     per_window: dict[str, list] = {key: [] for key in ("episode", "start", *IMAGE_METRICS, "flow_epe",
@@ -396,6 +510,7 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     # every evaluated step, and the first step of each window alone (its input frame is the true context
     # frame: the clean measure of stage 1)
     flow_errors, first_step_errors = FlowErrors(), FlowErrors()
+    group_errors = {(name, first): FlowErrors() for name in BODY_GROUPS for first in (False, True)}
     for i, begin in enumerate(progress_bar(range(0, count, config.batch_size), desc=f"eval {model.variant}",
                                           unit="batch")):
         windows = dataset.collate([dataset[j] for j in range(begin, min(begin + config.batch_size, count))])
@@ -413,6 +528,9 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
             valid = flow_valid(windows)
             flow_errors.update(rollout.flows.flatten(0, 1), windows.flow.flatten(0, 1), valid.flatten(0, 1))
             first_step_errors.update(rollout.flows[:, 0], windows.flow[:, 0], valid[:, 0])
+            groups = group_maps(dataset.source, config.split, windows.episode_ids, windows.starts, config.window)
+            if groups is not None:
+                _update_groups(group_errors, rollout.flows, windows.flow, valid, groups)
             window_flow = [FlowErrors().update(rollout.flows[b], windows.flow[b], valid[b]).summary() for b in range(B)]
         else:
             window_flow = [FlowErrors().summary()] * B  # no predicted flow: every flow entry is None
@@ -449,6 +567,7 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
         "moving_region_fraction": float(torch.cat(region_fractions).mean()),
         **_flow_report(flow_errors),
         **_flow_report(first_step_errors, "_first_step"),
+        **_group_reports(group_errors),
         **(features.compute() if features is not None else {}),
         **{key: value for key, value in images.items() if key.endswith("_per_step")},
         "copy_frame": copy_frame,
@@ -468,5 +587,10 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
               "PSNR per predicted step, full frame and on the moving region (the pixels that change or move in the "
               "ground-truth step; docs/training.md, 'Metrics on what moves'):\n",
               _per_step_table(metrics["name"], metrics, copy_frame)]
+    if has_stage1:
+        report += ["\nStage 1's flow on moving points, all of them and per body (effector: what the action moves; "
+                   "objects: every other body), on each window's first step (the true context frame) and over "
+                   "the rollout (stage 1 on the world model's own frames):\n",
+                   _body_table(metrics, (("_first_step", "first step"), ("", f"{config.window}-step rollout")))]
     atomic_write_bytes(out / "metrics.md", "\n".join(report).encode())
     return metrics

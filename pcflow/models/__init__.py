@@ -17,6 +17,7 @@ _EXPORTS = {
     **dict.fromkeys(["SCHEDULERS", "ActionTokens", "ConditioningEmbedding", "FlowConditionedGenerator",
                      "GeneratorConfig", "widen_conv_in"], "pcflow.models.generator"),
     **dict.fromkeys(["PixelLatent", "VAELatent"], "pcflow.models.latents"),
+    **dict.fromkeys(["Stage1Model"], "pcflow.models.stage1"),
     **dict.fromkeys(["VARIANTS", "Variant", "VariantName", "get_variant"], "pcflow.models.variants"),
     **dict.fromkeys(["Prediction", "Rollout", "WorldModel", "WorldModelConfig", "train_world_model",
                      "world_model_config"], "pcflow.models.world_model"),

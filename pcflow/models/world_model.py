@@ -47,7 +47,7 @@ from typing import Any, Literal, NamedTuple
 import torch
 from torch import nn
 
-from backbones import make_backbone, own_rollout, point_errors, train_backbone
+from backbones import make_backbone, moving_point_errors, train_backbone, unrolled_flow_loss
 from pcflow._checks import check_int, check_positive, check_tensor
 from pcflow.data.actions import check_action_bounds, network_actions, push_action, require_past_actions
 from pcflow.data.batch import TransitionBatch
@@ -56,7 +56,6 @@ from pcflow.errors import CheckpointError, file_message
 from pcflow.geometry.depth import carry_colors, carry_flow, geometric_next_depth, motion_footprint
 from pcflow.geometry.frames import RGBDFrame
 from pcflow.io import PRETRAINED_CONFIG, PRETRAINED_WEIGHTS, load_safetensors, read_pretrained, write_pretrained
-from pcflow.metrics import FlowErrors
 from pcflow.models.generator import SCHEDULERS, GeneratorConfig
 from pcflow.models.variants import VARIANTS, Variant, VariantName, get_variant
 from pcflow.optim import optimise
@@ -165,6 +164,15 @@ class WorldModelConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def build_backbone(self):
+        """Stage 1 as this config describes it, freshly initialised (None for a variant without one): what
+        :class:`WorldModel` holds, and what ``pcflow train --stage1-only`` trains alone."""
+        if self.backbone is None:
+            return None
+        return make_backbone(self.backbone, self.backbone_preset, action_dim=self.action_dim,
+                             action_low=self.action_low, action_high=self.action_high,
+                             action_history=self.action_history, **self.backbone_options)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> WorldModelConfig:
@@ -335,12 +343,7 @@ class WorldModel(nn.Module):
     def __init__(self, config: WorldModelConfig) -> None:
         super().__init__()
         self.config = config
-        if self.spec.has_backbone:
-            self.backbone = make_backbone(config.backbone, config.backbone_preset, action_dim=config.action_dim,
-                                          action_low=config.action_low, action_high=config.action_high,
-                                          action_history=config.action_history, **config.backbone_options)
-        else:
-            self.backbone = None
+        self.backbone = config.build_backbone()
         self.generator = config.generator.build(config.action_dim * (config.action_history + 1),
                                                 use_flow=self.spec.uses_flow)
         if self.frozen_stage1:
@@ -454,9 +457,7 @@ class WorldModel(nn.Module):
         k = int(torch.randint(windows.length, (1,), generator=generator, device=device))
         losses = self._training_step(windows.transition(k), generator)
         if k:
-            unrolled = own_rollout(self.backbone, windows, k)[0][k]
-            prediction = self.backbone.predict_transitions(unrolled)
-            losses["flow"] = 0.5 * (losses["flow"] + self.backbone.loss(prediction, unrolled))
+            losses["flow"] = unrolled_flow_loss(self.backbone, windows, k, losses["flow"])
             losses["loss"] = losses["diffusion"] + self.config.alpha * losses["flow"]
         return losses
 
@@ -469,7 +470,7 @@ class WorldModel(nn.Module):
             prediction = self._stage1(batch)
             flow = prediction.image
             losses["flow"] = self.backbone.loss(prediction, batch)
-            losses.update(_moving_point_errors(prediction, batch, self.backbone.config.moving_threshold_m))
+            losses.update(moving_point_errors(prediction, batch, self.backbone.config.moving_threshold_m))
         elif self.spec.gt_flow:
             flow = batch.flow * batch.flow_valid
         else:
@@ -727,14 +728,6 @@ class WorldModel(nn.Module):
             raise CheckpointError(f"{source} does not match this {self.variant} world model; " + "; ".join(problems)
                                   + ": load it into a model of the variant and size it was saved from (its config.json)")
         self.load_state_dict(state)
-
-
-@torch.no_grad()
-def _moving_point_errors(prediction, batch: TransitionBatch, moving_threshold_m: float) -> dict[str, torch.Tensor]:
-    error, valid = point_errors(prediction, batch)
-    summary = FlowErrors(moving_threshold_m).update(prediction.flow, prediction.flow - error, valid).summary()
-    return {"flow_epe_moving_mm": torch.tensor(1e3 * summary["epe_moving_m"]),
-            "zero_flow_epe_moving_mm": torch.tensor(1e3 * summary["zero_flow_epe_moving_m"])}
 
 
 def train_world_model(model: WorldModel, batches: Iterable[TransitionBatch], steps: int, lr: float = 1e-4,

@@ -26,14 +26,13 @@ from typing import Literal
 import numpy as np
 import torch
 
-from backbones import BACKBONE_FORMAT, load_backbone
+from backbones import FlowBackbone
 from pcflow._checks import check_int
 from pcflow.data.store import replace_job_store
 from pcflow.io import (
     atomic_write_bytes,
     check_output_dir,
     markdown_table,
-    pretrained_format,
     save_gif,
     to_uint8_image,
 )
@@ -43,7 +42,7 @@ from pcflow.planning.models import FlowAdvection, PlanningModel, SimulatorModel,
 from pcflow.planning.planners import PLANNERS, Planner, PlannerName
 from pcflow.progress import progress_bar
 from pcflow.sim import TASKS, make_env, record_episode
-from pcflow.training.checkpoints import load_checkpoint_model
+from pcflow.training.checkpoints import load_model
 
 __all__ = [
     "EPISODE_STORE_MARK", "Imagined", "PlanConfig", "PlanningController", "RandomController", "load_planning_model",
@@ -207,23 +206,17 @@ def load_planning_model(name: str, cost: str, env, config: PlanConfig) -> Planni
         return SimulatorModel(env)
     path = Path(name)
     if not path.is_dir():
-        raise ValueError(f"--model must be 'simulator', 'random', a world-model checkpoint folder or a saved "
-                         f"backbone; {name!r} is none of these")
-
-    if pretrained_format(path) == BACKBONE_FORMAT:  # a stage 1 trained alone
-        backbone = load_backbone(path, map_location=config.device)
-        if cost != "flow":
-            raise ValueError(f"{name!r} is a flow backbone (stage 1 alone): it plans with --cost flow only")
-        if backbone.config.action_dim != env.action_dim:
-            raise ValueError(f"{name!r} takes {backbone.config.action_dim}-D actions but task {config.task!r} "
-                             f"has {env.action_dim}-D actions")
-        return FlowAdvection(backbone, batch_size=config.batch_size, name=f"{backbone.config.name} stage 1",
-                             rigid_bodies=config.rigid_bodies, fill_uncovered=config.fill_uncovered)
-
-    model = load_checkpoint_model(path, map_location=config.device)  # a run folder or a model folder
+        raise ValueError(f"--model must be 'simulator', 'random', a run folder of pcflow train or a model folder; "
+                         f"{name!r} is none of these")
+    model = load_model(path, map_location=config.device)  # a world model, or stage 1 trained alone
     if model.config.action_dim != env.action_dim:
         raise ValueError(f"{name!r} takes {model.config.action_dim}-D actions but task {config.task!r} "
                          f"has {env.action_dim}-D actions")
+    if isinstance(model, FlowBackbone):
+        if cost != "flow":
+            raise ValueError(f"{name!r} is a flow backbone (stage 1 alone): it plans with --cost flow only")
+        return FlowAdvection(model, batch_size=config.batch_size, name=f"{model.config.name} stage 1",
+                             rigid_bodies=config.rigid_bodies, fill_uncovered=config.fill_uncovered)
     if cost == "flow":
         if model.backbone is None:
             raise ValueError(f"the flow cost advects points by stage 1's flow; the {model.variant} world model "

@@ -138,6 +138,7 @@ def record_episode(env: MujocoTaskEnv, frames: list[SimFrame], states: list[np.n
             "config": dataclasses.asdict(env.config),
             "image_size": int(frames[0].rgb.shape[0]),
             "body_names": list(env.body_names),
+            "effector_bodies": list(env.effector_bodies),
             "camera": env.config.camera,
             "goal": env.goal().tolist(),
             "success": env.success(),

@@ -102,6 +102,13 @@ class MujocoTaskEnv:
         self._bind()
         self.reset(0)
 
+    @property
+    def effector_bodies(self) -> list[str]:
+        """The bodies that move with the actions (names in :attr:`body_names`): the mocap effector here;
+        recorded in each episode's metadata, so metrics and training tell the effector from the objects
+        (:mod:`pcflow.data.bodies`)."""
+        return [self.effector_body]
+
     # ------------------------------------------------------------ to override
     action_dim: int
     effector_low: np.ndarray

@@ -305,6 +305,8 @@ class RobosuiteEnv(MujocoTaskEnv):
         self.body_names = [mj.mj_id2name(self.model, mj.mjtObj.mjOBJ_BODY, i) or f"body{i}"
                            for i in range(self.model.nbody)]
         self.effector_body = self.body_names[int(self.model.site_bodyid[self._eef_site])]
+        # the whole arm moves with the actions, not the eef's body alone (the mount stands still either way)
+        self._arm_bodies = [name for name in self.body_names if name.startswith(("robot0_", "gripper0_", "mount0_"))]
         # robosuite's table scenes keep their table top's centre here; the others get the usual table
         table = getattr(self.suite_env, "table_offset", np.array([0.0, 0.0, 0.8]))
         self.table_top = np.asarray(table, dtype=np.float64)
@@ -366,6 +368,11 @@ class RobosuiteEnv(MujocoTaskEnv):
 
     def _randomize(self, rng: np.random.Generator) -> None:
         """What a task adds to robosuite's randomisation (colours, goals); nothing by default."""
+
+    @property
+    def effector_bodies(self) -> list[str]:
+        """Every body of the robot (arm links, gripper, mount): what the actions move."""
+        return list(self._arm_bodies)
 
     def effector_position(self) -> np.ndarray:
         """``(4,)`` the gripper's end-effector site position (world, metres) and its grip command memory in [-1, 1]."""

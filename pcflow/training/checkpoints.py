@@ -3,9 +3,10 @@
 A run folder holds ``model/`` (the final ``save_pretrained`` folder) and
 ``checkpoints/step_*/`` (each with ``model/``, ``trainer_state.json`` and
 ``trainer_state.safetensors``; ``checkpoints/latest`` names the newest).
-:func:`load_checkpoint_model` takes any of: a run folder, a checkpoint
-folder, a ``save_pretrained`` folder. Training (``pcflow.training.trainer``), evaluation,
-planning and the viewer all find models through it.
+:func:`model_folder` finds the model in any of: a run folder, a checkpoint
+folder, a ``save_pretrained`` folder; :func:`load_model` loads what it holds (a world model, or
+stage 1 trained alone), :func:`load_checkpoint_model` a world model. Training
+(``pcflow.training.trainer``), evaluation, planning and the viewer all find models through them.
 """
 
 from __future__ import annotations
@@ -15,10 +16,10 @@ from pathlib import Path
 import torch
 
 from pcflow.errors import CheckpointError
-from pcflow.io import PRETRAINED_CONFIG, PRETRAINED_WEIGHTS
+from pcflow.io import PRETRAINED_CONFIG, PRETRAINED_WEIGHTS, pretrained_format
 
 __all__ = ["CHECKPOINTS", "CHECKPOINT_FILES", "LATEST", "MODEL_DIR", "STATE_JSON", "STATE_TENSORS", "latest_checkpoint",
-           "load_checkpoint_model"]
+           "load_checkpoint_model", "load_model", "model_folder"]
 
 CHECKPOINTS = "checkpoints"
 LATEST = "latest"
@@ -57,15 +58,10 @@ def latest_checkpoint(out: Path) -> Path | None:
     return complete[-1] if complete else None
 
 
-def load_checkpoint_model(path: str | Path, map_location: str | torch.device = "cpu"):
-    """A :class:`~pcflow.models.WorldModel` from a run folder (its final ``model/`` or latest checkpoint),
-    a checkpoint folder, or a ``save_pretrained`` folder.
-
-    A damaged checkpoint raises :class:`~pcflow.errors.CheckpointError` naming the file; a folder without
-    a model ``FileNotFoundError``.
-    """
-    from pcflow.models.world_model import WorldModel
-
+def model_folder(path: str | Path) -> Path:
+    """The ``save_pretrained`` folder a run folder (its final ``model/``, else its latest checkpoint's),
+    a checkpoint folder or a model folder holds. A file raises :class:`~pcflow.errors.CheckpointError`,
+    a folder without a model ``FileNotFoundError``."""
     path = Path(path)
     if path.is_file():
         raise CheckpointError(f"--ckpt {path} is a file: pass the run folder of pcflow train (or its model/ folder)",
@@ -73,6 +69,30 @@ def load_checkpoint_model(path: str | Path, map_location: str | torch.device = "
     latest = latest_checkpoint(path)
     for candidate in (path / MODEL_DIR, path, None if latest is None else latest / MODEL_DIR):
         if candidate is not None and (candidate / PRETRAINED_WEIGHTS).is_file():
-            return WorldModel.from_pretrained(candidate, map_location)
-    raise FileNotFoundError(f"{str(path)!r} holds no world model: expected a run folder (model/ or checkpoints/), "
-                            "a checkpoint folder or a save_pretrained folder")
+            return candidate
+    raise FileNotFoundError(f"{str(path)!r} holds no model: expected a run folder of pcflow train (model/ or "
+                            "checkpoints/), a checkpoint folder or a save_pretrained folder")
+
+
+def load_checkpoint_model(path: str | Path, map_location: str | torch.device = "cpu"):
+    """A :class:`~pcflow.models.WorldModel` from a run folder (its final ``model/`` or latest checkpoint),
+    a checkpoint folder, or a ``save_pretrained`` folder (:func:`model_folder`).
+
+    A damaged checkpoint raises :class:`~pcflow.errors.CheckpointError` naming the file; a folder without
+    a model ``FileNotFoundError``.
+    """
+    from pcflow.models.world_model import WorldModel
+
+    return WorldModel.from_pretrained(model_folder(path), map_location)
+
+
+def load_model(path: str | Path, map_location: str | torch.device = "cpu"):
+    """What a run of ``pcflow train`` made, from any folder :func:`model_folder` takes: a
+    :class:`~pcflow.models.WorldModel`, or a :class:`~backbones.FlowBackbone` for stage 1 trained alone
+    (``--stage1-only``), by the format its ``config.json`` records."""
+    from backbones import BACKBONE_FORMAT, load_backbone
+
+    folder = model_folder(path)
+    if pretrained_format(folder) == BACKBONE_FORMAT:
+        return load_backbone(folder, map_location)
+    return load_checkpoint_model(folder, map_location)

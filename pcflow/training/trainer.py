@@ -46,7 +46,7 @@ from torch.utils.data import DataLoader, Sampler
 from backbones import FLOW_LOSSES
 from pcflow._checks import check_int
 from pcflow.data.actions import action_bounds
-from pcflow.data.augment import Mirror
+from pcflow.data.augment import Mirror, MovingCrops
 from pcflow.data.batch import TransitionBatch
 from pcflow.data.datasets import TransitionDataset, WindowBatch, WindowDataset, open_source
 from pcflow.errors import CheckpointError, OutputFolderError, PcflowError, file_message
@@ -63,6 +63,7 @@ from pcflow.training.checkpoints import (
     STATE_TENSORS,
     latest_checkpoint,
 )
+from pcflow.training.recipe import RecipeName, recipe
 
 __all__ = ["TrainConfig", "StepBatchSampler", "TrainResult", "train", "micro_batch_seed"]
 
@@ -83,25 +84,34 @@ _PATH_OPTIONS = ("data", "pretrained_path")
 class TrainConfig:
     """Options of :func:`train` (``pcflow train --help``).
 
+    Options marked *(recipe)* default to None, which :attr:`recipe` fills in (the value for stage 1
+    alone or for the world model: :mod:`pcflow.training.recipe`); giving one sets it.
+
     Attributes:
         data: an episode store or a paper-format folder (its train split is used).
         out: run folder: ``log.csv``, ``config.json``, ``checkpoints/``, ``model/`` (final weights).
-        preset: world-model variant (a name in :data:`pcflow.models.variants.VARIANTS`).
+        recipe: where the options left unset come from: ``pcflow`` (what measured best here) or ``paper``
+            (the FlowDreamer paper's set-up).
+        stage1_only: train the preset's stage 1 alone on flow (its ``model/`` is a backbone folder, for
+            ``pcflow plan --model OUT --cost flow`` and ``pcflow eval``) instead of the world model.
+        preset: world-model variant (a name in :data:`pcflow.models.variants.VARIANTS`); with
+            ``stage1_only``, whose stage 1 (``flowdreamer``: the 2-D U-Net, ``minknet``: MinkUNet34B).
         size: model size (``tiny`` for tests, ``small`` the CPU default, ``sd21`` with ``pretrained_path``).
         pretrained_path: a local Stable Diffusion 2.1 diffusers folder (``size=sd21``).
-        steps: optimiser steps (the paper: 60k).
-        batch_size: samples per process per step (the paper: 16 per GPU).
+        steps: optimiser steps *(recipe)*; the paper: 60k.
+        batch_size: samples per process per step *(recipe)*; the paper: 16 per GPU.
         grad_accum: micro-batches per process per step (``batch_size`` must divide by it).
-        lr: AdamW learning rate (the paper: 1e-4 constant).
+        lr: AdamW learning rate *(recipe)*; the paper: 1e-4.
         weight_decay: AdamW weight decay.
-        warmup_steps: linear warm-up steps (0: none, as the paper).
-        lr_decay: the rate after the warm-up: ``constant`` (the paper) or ``cosine`` (to 0 at ``steps``).
+        warmup_steps: linear warm-up steps *(recipe)*; the paper: none.
+        lr_decay: the rate after the warm-up: ``constant`` (the paper) or ``cosine`` (to 0 at ``steps``)
+            *(recipe)*.
         grad_clip_norm: global gradient-norm clip (0: none).
         alpha: weight of the flow loss in ``L_diff + alpha L_flow``.
-        flow_loss: stage 1's loss: ``balanced`` (the squared error of moving and static
+        flow_loss: stage 1's loss *(recipe)*: ``balanced`` (the squared error of moving and static
             points averaged separately; leaves the zero-flow plateau much sooner),
             ``balanced_epe`` (the same with the end-point error) or ``mse`` (the paper).
-        action_normalization: how actions are mapped to ``[-1, 1]`` inside the model:
+        action_normalization: how actions are mapped to ``[-1, 1]`` inside the model *(recipe)*:
             ``bounds`` (the task's bounds recorded in the data, else the training
             actions' min/max), ``data`` (training min/max) or ``none`` (raw, the
             official code). The bounds are saved with the model.
@@ -118,31 +128,45 @@ class TrainConfig:
         stage1_rgb: stage 1 reads the frame's colours (the paper). ``--no-stage1-rgb`` predicts flow from
             depth and the action alone, so stage 2's predicted RGB cannot mislead it in a rollout (on push
             it is still the worse world model: docs/results.md, "Stage 1 in a rollout").
-        stage1_xyz: the 2-D U-Net also reads the camera-frame xyz point map (MinkUNet34B always does:
-            there it changes nothing).
+        stage1_xyz: the 2-D U-Net also reads the camera-frame xyz point map *(recipe)* (MinkUNet34B
+            always does: there it changes nothing).
         stage1_rgb_noise: colour-noise augmentation of stage 1's input in training (the largest noise
             standard deviation, RGB in [0, 1]; 0: off, the paper), so that it does not need colours as
             clean as the true frames' (``BackboneConfig.rgb_noise_max``; ignored with ``--no-stage1-rgb``).
-        stage1_previous_flow: stage 1 also reads the previous step's flow on frame t's pixels
+        stage1_previous_flow: stage 1 also reads the previous step's flow on frame t's pixels *(recipe)*
             (``BackboneConfig.use_previous_flow``: the ground truth in training, its own carried flow in a
             rollout), for bodies that keep moving after a push (the drawer). Off: the paper.
-        stage1_unroll: ``K`` > 1 trains a jointly trained stage 1 on its own rollouts too: each batch is
-            of ``K``-step windows, a step ``k < K`` is drawn, and stage 1's loss is the mean of its loss on
+        stage1_unroll: ``K`` > 1 also trains stage 1 on its own rollouts *(recipe)*: each batch is of
+            ``K``-step windows, a step ``k < K`` is drawn, and stage 1's loss is the mean of its loss on
             true frame ``k`` and on its own ``k``-step rollout (``WorldModel.training_step``). 1: teacher
-            forcing only (the paper). The saved model then rolls out the way it was trained for, with
+            forcing only (the paper). A world model saved so rolls out the way it was trained for, with
             ``carry_stage1_colors`` on (``pcflow eval --carry-stage1-colors False`` turns it off).
         mirror: mirror each training item with probability 1/2 in the symmetry plane of the task that
             collected ``data`` (recorded in its episodes: ``Mirror.from_metadata``; push: ``x -> -x``, the action
-            ``(-dx, dy)``), for both stages (:mod:`pcflow.data.augment`). Off: the paper. Refused for data
-            of a task without a symmetry.
-        seed: model initialisation, data order, diffusion noise and which items are mirrored.
+            ``(-dx, dy)``), for both stages (:mod:`pcflow.data.augment`) *(recipe: where the data
+            records a symmetry)*. Off: the paper. ``--mirror`` is refused for data without a symmetry.
+        mirror_average: stage 1 predicts the mean of its flow on the frame and, reflected back, on the
+            frame's mirror image in eval mode (``BackboneConfig.mirror_normal``: exactly equivariant, two
+            passes; training runs one), saved with the model *(recipe: where the data records a
+            symmetry)*. Off: the paper.
+        object_oversample: draw the training items in which an object (a body other than the effector,
+            :mod:`pcflow.data.bodies`) moves this many times as often as the others, with replacement
+            (1: each item once per epoch) *(recipe)*. Data without recorded body poses, or in which no
+            object moves, is drawn uniformly.
+        crop_size: train stage 1 alone on square crops of this side around moving pixels
+            (:class:`~pcflow.data.augment.MovingCrops`; 0: whole frames) except for the last
+            ``whole_frame_steps``, on whole frames (GroupNorm calibrated on crops alone is off on whole
+            frames) *(recipe)*. With ``stage1_only`` and ``stage1_unroll`` 1 only.
+        whole_frame_steps: with ``crop_size``, the steps on whole frames at the end *(recipe)*.
+        seed: model initialisation, data order, diffusion noise, crops and which items are mirrored.
         precision: ``auto`` = bf16 autocast on CUDA, fp32 elsewhere.
         device: ``auto`` = the local CUDA device of the rank if there is one, else CPU.
         threads: CPU threads of torch's intra-op pool (0: torch's default). On a busy or shared
             CPU, 1 thread per process avoids oversubscription (measured here: 10x faster).
         num_workers: data-loader worker processes.
         cache_data: keep the training samples in memory once read (:class:`~pcflow.data.datasets.WindowDataset`'s
-            ``cache``; about 220 KB per 64x64 transition, per worker process), so later epochs read no files.
+            ``cache``; about 220 KB per 64x64 transition, per worker process), so later epochs read no files
+            (halves a 64x64 stage-1 step here). None: when the train split takes under 2 GiB so.
         log_every: steps between log rows.
         checkpoint_every: steps between checkpoints (the last step is always saved).
         keep_checkpoints: how many recent checkpoints to keep.
@@ -158,37 +182,43 @@ class TrainConfig:
 
     data: Path = Path("data/push")
     out: Path = Path("runs/flowdreamer")
+    recipe: RecipeName = "pcflow"
+    stage1_only: bool = False
     preset: VariantName = "flowdreamer"
     size: Literal["tiny", "small", "sd21"] = "small"
     pretrained_path: Path | None = None
-    steps: int = 1000
-    batch_size: int = 8
+    steps: int | None = None
+    batch_size: int | None = None
     grad_accum: int = 1
-    lr: float = 1e-4
+    lr: float | None = None
     weight_decay: float = 1e-2
-    warmup_steps: int = 0
-    lr_decay: Literal["constant", "cosine"] = "constant"
+    warmup_steps: int | None = None
+    lr_decay: Literal["constant", "cosine"] | None = None
     grad_clip_norm: float = 1.0
     alpha: float = 1.0
-    flow_loss: Literal["balanced", "balanced_epe", "mse"] = "balanced"
-    action_normalization: Literal["bounds", "data", "none"] = "bounds"
+    flow_loss: Literal["balanced", "balanced_epe", "mse"] | None = None
+    action_normalization: Literal["bounds", "data", "none"] | None = None
     action_history: int = 0
     context_noise_max: float = 0.0
     context_noise_sample: float = 0.0
     warped_context: bool = False
     stage1_steps: int = 0
     stage1_rgb: bool = True
-    stage1_xyz: bool = False
+    stage1_xyz: bool | None = None
     stage1_rgb_noise: float = 0.0
-    stage1_previous_flow: bool = False
-    stage1_unroll: int = 1
-    mirror: bool = False
+    stage1_previous_flow: bool | None = None
+    stage1_unroll: int | None = None
+    mirror: bool | None = None
+    mirror_average: bool | None = None
+    object_oversample: float | None = None
+    crop_size: int | None = None
+    whole_frame_steps: int | None = None
     seed: int = 0
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     device: str = "auto"
     threads: int = 0
     num_workers: int = 0
-    cache_data: bool = False
+    cache_data: bool | None = None
     log_every: int = 10
     checkpoint_every: int = 100
     keep_checkpoints: int = 2
@@ -200,17 +230,49 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         self.data, self.out = Path(self.data), Path(self.out)
+        variant = get_variant(self.preset)
+        defaults, off = recipe(self.recipe, self.stage1_only), recipe("paper", self.stage1_only)
+        # a recipe's stage-1 options where the variant has no stage 1 for them: off, as the paper's
+        usable = {"stage1_unroll": self.stage1_only or variant.joint, "stage1_xyz": variant.has_backbone,
+                  "stage1_previous_flow": variant.has_backbone, "mirror_average": variant.has_backbone}
+        unset = {option.name for option in dataclasses.fields(defaults) if getattr(self, option.name) is None}
+        for name in unset:
+            value = getattr(defaults if usable.get(name, True) else off, name)
+            # mirror / mirror_average on stay None: "where the data records a symmetry"
+            setattr(self, name, None if name in ("mirror", "mirror_average") and value else value)
+        # a recipe's warm-up and whole-frame steps are spans of its own budget: a shorter run keeps them in scale
+        for name, share in (("warmup_steps", 5), ("whole_frame_steps", 4)):
+            if name in unset and isinstance(self.steps, int):
+                setattr(self, name, min(getattr(self, name), self.steps // share))
+        if self.stage1_only and not variant.has_backbone:
+            raise ValueError(f"stage1_only trains a world model's stage 1 alone; the {self.preset} preset has none: "
+                             "pass --preset flowdreamer (the 2-D U-Net) or minknet (MinkUNet34B)")
+        self.crop_size = check_int("crop_size", self.crop_size, minimum=0)
+        self.whole_frame_steps = check_int("whole_frame_steps", self.whole_frame_steps, minimum=0)
+        if self.crop_size and not self.stage1_only:
+            raise ValueError("crop_size trains stage 1 alone on crops (stage 2's latent of a crop would be a few "
+                             "pixels): pass --crop-size 0 for a world model, or --stage1-only")
+        if self.crop_size and self.stage1_unroll > 1:
+            raise ValueError("crop_size crops single transitions, stage1_unroll trains on windows: pass "
+                             "--crop-size 0 with --stage1-unroll > 1")
+        if self.crop_size and self.whole_frame_steps > self.steps:
+            raise ValueError(f"whole_frame_steps ({self.whole_frame_steps}) must be <= steps ({self.steps}): "
+                             "pass a smaller --whole-frame-steps, or --crop-size 0 to train on whole frames only")
+        if not (self.object_oversample > 0 and math.isfinite(self.object_oversample)):
+            raise ValueError(f"object_oversample must be a finite number > 0, got {self.object_oversample!r}")
+        if self.mirror_average and not variant.has_backbone:
+            raise ValueError(f"mirror_average averages stage 1's flow; the {self.preset} preset has none: leave it off")
         for name in ("steps", "batch_size", "grad_accum", "log_every", "checkpoint_every", "keep_checkpoints"):
             setattr(self, name, check_int(name, getattr(self, name)))
         self.action_history = check_int("action_history", self.action_history, minimum=0)
         self.stage1_unroll = check_int("stage1_unroll", self.stage1_unroll)
-        if self.stage1_unroll > 1 and not get_variant(self.preset).joint:
+        if self.stage1_unroll > 1 and not (self.stage1_only or variant.joint):
             raise ValueError(f"stage1_unroll trains a jointly trained stage 1 on its own rollouts; the {self.preset} "
                              "preset has none: leave it 1")
-        if self.stage1_previous_flow and not get_variant(self.preset).has_backbone:
+        if self.stage1_previous_flow and not variant.has_backbone:
             raise ValueError(f"stage1_previous_flow is an input of stage 1; the {self.preset} preset has none: "
                              "leave it off")
-        if self.warped_context and not get_variant(self.preset).uses_flow:
+        if self.warped_context and not variant.uses_flow:
             raise ValueError(f"warped_context warps frame t by the flow; the {self.preset} preset has no flow: "
                              "leave it off")
         if self.batch_size % self.grad_accum:
@@ -267,12 +329,17 @@ class StepBatchSampler(Sampler[list[int]]):
     seeded with ``(seed, e)``; step ``s`` takes global batch ``s mod
     batches_per_epoch`` of epoch ``s // batches_per_epoch`` (the tail that does
     not fill a global batch is dropped), and rank ``r`` its slice ``r * B ...
-    (r + 1) * B``. Resuming at step ``s`` continues exactly where the run was.
+    (r + 1) * B``. Resuming at step ``s`` continues exactly where the run was. With ``weights``
+    ``(n,)``, an epoch is ``n`` draws with replacement, item ``i`` drawn with probability proportional
+    to ``weights[i]`` (``object_oversample``), from the same generator.
     """
 
     def __init__(self, n: int, batch_size: int, seed: int, start_step: int, end_step: int, rank: int = 0,
-                 world_size: int = 1) -> None:
+                 world_size: int = 1, weights: torch.Tensor | None = None) -> None:
         self.n, self.batch_size, self.seed = n, batch_size, seed
+        if weights is not None and (weights.shape != (n,) or not bool((weights >= 0).all()) or not weights.sum() > 0):
+            raise ValueError(f"weights must be ({n},) non-negative numbers with a positive sum")
+        self.weights = None if weights is None else weights.double()
         self.start_step, self.end_step, self.rank, self.world_size = start_step, end_step, rank, world_size
         self.global_batch = batch_size * world_size
         if n < self.global_batch:
@@ -286,7 +353,10 @@ class StepBatchSampler(Sampler[list[int]]):
     def indices(self, step: int) -> list[int]:
         epoch, k = divmod(step, self.batches_per_epoch)
         generator = torch.Generator().manual_seed(self.seed * 7919 + epoch)
-        order = torch.randperm(self.n, generator=generator)
+        if self.weights is None:
+            order = torch.randperm(self.n, generator=generator)
+        else:  # an epoch of n draws with replacement, item i with probability weights[i] / sum
+            order = torch.multinomial(self.weights, self.n, replacement=True, generator=generator)
         begin = k * self.global_batch + self.rank * self.batch_size
         return order[begin:begin + self.batch_size].tolist()
 
@@ -386,7 +456,8 @@ def _save_checkpoint(out: Path, step: int, model, optimizer, scheduler, config: 
 
 
 #: Options that may change between an interrupted run and its resumption.
-_RESUME_MAY_CHANGE = {"out", "steps", "max_steps_this_run", "time_budget_s", "progress", "tensorboard", "threads", "num_workers",
+_RESUME_MAY_CHANGE = {"out", "recipe",
+                      "steps", "max_steps_this_run", "time_budget_s", "progress", "tensorboard", "threads", "num_workers",
                       "cache_data", "log_every", "checkpoint_every", "keep_checkpoints", "resume", "device"}
 
 #: Options a finished run may be asked for with other values and still be the run that was asked for
@@ -398,7 +469,8 @@ _OPTIONS_BEFORE_THEY_EXISTED = {"flow_loss": "mse", "action_normalization": "non
                                 "context_noise_sample": 0.0, "lr_decay": "constant", "action_history": 0,
                                 "stage1_rgb": True, "stage1_xyz": False, "stage1_rgb_noise": 0.0,
                                 "stage1_unroll": 1, "warped_context": False, "stage1_previous_flow": False,
-                                "mirror": False}
+                                "mirror": False, "stage1_only": False, "mirror_average": False,
+                                "object_oversample": 1.0, "crop_size": 0, "whole_frame_steps": 0}
 
 
 def config_changes(recorded: dict, current: dict, ignore: set[str] = frozenset()) -> str:
@@ -430,9 +502,7 @@ def model_changes(model_dir: Path, config: TrainConfig) -> str:
     """How the world model saved in ``model_dir`` (a run's ``model/`` or a checkpoint's) differs from the one
     ``config`` builds with this version of pcflow ("" when it does not): a changed default changes a run as
     much as a changed option does."""
-    from pcflow.models import WorldModel
-
-    saved = WorldModel.from_pretrained(model_dir)
+    saved = _model_class(config).from_pretrained(model_dir)
     with torch.random.fork_rng(devices=[]):  # building seeds the initial weights: leave the caller's stream alone
         model = _build_model(config, open_source(config.data), saved.config.action_dim)
     return config_changes(saved.architecture(), model.architecture())
@@ -448,15 +518,14 @@ def _check_resumable(saved: dict, config, checkpoint: Path) -> None:
 
 
 def _load_checkpoint(path: Path, model, optimizer, scheduler) -> int:
-    """Restore weights, optimiser, scheduler and RNG states from ``path``; returns its step.
+    """Restore weights, optimiser, scheduler and RNG states from ``path`` into ``model`` (a world model or
+    stage 1 alone, as the run trains); returns its step.
 
     A damaged or foreign file raises :class:`~pcflow.errors.CheckpointError` naming it.
     """
-    from pcflow.models import WorldModel
-
     document = read_json(path / STATE_JSON, _CHECKPOINT_FIX, keys=("step", "optimizer", "scheduler", "rng"),
                          error=CheckpointError)
-    saved = WorldModel.from_pretrained(path / MODEL_DIR)
+    saved = type(model).from_pretrained(path / MODEL_DIR)
     bounds = (saved.config.action_low, saved.config.action_high)
     if bounds != (model.config.action_low, model.config.action_high):
         raise CheckpointError(file_message(
@@ -466,7 +535,7 @@ def _load_checkpoint(path: Path, model, optimizer, scheduler) -> int:
     details = config_changes(saved.architecture(), model.architecture())
     if details:
         raise CheckpointError(file_message(
-            path / MODEL_DIR, f"holds another world model than this version of pcflow builds from the run's options "
+            path / MODEL_DIR, f"holds another model than this version of pcflow builds from the run's options "
             f"({details})", "finish the run with the pcflow version that started it, or start a new --out"),
             path / MODEL_DIR)
     model.load_weights(saved.state_dict(), source=str(path / MODEL_DIR))
@@ -589,7 +658,9 @@ class _Logger:
 
 # ------------------------------------------------------------------ the job
 def _build_model(config: TrainConfig, source, action_dim: int):
-    from pcflow.models import WorldModel, world_model_config
+    """The model ``config`` trains, freshly initialised from ``config.seed``: a :class:`~pcflow.models.WorldModel`,
+    or with ``stage1_only`` its stage 1 alone (:class:`~pcflow.models.Stage1Model`)."""
+    from pcflow.models import Stage1Model, WorldModel, world_model_config
 
     low, high = action_bounds(source, "train", config.action_normalization)
     wm_config = world_model_config(config.preset, size=config.size, action_dim=action_dim,
@@ -605,25 +676,56 @@ def _build_model(config: TrainConfig, source, action_dim: int):
                                           use_previous_flow=config.stage1_previous_flow)
         if wm_config.backbone == "unet2d":
             wm_config.backbone_options["use_xyz"] = config.stage1_xyz
+        averaged = _mirrors(config, source)[1]
+        if averaged is not None:
+            wm_config.backbone_options.update(mirror_normal=averaged.world_normal,
+                                              mirror_action_signs=averaged.action_signs)
         # the model rolls out the way its stage 1 was trained to
         wm_config.carry_stage1_colors = config.stage1_unroll > 1
     torch.manual_seed(config.seed)  # identical initial weights on every rank and every fresh run
-    return WorldModel(wm_config)
+    return Stage1Model(wm_config.build_backbone()) if config.stage1_only else WorldModel(wm_config)
 
 
-def _data_mirror(config: TrainConfig, source) -> Mirror:
-    """The symmetry of the task that collected ``config.data`` (``--mirror``), or a clear refusal."""
+def _model_class(config: TrainConfig):
+    """The class of the model a run of ``config`` saves (its ``from_pretrained`` reads the run's folders)."""
+    from pcflow.models import Stage1Model, WorldModel
+
+    return Stage1Model if config.stage1_only else WorldModel
+
+
+def _mirrors(config: TrainConfig, source) -> tuple[Mirror | None, Mirror | None]:
+    """The reflections of ``(mirror, mirror_average)``: the symmetry the data's task records where an
+    option is on, or None where it is off, or left to the recipe (None) and the data records none.
+    ``--mirror`` / ``--mirror-average`` given for data without a symmetry are refused."""
+    if config.mirror is False and config.mirror_average is False:
+        return None, None
     metadata = source.metadata("train", source.episode_ids("train")[0])
-    mirror = Mirror.from_metadata(metadata)
-    if mirror is None:
-        raise PcflowError(f"--mirror: {config.data} records no mirror symmetry (task {metadata.get('task')!r}; push "
-                          "has one, and stores collected before 2026-12-22 do not record it: collect again, the "
-                          "episodes are the same): drop --mirror", config.data)
-    return mirror
+    symmetry = Mirror.from_metadata(metadata)
+    for option in ("mirror", "mirror_average"):
+        if getattr(config, option) and symmetry is None:
+            raise PcflowError(f"--{option.replace('_', '-')}: {config.data} records no mirror symmetry (task "
+                              f"{metadata.get('task')!r}; push has one, and stores collected before 2026-12-22 do "
+                              "not record it: collect again, the episodes are the same): drop the option",
+                              config.data)
+    return tuple(symmetry if getattr(config, option) is not False else None for option in ("mirror", "mirror_average"))
 
 
-#: offset of the mirror draws' seeds from the diffusion noise's (:func:`micro_batch_seed`)
-_MIRROR_STREAM = 1 << 20
+def _sample_weights(config: TrainConfig, dataset) -> torch.Tensor | None:
+    """``(N,)`` the training items' draw weights for ``object_oversample`` (None: uniform, also where the
+    data records no body poses or no object moves)."""
+    if config.object_oversample == 1.0:
+        return None
+    try:
+        moving = torch.from_numpy(dataset.moves_objects())
+    except ValueError:  # no recorded body poses (a paper-format set, a recording): nothing to tell objects by
+        return None
+    if not bool(moving.any()):
+        return None
+    return torch.where(moving, config.object_oversample, 1.0).double()
+
+
+#: offsets of the mirror and crop draws' seeds from the diffusion noise's (:func:`micro_batch_seed`)
+_MIRROR_STREAM, _CROP_STREAM = 1 << 20, 1 << 21
 
 
 def _stage1(model, dataset, config: TrainConfig, device: torch.device, rank: int, world_size: int,
@@ -670,8 +772,7 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
                           "paper-format folder", config.data)
     checkpoint = _check_resume_state(out, config)
     source = open_source(config.data)
-    loads = {"action_history": config.action_history, "previous_flow": config.stage1_previous_flow,
-             "cache": config.cache_data}
+    loads = {"action_history": config.action_history, "previous_flow": config.stage1_previous_flow}
     dataset = TransitionDataset(source, "train", **loads)
     if config.stage1_unroll > 1:
         dataset = WindowDataset(source, "train", length=config.stage1_unroll, stride=1, **loads)
@@ -682,13 +783,16 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
         raise PcflowError(f"--data {config.data} has no training transitions ({len(source.episode_ids('train'))} "
                           "train episodes): collect more episodes, or give the train split a share "
                           "(pcflow collect --split-fractions)", config.data)
-    mirror = _data_mirror(config, source) if config.mirror else None
+    if config.cache_data or (config.cache_data is None and _fits_in_memory(dataset)):
+        dataset.enable_cache()
+    mirror = _mirrors(config, source)[0]
     action_dim = int(dataset[0].actions.shape[-1])
     model = _build_model(config, source, action_dim).to(device)
     train_ids = source.episode_ids("train")
-    if model.spec.uses_flow and all(source.metadata("train", e).get("flow_source") == "none" for e in train_ids):
+    learns_from_flow = config.stage1_only or model.spec.uses_flow
+    if learns_from_flow and all(source.metadata("train", e).get("flow_source") == "none" for e in train_ids):
         raise PcflowError(f"--data {config.data} holds no scene flow (converted without it: flow_source 'none'), "
-                          f"and the {model.variant} world model learns from flow: convert the recording with "
+                          f"and the {model.variant} model learns from flow: convert the recording with "
                           "pcflow convert --estimate-flow, or train --preset vanilla", config.data)
     parameters = model.trainable_parameters()
     optimizer = adamw(parameters, lr=config.lr, weight_decay=config.weight_decay)
@@ -699,7 +803,7 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(out / RUN_CONFIG, json.dumps(config.to_dict(), indent=2).encode())
-    if checkpoint is None and model.frozen_stage1:
+    if checkpoint is None and not config.stage1_only and model.frozen_stage1:
         _stage1(model, dataset, config, device, rank, world_size, mirror)
     end = config.steps if not config.max_steps_this_run else min(config.steps, start + config.max_steps_this_run)
 
@@ -707,13 +811,16 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
     if world_size > 1:
         step_module = nn.parallel.DistributedDataParallel(
             step_module, device_ids=[device.index] if device.type == "cuda" else None)
-    sampler = StepBatchSampler(len(dataset), config.batch_size, config.seed, start, end, rank, world_size)
+    sampler = StepBatchSampler(len(dataset), config.batch_size, config.seed, start, end, rank, world_size,
+                               weights=_sample_weights(config, dataset))
+    crops = MovingCrops(config.crop_size) if config.crop_size else None
     loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=dataset.collate, num_workers=config.num_workers,
                         pin_memory=device.type == "cuda")
     logger = _Logger(out, start, config.tensorboard) if rank == 0 else None
     micro = config.batch_size // config.grad_accum
     history: list[dict[str, float]] = []
-    bar = progress_bar(total=config.steps, initial=start, desc=f"train {config.preset}", unit="step",
+    bar = progress_bar(total=config.steps, initial=start, unit="step",
+                       desc=f"train {config.preset}{' stage 1' if config.stage1_only else ''}",
                        disable=rank != 0 or not config.progress)
     model.train()
     step, t0, timed_from = start, time.perf_counter(), None
@@ -725,6 +832,9 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
             if mirror is not None:  # drawn from (seed, step, rank), so a resumed run mirrors the same items
                 draws = torch.Generator().manual_seed(micro_batch_seed(config.seed, step, _MIRROR_STREAM + rank))
                 batch = mirror.apply(batch, mirror.draw(batch.batch_size, draws))
+            if crops is not None and step < config.steps - config.whole_frame_steps:
+                draws = torch.Generator().manual_seed(micro_batch_seed(config.seed, step, _CROP_STREAM + rank))
+                batch = crops.apply(batch, draws)
             optimizer.zero_grad(set_to_none=True)
             parts: list[dict[str, float]] = []
             for j in range(config.grad_accum):
@@ -771,6 +881,17 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
     return TrainResult(out=out, model_dir=model_dir, step=step, history=history,
                        samples_per_second=_rate(timed_from, step - start - 1, config.batch_size * world_size),
                        finished=step == config.steps)
+
+
+#: the most memory ``cache_data=None`` lets the train split take
+_CACHE_LIMIT_BYTES = 2 << 30
+
+
+def _fits_in_memory(dataset) -> bool:
+    """Whether ``dataset``'s items, held in memory, take under :data:`_CACHE_LIMIT_BYTES` (from its first)."""
+    item = dataset[0]
+    size = sum(value.nbytes for value in vars(item).values() if isinstance(value, np.ndarray))
+    return size * len(dataset) < _CACHE_LIMIT_BYTES
 
 
 def _mean_over_micro_batches(parts: list[dict[str, float]], world_size: int, device: torch.device) -> dict[str, float]:

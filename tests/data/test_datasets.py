@@ -183,7 +183,7 @@ def test_a_cached_dataset_gives_the_same_items_without_its_files(data, fmt, tmp_
             assert getattr(item, name).base is None, f"the cached {name} keeps a larger array alive"
 
 
-def test_moves_bodies_matches_the_recorded_poses(data):
+def test_moves_objects_matches_the_recorded_poses(data):
     root, episodes = data
     for length, threshold_m in ((1, 1e-3), (1, 0.011), (2, 0.011)):
         dataset = WindowDataset(root / "store", "train", length=length)
@@ -192,13 +192,12 @@ def test_moves_bodies_matches_the_recorded_poses(data):
             origins = episodes[episode_id].body_poses[start:start + length + 1, 1:, :3, 3]  # the objects
             expected.append(any(np.linalg.norm(origins[k + 1] - origins[k], axis=-1).max() > threshold_m
                                 for k in range(length)))
-        moving = dataset.moves_bodies(("object",), threshold_m)
+        moving = dataset.moves_objects(threshold_m)  # no effector: every body is an object, the table still
         assert moving.tolist() == expected and moving.any()
-        assert not dataset.moves_bodies(("table",), threshold_m).any()
         if (length, threshold_m) == (1, 0.011):
             assert not moving.all()  # the objects' steps straddle 11 mm
     with pytest.raises(ValueError, match="no recorded body poses"):
-        TransitionDataset(root / "paper", "train").moves_bodies(("object",))
+        TransitionDataset(root / "paper", "train").moves_objects()
 
 
 def test_open_source_errors(tmp_path):
