@@ -943,7 +943,7 @@ FILE_CASES = [
     ("resume-steps-below-the-checkpoint", lambda f, t: resume_with(f, t, lambda run: None, steps=1), PcflowError,
      "the checkpoint is at step 2, past --steps 1; pass --steps >= 2 to continue this run, or a new --out"),
     ("resume-changed-options", lambda f, t: resume_with(f, t, lambda run: None, lr=5e-4), V,
-     "(lr: 0.0001 -> 0.0005); use the original options or a new --out"),
+     "(lr: 0.001 -> 0.0005); use the original options or a new --out"),
     # --- pcflow train: --out and --data, before anything is written
     ("train-out-is-a-file", lambda f, t: train_into(f, t, a_file), O, "out is a file, not a folder: pass a folder path"),
     ("train-out-inside-a-file", lambda f, t: train(run_config(f.store, _write(t / "notes", "mine") / "run")), O,

@@ -252,7 +252,11 @@ def run_world_model_demo(config: DemoConfig) -> dict:
         "model_size": model_size, "windows": metrics["windows"], "copy_static_mm": config.copy_static_mm,
         "train_samples_per_second": {v: r.samples_per_second for v, r in trained.items()},
         "stage1_first_step": {k: metrics[k] for k in ("flow_epe_moving_first_step_cm", "zero_flow_epe_moving_first_step_cm",
-                                                     "flow_moving_ratio_first_step", "flow_epe_static_first_step_cm")},
+                                                     "flow_moving_ratio_first_step", "flow_epe_static_first_step_cm",
+                                                     "flow_moving_ratio_first_step_effector",
+                                                     "flow_moving_ratio_first_step_objects")},
+        "stage1_rollout": {k: metrics[k] for k in ("flow_moving_ratio", "flow_moving_ratio_effector",
+                                                  "flow_moving_ratio_objects")},
         "t+1": {"psnr_moving": {v: r["psnr_moving_per_step"][0] for v, r in results.items()} | {
                     "copy_frame": copy["psnr_moving_per_step"][0]},
                 "psnr": {v: r["psnr_per_step"][0] for v, r in results.items()} | {"copy_frame": copy["psnr_per_step"][0]}},
@@ -273,6 +277,10 @@ def run_world_model_demo(config: DemoConfig) -> dict:
     readme = _demo_readme(report, (out / "eval" / "metrics.md").read_text(), window, wall)
     atomic_write_bytes(out / "README.md", readme.encode())
     return report
+
+
+def _ratio(value: float | None) -> str:
+    return "–" if value is None else f"{value:.2f}x"
 
 
 def _demo_readme(report: dict, metrics_md: str, window: int, wall: float) -> str:
@@ -303,6 +311,13 @@ def _demo_readme(report: dict, metrics_md: str, window: int, wall: float) -> str
         f"(ratio **{ratio:.2f}**; 1.0 = nothing learnt). Static points: "
         f"{10 * stage1['flow_epe_static_first_step_cm']:.2f} mm.\n" if ratio is not None else
         "No moving point in the test windows.\n",
+        "Per body, as EPE / zero flow on the moving points, on the first steps and over the whole rollout (stage 1 "
+        "fed the world model's own frames):\n",
+        markdown_table(["", "first step", f"{window}-step rollout"],
+                       [[name, _ratio(stage1.get(f"flow_moving_ratio_first_step{key}")),
+                         _ratio(report["stage1_rollout"].get(f"flow_moving_ratio{key}"))]
+                        for key, name in (("", "all moving points"), ("_effector", "effector (the pusher)"),
+                                          ("_objects", "objects (the blocks)"))]),
         "## Next frames\n",
         "PSNR on the moving region (the pixels that change or move in each ground-truth step) and on the full "
         "frame, at t+1 and over the whole window:\n",
@@ -312,6 +327,7 @@ def _demo_readme(report: dict, metrics_md: str, window: int, wall: float) -> str
           if report["copy_static_mm"] is not None else []),
         "FlowDreamer's full table (`eval/metrics.md`):\n", metrics_md,
         "\nFiles:\n", *[f"- `{k}`: {v}" for k, v in report["files"].items()],
-        "\nA demo budget: the models are far from converged; docs/results.md has the ablation.\n",
+        "\nA demo budget, trained with pcflow's recipe (`pcflow train --recipe pcflow`): the models are far from "
+        "converged; docs/results.md has the ablation.\n",
     ]
     return "\n".join(lines)

@@ -42,7 +42,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from backbones import FlowBackbone
+from backbones import FlowBackbone, own_rollout
 from pcflow._checks import check_positive
 from pcflow.data.bodies import BODY_GROUPS, group_maps
 from pcflow.data.datasets import WindowDataset, open_source
@@ -409,8 +409,6 @@ def evaluate_stage1(config: EvalConfig, backbone, progress: bool = True) -> dict
     1 that reads the previous flow starts each window from the true one. Writes ``metrics.json`` and
     ``metrics.md``; ``progress``: show a progress bar.
     """
-    from backbones import own_rollout
-
     dataset = WindowDataset(open_source(config.data), config.split, length=config.window, stride=config.window,
                             action_history=backbone.config.action_history,
                             previous_flow=backbone.config.use_previous_flow)

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import torch
 
+from backbones import BACKBONE_FORMAT, load_backbone
 from pcflow.errors import CheckpointError
 from pcflow.io import PRETRAINED_CONFIG, PRETRAINED_WEIGHTS, pretrained_format
 
@@ -90,8 +91,6 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu"):
     """What a run of ``pcflow train`` made, from any folder :func:`model_folder` takes: a
     :class:`~pcflow.models.WorldModel`, or a :class:`~backbones.FlowBackbone` for stage 1 trained alone
     (``--stage1-only``), by the format its ``config.json`` records."""
-    from backbones import BACKBONE_FORMAT, load_backbone
-
     folder = model_folder(path)
     if pretrained_format(folder) == BACKBONE_FORMAT:
         return load_backbone(folder, map_location)

@@ -240,10 +240,13 @@ class TrainConfig:
             value = getattr(defaults if usable.get(name, True) else off, name)
             # mirror / mirror_average on stay None: "where the data records a symmetry"
             setattr(self, name, None if name in ("mirror", "mirror_average") and value else value)
-        # a recipe's warm-up and whole-frame steps are spans of its own budget: a shorter run keeps them in scale
-        for name, share in (("warmup_steps", 5), ("whole_frame_steps", 4)):
-            if name in unset and isinstance(self.steps, int):
-                setattr(self, name, min(getattr(self, name), self.steps // share))
+        # a recipe's warm-up and whole-frame steps are spans of its own budget: a run too short for them (a
+        # cosine decay must start after the warm-up) gets a fifth and a quarter of its steps instead
+        if isinstance(self.steps, int):
+            if "warmup_steps" in unset and self.lr_decay == "cosine" and self.warmup_steps >= self.steps:
+                self.warmup_steps = self.steps // 5
+            if "whole_frame_steps" in unset and self.whole_frame_steps > self.steps:
+                self.whole_frame_steps = self.steps // 4
         if self.stage1_only and not variant.has_backbone:
             raise ValueError(f"stage1_only trains a world model's stage 1 alone; the {self.preset} preset has none: "
                              "pass --preset flowdreamer (the 2-D U-Net) or minknet (MinkUNet34B)")
@@ -710,18 +713,23 @@ def _mirrors(config: TrainConfig, source) -> tuple[Mirror | None, Mirror | None]
     return tuple(symmetry if getattr(config, option) is not False else None for option in ("mirror", "mirror_average"))
 
 
-def _sample_weights(config: TrainConfig, dataset) -> torch.Tensor | None:
+def _sample_weights(config: TrainConfig, dataset, rank: int) -> torch.Tensor | None:
     """``(N,)`` the training items' draw weights for ``object_oversample`` (None: uniform, also where the
-    data records no body poses or no object moves)."""
+    data records no body poses or no object moves); rank 0 says which."""
     if config.object_oversample == 1.0:
         return None
     try:
         moving = torch.from_numpy(dataset.moves_objects())
-    except ValueError:  # no recorded body poses (a paper-format set, a recording): nothing to tell objects by
-        return None
-    if not bool(moving.any()):
-        return None
-    return torch.where(moving, config.object_oversample, 1.0).double()
+    except ValueError as error:  # no recorded body poses (a paper-format set, a recording): nothing to tell by
+        note, weights = f"object_oversample: {error}; drawing every item alike", None
+    else:
+        weights = torch.where(moving, config.object_oversample, 1.0).double() if bool(moving.any()) else None
+        note = (f"an object moves in {int(moving.sum())} of {len(moving)} training items: drawn "
+                f"{config.object_oversample:g}x as often" if weights is not None else
+                "no object moves in the training items: drawing every item alike")
+    if rank == 0 and config.progress:
+        print(note, flush=True)
+    return weights
 
 
 #: offsets of the mirror and crop draws' seeds from the diffusion noise's (:func:`micro_batch_seed`)
@@ -770,30 +778,40 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
     if not config.data.exists():
         raise PcflowError(f"--data {config.data} does not exist: pass an episode store (pcflow collect --out) or a "
                           "paper-format folder", config.data)
-    checkpoint = _check_resume_state(out, config)
     source = open_source(config.data)
+    train_ids = source.episode_ids("train")
+    learns_from_flow = config.stage1_only or get_variant(config.preset).uses_flow
+    if learns_from_flow and train_ids and all(source.metadata("train", e).get("flow_source") == "none"
+                                              for e in train_ids):
+        raise PcflowError(f"--data {config.data} holds no scene flow (converted without it: flow_source 'none'), "
+                          f"and the {config.preset} model learns from flow: convert the recording with "
+                          "pcflow convert --estimate-flow, or train --preset vanilla", config.data)
     loads = {"action_history": config.action_history, "previous_flow": config.stage1_previous_flow}
     dataset = TransitionDataset(source, "train", **loads)
     if config.stage1_unroll > 1:
         dataset = WindowDataset(source, "train", length=config.stage1_unroll, stride=1, **loads)
-    if len(dataset) == 0 and config.stage1_unroll > 1 and len(source.episode_ids("train")):
+    if len(dataset) == 0 and config.stage1_unroll > 1 and train_ids:
+        longest = max(source.num_steps("train", e) for e in train_ids)
+        if config.stage1_unroll == recipe(config.recipe, config.stage1_only).stage1_unroll and longest >= 1:
+            # the recipe's rollouts are longer than the data's episodes: as long as they are
+            if config.progress and rank == 0:
+                print(f"stage1_unroll: the train episodes have at most {longest} steps: rolling out {longest}")
+            config = dataclasses.replace(config, stage1_unroll=longest)
+            dataset = (WindowDataset(source, "train", length=longest, stride=1, **loads) if longest > 1
+                       else TransitionDataset(source, "train", **loads))
+    if len(dataset) == 0 and config.stage1_unroll > 1 and train_ids:
         raise PcflowError(f"--data {config.data} has no train episode of {config.stage1_unroll} steps for "
                           "--stage1-unroll: lower it, or collect longer episodes", config.data)
     if len(dataset) == 0:
         raise PcflowError(f"--data {config.data} has no training transitions ({len(source.episode_ids('train'))} "
                           "train episodes): collect more episodes, or give the train split a share "
                           "(pcflow collect --split-fractions)", config.data)
+    checkpoint = _check_resume_state(out, config)
     if config.cache_data or (config.cache_data is None and _fits_in_memory(dataset)):
         dataset.enable_cache()
     mirror = _mirrors(config, source)[0]
     action_dim = int(dataset[0].actions.shape[-1])
     model = _build_model(config, source, action_dim).to(device)
-    train_ids = source.episode_ids("train")
-    learns_from_flow = config.stage1_only or model.spec.uses_flow
-    if learns_from_flow and all(source.metadata("train", e).get("flow_source") == "none" for e in train_ids):
-        raise PcflowError(f"--data {config.data} holds no scene flow (converted without it: flow_source 'none'), "
-                          f"and the {model.variant} model learns from flow: convert the recording with "
-                          "pcflow convert --estimate-flow, or train --preset vanilla", config.data)
     parameters = model.trainable_parameters()
     optimizer = adamw(parameters, lr=config.lr, weight_decay=config.weight_decay)
     scheduler = lr_schedule(optimizer, config.warmup_steps, config.steps, config.lr_decay)
@@ -812,7 +830,7 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
         step_module = nn.parallel.DistributedDataParallel(
             step_module, device_ids=[device.index] if device.type == "cuda" else None)
     sampler = StepBatchSampler(len(dataset), config.batch_size, config.seed, start, end, rank, world_size,
-                               weights=_sample_weights(config, dataset))
+                               weights=_sample_weights(config, dataset, rank))
     crops = MovingCrops(config.crop_size) if config.crop_size else None
     loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=dataset.collate, num_workers=config.num_workers,
                         pin_memory=device.type == "cuda")

@@ -31,7 +31,7 @@ def data(tmp_path_factory):
 
 def tiny(data, out, **overrides) -> TrainConfig:
     options = dict(data=data, out=out, preset="flowdreamer", size="tiny", steps=4, batch_size=2, log_every=1,
-                   checkpoint_every=1, progress=False, tensorboard=False, seed=3, threads=1)
+                   checkpoint_every=1, progress=False, tensorboard=False, seed=3, threads=1, warmup_steps=0)
     options.update(overrides)
     return TrainConfig(**options)
 
@@ -40,11 +40,15 @@ def weights(run: Path) -> dict[str, torch.Tensor]:
     return load_file(str(run / "model" / "model.safetensors"))
 
 
+#: options left to the recipe when unset: ``--mirror True`` on the command line, not a flag
+TRI_STATE = {f.name for f in dataclasses.fields(TrainConfig) if f.type == "bool | None"}
+
+
 def cli_args(config: TrainConfig) -> list[str]:
     args = []
     for key, value in config.to_dict().items():
         flag = "--" + key.replace("_", "-")
-        if isinstance(value, bool):
+        if isinstance(value, bool) and key not in TRI_STATE:
             args.append(flag if value else "--no-" + key.replace("_", "-"))
         elif value is not None:
             args += [flag, str(value)]
@@ -191,7 +195,7 @@ def test_resume_refuses_a_checkpoint_of_a_model_this_version_builds_otherwise(da
     train(tiny(data, out, steps=3, max_steps_this_run=1))
     unet = GeneratorConfig.PRESETS["tiny"]["unet"]
     monkeypatch.setitem(GeneratorConfig.PRESETS["tiny"], "unet", {**unet, "attention_head_dim": [2, 4]})
-    with pytest.raises(CheckpointError, match=r"another world model .*generator\.unet\.attention_head_dim: "
+    with pytest.raises(CheckpointError, match=r"another model .*generator\.unet\.attention_head_dim: "
                                               r"\[1, 2\] -> \[2, 4\]"):
         train(tiny(data, out, steps=3))
     monkeypatch.undo()
@@ -305,7 +309,7 @@ def test_a_cosine_run_refuses_another_step_count_on_resume(tmp_path):
     checkpoint = tmp_path / "run" / "checkpoints" / "step_5"
     _check_resumable(options(steps=10), TrainConfig(data=tmp_path / "data", out=tmp_path / "run", steps=20), checkpoint)
     saved = options(steps=10, lr_decay="cosine")
-    with pytest.raises(ValueError, match=r"cannot resume .* \(steps: 10 -> 20\)"):
+    with pytest.raises(ValueError, match=r"cannot resume .* \(steps: 10 -> 20"):
         _check_resumable(saved, TrainConfig(data=tmp_path / "data", out=tmp_path / "run", steps=20, lr_decay="cosine"),
                          checkpoint)
     # runs recorded before the option existed resume as constant-rate runs
