@@ -7,10 +7,9 @@ an object moves more often (``pcflow train --object-oversample``) both need to k
 
 Collection records the effector's bodies in each episode's metadata (``"effector_bodies"``: the
 mocap sphere of the built-in tasks, every link of the robosuite arm and gripper); the **objects are
-every other body** (static ones such as the table never move, so they add no moving point). A
-recording of your own names its bodies in ``body_names`` and the effector's in ``effector_bodies``
-(docs/data.md, "Your own data"). Stores collected before the record existed fall back to the
-built-in tasks' names (:data:`EFFECTOR_PREFIXES`)::
+every other body** (static ones such as the table never move, so they add no moving point). An
+episode's metadata may name them itself (``body_names``, ``effector_bodies``); stores collected
+before the record existed fall back to the built-in tasks' names (:data:`EFFECTOR_PREFIXES`)::
 
     groups = body_groups(source.metadata("test", episode_id))   # (N + 1,) int8, index -1 = no body
     codes = groups[segmentation]                                  # (H, W): 0 none, 1 effector, 2 object
