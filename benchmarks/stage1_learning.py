@@ -42,6 +42,7 @@ import tyro  # noqa: E402
 from pcflow.data.store import is_store  # noqa: E402
 from pcflow.io import atomic_write_bytes  # noqa: E402
 from pcflow.jobs.evaluate import EvalConfig, evaluate, evaluate_stage1  # noqa: E402
+from pcflow.training.checkpoints import load_model  # noqa: E402
 from pcflow.training.trainer import TrainConfig, train  # noqa: E402
 
 #: the curve's columns: (metrics.json key, header)
@@ -124,8 +125,6 @@ def main(run: TrainConfig, bench: Benchmark) -> dict:
     curve.append(_row(result.step, time.perf_counter() - start, final))
     _print_row(curve[-1])
     plain = None
-    from pcflow.training.checkpoints import load_model
-
     backbone = load_model(run.out)
     if backbone.config.mirror is not None:  # the same weights with one pass, for the ratio the averaging makes
         backbone.set_mirror_average(None)

@@ -363,6 +363,21 @@ def _prepare_report_folder(out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
+def _windows(config: EvalConfig, action_history: int, previous_flow: bool) -> tuple[WindowDataset, int]:
+    """The evaluated windows of ``config`` (non-overlapping, ``window`` steps, loaded with what the model
+    reads) and how many are scored; a clear ``ValueError`` when there are none."""
+    dataset = WindowDataset(open_source(config.data), config.split, length=config.window, stride=config.window,
+                            action_history=action_history, previous_flow=previous_flow)
+    count = len(dataset) if not config.max_windows else min(config.max_windows, len(dataset))
+    if count == 0 and not dataset.source.episode_ids(config.split):
+        raise ValueError(f"{config.data} has no {config.split} episodes: collect more episodes, or give the split "
+                         "a share (pcflow collect --split-fractions)")
+    if count == 0:
+        raise ValueError(f"no {config.split} episode of {config.data} has {config.window} steps: "
+                         "collect longer episodes or lower --window")
+    return dataset, count
+
+
 def _update_groups(errors: dict[tuple[str, bool], FlowErrors], flows: torch.Tensor, targets: torch.Tensor,
                    valid: torch.Tensor, groups: torch.Tensor) -> None:
     """Add ``(B, L, 3, H, W)`` predicted and true flows on ``(B, L, 1, H, W)`` ``valid`` pixels to the
@@ -409,13 +424,7 @@ def evaluate_stage1(config: EvalConfig, backbone, progress: bool = True) -> dict
     1 that reads the previous flow starts each window from the true one. Writes ``metrics.json`` and
     ``metrics.md``; ``progress``: show a progress bar.
     """
-    dataset = WindowDataset(open_source(config.data), config.split, length=config.window, stride=config.window,
-                            action_history=backbone.config.action_history,
-                            previous_flow=backbone.config.use_previous_flow)
-    count = len(dataset) if not config.max_windows else min(config.max_windows, len(dataset))
-    if count == 0:
-        raise ValueError(f"no {config.split} episode of {config.data} has {config.window} steps: "
-                         "collect longer episodes or lower --window")
+    dataset, count = _windows(config, backbone.config.action_history, backbone.config.use_previous_flow)
     out = Path(config.out)
     _prepare_report_folder(out)
     device = next(backbone.parameters()).device
@@ -488,13 +497,7 @@ def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
         raise ValueError(f"--copy-static-mm needs a model with flow; the {model.variant} model has none")
     if config.carry_stage1_colors and model.backbone is None:
         raise ValueError(f"--carry-stage1-colors needs a model with a stage 1; the {model.variant} model has none")
-    dataset = WindowDataset(open_source(config.data), config.split, length=config.window, stride=config.window,
-                            action_history=model.config.action_history,
-                            previous_flow=model.reads_previous_flow and config.context_motion)
-    count = len(dataset) if not config.max_windows else min(config.max_windows, len(dataset))
-    if count == 0:
-        raise ValueError(f"no {config.split} episode of {config.data} has {config.window} steps: "
-                         "collect longer episodes or lower --window")
+    dataset, count = _windows(config, model.config.action_history, model.reads_previous_flow and config.context_motion)
     out = Path(config.out)
     _prepare_report_folder(out)
     # an existing out/rollouts is deleted only when it is eval's rollout store (else refused, untouched)

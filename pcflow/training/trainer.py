@@ -76,6 +76,9 @@ _CHECKPOINT_FIX = ("the checkpoint is damaged: delete this step_* folder to resu
                    "(or re-copy the run)")
 
 
+#: recipe options whose value depends on the data (:meth:`TrainConfig.for_data`)
+_DATA_DEPENDENT = ("mirror", "mirror_average", "stage1_unroll")
+
 #: Options that name files: a relative and an absolute spelling of one path are the same option.
 _PATH_OPTIONS = ("data", "pretrained_path")
 
@@ -85,7 +88,9 @@ class TrainConfig:
     """Options of :func:`train` (``pcflow train --help``).
 
     Options marked *(recipe)* default to None, which :attr:`recipe` fills in (the value for stage 1
-    alone or for the world model: :mod:`pcflow.training.recipe`); giving one sets it.
+    alone or for the world model: :mod:`pcflow.training.recipe`); giving one sets it. The recipe's
+    ``mirror``, ``mirror_average`` and ``stage1_unroll`` depend on the data: they stay None until
+    :meth:`for_data` (which :func:`train` calls) fills them in.
 
     Attributes:
         data: an episode store or a paper-format folder (its train split is used).
@@ -140,7 +145,8 @@ class TrainConfig:
             ``K``-step windows, a step ``k < K`` is drawn, and stage 1's loss is the mean of its loss on
             true frame ``k`` and on its own ``k``-step rollout (``WorldModel.training_step``). 1: teacher
             forcing only (the paper). A world model saved so rolls out the way it was trained for, with
-            ``carry_stage1_colors`` on (``pcflow eval --carry-stage1-colors False`` turns it off).
+            ``carry_stage1_colors`` on (``pcflow eval --carry-stage1-colors False`` turns it off). The
+            recipe's, for a world model: 4, or the longest train episode's steps where shorter.
         mirror: mirror each training item with probability 1/2 in the symmetry plane of the task that
             collected ``data`` (recorded in its episodes: ``Mirror.from_metadata``; push: ``x -> -x``, the action
             ``(-dx, dy)``), for both stages (:mod:`pcflow.data.augment`) *(recipe: where the data
@@ -238,8 +244,9 @@ class TrainConfig:
         unset = {option.name for option in dataclasses.fields(defaults) if getattr(self, option.name) is None}
         for name in unset:
             value = getattr(defaults if usable.get(name, True) else off, name)
-            # mirror / mirror_average on stay None: "where the data records a symmetry"
-            setattr(self, name, None if name in ("mirror", "mirror_average") and value else value)
+            # what depends on the data stays None until for_data() (train() calls it), unless it is off
+            on = value is True or (type(value) is int and value > 1)  # mirror on, or rollouts of several steps
+            setattr(self, name, None if name in _DATA_DEPENDENT and on else value)
         # a recipe's warm-up and whole-frame steps are spans of its own budget: a run too short for them (a
         # cosine decay must start after the warm-up) gets a fifth and a quarter of its steps instead
         if isinstance(self.steps, int):
@@ -255,7 +262,7 @@ class TrainConfig:
         if self.crop_size and not self.stage1_only:
             raise ValueError("crop_size trains stage 1 alone on crops (stage 2's latent of a crop would be a few "
                              "pixels): pass --crop-size 0 for a world model, or --stage1-only")
-        if self.crop_size and self.stage1_unroll > 1:
+        if self.crop_size and self.stage1_unroll != 1:
             raise ValueError("crop_size crops single transitions, stage1_unroll trains on windows: pass "
                              "--crop-size 0 with --stage1-unroll > 1")
         if self.crop_size and self.whole_frame_steps > self.steps:
@@ -268,8 +275,9 @@ class TrainConfig:
         for name in ("steps", "batch_size", "grad_accum", "log_every", "checkpoint_every", "keep_checkpoints"):
             setattr(self, name, check_int(name, getattr(self, name)))
         self.action_history = check_int("action_history", self.action_history, minimum=0)
-        self.stage1_unroll = check_int("stage1_unroll", self.stage1_unroll)
-        if self.stage1_unroll > 1 and not (self.stage1_only or variant.joint):
+        if self.stage1_unroll is not None:
+            self.stage1_unroll = check_int("stage1_unroll", self.stage1_unroll)
+        if self.stage1_unroll is not None and self.stage1_unroll > 1 and not (self.stage1_only or variant.joint):
             raise ValueError(f"stage1_unroll trains a jointly trained stage 1 on its own rollouts; the {self.preset} "
                              "preset has none: leave it 1")
         if self.stage1_previous_flow and not variant.has_backbone:
@@ -288,6 +296,21 @@ class TrainConfig:
             raise ValueError(f"flow_loss must be one of {FLOW_LOSSES}, got {self.flow_loss!r}")
         if not self.time_budget_s >= 0:
             raise ValueError(f"time_budget_s must be >= 0 (0: no limit), got {self.time_budget_s!r}")
+
+    def for_data(self, source) -> TrainConfig:
+        """This config with the options the recipe leaves to the data filled in from ``source``'s train
+        episodes (itself when there are none): ``mirror`` and ``mirror_average`` on where they record a
+        symmetry, ``stage1_unroll`` the recipe's rollout length or the longest episode's, if shorter.
+        :func:`train` runs, records and resumes the config this returns."""
+        unset = [name for name in _DATA_DEPENDENT if getattr(self, name) is None]
+        train_ids = source.episode_ids("train")
+        if not unset or not train_ids:
+            return self
+        symmetry = Mirror.from_metadata(source.metadata("train", train_ids[0]))
+        longest = max(source.num_steps("train", e) for e in train_ids)
+        filled = {"mirror": symmetry is not None, "mirror_average": symmetry is not None,
+                  "stage1_unroll": max(1, min(recipe(self.recipe, self.stage1_only).stage1_unroll, longest))}
+        return dataclasses.replace(self, **{name: filled[name] for name in unset})
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able options; file options as absolute paths, so a run can be resumed from any directory."""
@@ -665,6 +688,7 @@ def _build_model(config: TrainConfig, source, action_dim: int):
     or with ``stage1_only`` its stage 1 alone (:class:`~pcflow.models.Stage1Model`)."""
     from pcflow.models import Stage1Model, WorldModel, world_model_config
 
+    config = config.for_data(source)
     low, high = action_bounds(source, "train", config.action_normalization)
     wm_config = world_model_config(config.preset, size=config.size, action_dim=action_dim,
                                    pretrained_path=None if config.pretrained_path is None else str(config.pretrained_path),
@@ -697,20 +721,19 @@ def _model_class(config: TrainConfig):
 
 
 def _mirrors(config: TrainConfig, source) -> tuple[Mirror | None, Mirror | None]:
-    """The reflections of ``(mirror, mirror_average)``: the symmetry the data's task records where an
-    option is on, or None where it is off, or left to the recipe (None) and the data records none.
-    ``--mirror`` / ``--mirror-average`` given for data without a symmetry are refused."""
-    if config.mirror is False and config.mirror_average is False:
+    """The reflections of ``(mirror, mirror_average)`` of a config :meth:`~TrainConfig.for_data` filled in:
+    the symmetry the data's task records where an option is on, None where it is off. An option on for
+    data without a symmetry is refused."""
+    if not (config.mirror or config.mirror_average):
         return None, None
     metadata = source.metadata("train", source.episode_ids("train")[0])
     symmetry = Mirror.from_metadata(metadata)
-    for option in ("mirror", "mirror_average"):
-        if getattr(config, option) and symmetry is None:
-            raise PcflowError(f"--{option.replace('_', '-')}: {config.data} records no mirror symmetry (task "
-                              f"{metadata.get('task')!r}; push has one, and stores collected before 2026-12-22 do "
-                              "not record it: collect again, the episodes are the same): drop the option",
-                              config.data)
-    return tuple(symmetry if getattr(config, option) is not False else None for option in ("mirror", "mirror_average"))
+    if symmetry is None:
+        option = "mirror" if config.mirror else "mirror_average"
+        raise PcflowError(f"--{option.replace('_', '-')}: {config.data} records no mirror symmetry (task "
+                          f"{metadata.get('task')!r}; push has one, and stores collected before 2026-12-22 do "
+                          "not record it: collect again, the episodes are the same): drop the option", config.data)
+    return (symmetry if config.mirror else None), (symmetry if config.mirror_average else None)
 
 
 def _sample_weights(config: TrainConfig, dataset, rank: int) -> torch.Tensor | None:
@@ -779,6 +802,8 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
         raise PcflowError(f"--data {config.data} does not exist: pass an episode store (pcflow collect --out) or a "
                           "paper-format folder", config.data)
     source = open_source(config.data)
+    config = config.for_data(source)
+    checkpoint = _check_resume_state(out, config)
     train_ids = source.episode_ids("train")
     learns_from_flow = config.stage1_only or get_variant(config.preset).uses_flow
     if learns_from_flow and train_ids and all(source.metadata("train", e).get("flow_source") == "none"
@@ -791,22 +816,16 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
     if config.stage1_unroll > 1:
         dataset = WindowDataset(source, "train", length=config.stage1_unroll, stride=1, **loads)
     if len(dataset) == 0 and config.stage1_unroll > 1 and train_ids:
-        longest = max(source.num_steps("train", e) for e in train_ids)
-        if config.stage1_unroll == recipe(config.recipe, config.stage1_only).stage1_unroll and longest >= 1:
-            # the recipe's rollouts are longer than the data's episodes: as long as they are
-            if config.progress and rank == 0:
-                print(f"stage1_unroll: the train episodes have at most {longest} steps: rolling out {longest}")
-            config = dataclasses.replace(config, stage1_unroll=longest)
-            dataset = (WindowDataset(source, "train", length=longest, stride=1, **loads) if longest > 1
-                       else TransitionDataset(source, "train", **loads))
-    if len(dataset) == 0 and config.stage1_unroll > 1 and train_ids:
         raise PcflowError(f"--data {config.data} has no train episode of {config.stage1_unroll} steps for "
                           "--stage1-unroll: lower it, or collect longer episodes", config.data)
     if len(dataset) == 0:
         raise PcflowError(f"--data {config.data} has no training transitions ({len(source.episode_ids('train'))} "
                           "train episodes): collect more episodes, or give the train split a share "
                           "(pcflow collect --split-fractions)", config.data)
-    checkpoint = _check_resume_state(out, config)
+    height, width = dataset[0].depth.shape[-2:]
+    if config.crop_size > min(height, width):
+        raise ValueError(f"--crop-size {config.crop_size} exceeds the {width}x{height} frames of {config.data}: "
+                         "pass a smaller one, or 0 to train on whole frames")
     if config.cache_data or (config.cache_data is None and _fits_in_memory(dataset)):
         dataset.enable_cache()
     mirror = _mirrors(config, source)[0]

@@ -53,8 +53,14 @@ def test_the_pcflow_recipe_fills_what_is_unset_and_keeps_what_is_given(tmp_path)
     assert (given.lr, given.crop_size, given.mirror, given.steps) == (5e-4, 0, False, 4500)
     short = TrainConfig(stage1_only=True, steps=40)  # too short for the recipe's warm-up and whole-frame steps
     assert (short.warmup_steps, short.whole_frame_steps) == (8, 10)
-    world = TrainConfig()
-    assert (world.stage1_unroll, world.lr, world.crop_size) == (4, 1e-3, 0)
+    world = TrainConfig(data=tmp_path / "data", out=tmp_path / "run")
+    assert (world.stage1_unroll, world.lr, world.crop_size) == (None, 1e-3, 0)  # the unroll depends on the data
+    long, short = (raycast_store(tmp_path / name, episodes=2, steps=steps, split_fractions=(1.0, 0.0, 0.0))
+                   for name, steps in (("long", 6), ("short", 3)))
+    for data, unroll in ((long, 4), (short, 3)):  # the recipe's 4 steps, or as many as the episodes have
+        filled = world.for_data(open_source(data))
+        assert (filled.stage1_unroll, filled.mirror, filled.mirror_average) == (unroll, False, False)
+    assert TrainConfig(stage1_unroll=2).for_data(open_source(short)).stage1_unroll == 2  # a given value stays
     assert TrainConfig(preset="vanilla").stage1_unroll == 1  # no stage 1 to unroll: the recipe leaves it off
     with pytest.raises(ValueError, match="stage 1 alone on crops"):
         TrainConfig(crop_size=16)
@@ -98,14 +104,18 @@ def test_a_stage1_run_trains_with_the_recipe_resumes_exactly_and_is_read_by_eval
     expected, got = (load_file(str(run / "model" / "model.safetensors")) for run in (reference.out, resumed.out))
     for key in expected:
         torch.testing.assert_close(got[key], expected[key], rtol=0, atol=1e-6, msg=key)
+    with pytest.raises(ValueError, match="exceeds the 32x32 frames"):
+        train(TrainConfig(out=tmp_path / "big_crops", **{**options, "crop_size": 48}))
+    assert not (tmp_path / "big_crops").exists()  # refused before anything was written
     plain = train(TrainConfig(out=tmp_path / "plain", **{**options, "crop_size": 0, "mirror": False}))
     assert [h["flow"] for h in plain.history] != [h["flow"] for h in reference.history]
 
     backbone = load_model(reference.out)
     assert isinstance(backbone, FlowBackbone) and backbone.config.mirror is not None  # push's symmetry, averaged
     assert backbone.config.use_xyz and backbone.config.use_previous_flow and backbone.config.loss == "balanced"
-    recorded = json.loads((reference.out / "config.json").read_text())
+    recorded = json.loads((reference.out / "config.json").read_text())  # what the data decided, recorded
     assert recorded["stage1_only"] and recorded["object_oversample"] == 4.0
+    assert recorded["mirror"] is True and recorded["mirror_average"] is True and recorded["stage1_unroll"] == 1
 
     metrics = evaluate(EvalConfig(ckpt=reference.out, data=push, out=tmp_path / "eval", window=3))
     assert metrics["variant"] == "stage1" and len(metrics["flow_moving_ratio_per_step"]) == 3
@@ -113,6 +123,8 @@ def test_a_stage1_run_trains_with_the_recipe_resumes_exactly_and_is_read_by_eval
                 "flow_moving_ratio_effector", "flow_moving_ratio_first_step_effector"):
         assert metrics[key] is not None and metrics[key] > 0, key
     assert "flow_moving_ratio_true_frames_objects" in metrics
+    with pytest.raises(ValueError, match="has no val episodes"):  # the store's val split is empty
+        evaluate(EvalConfig(ckpt=reference.out, data=push, out=tmp_path / "eval_val", split="val", window=3))
     assert "effector" in (tmp_path / "eval" / "metrics.md").read_text()
 
     env = make_env("push", seed=0, image_size=32)
