@@ -22,6 +22,28 @@ nav:
   - Results:
       - Results: results.md
       - Benchmarks: benchmarks.md
+      - Notes:
+          - Index: notes/README.md
+          - "2026-12-24 More tries at the default budget": notes/2026-12-24-more-tries-default-budget.md
+          - "2026-12-22 The blocks' transitions drawn more often, on crops": notes/2026-12-22-block-oversampling-on-crops.md
+          - "2026-12-22 Crops around what moves": notes/2026-12-22-crops.md
+          - "2026-12-22 Mirror augmentation and mirror averaging": notes/2026-12-22-mirror.md
+          - "2026-12-22 The blocks at the goal": notes/2026-12-22-blocks-at-the-goal.md
+          - "2026-12-21 More data and more steps on push's blocks": notes/2026-12-21-more-data-more-steps.md
+          - "2026-12-21 What limits stage 1 on push's blocks": notes/2026-12-21-what-limits-push-blocks.md
+          - "2026-12-21 The previous step's flow on drawer": notes/2026-12-21-previous-flow-drawer.md
+          - "2026-12-21 Action history on drawer, and warping": notes/2026-12-21-drawer-action-history-warping.md
+          - "2026-12-18 The drawer at twice the budget": notes/2026-12-18-drawer-twice-the-budget.md
+          - "2026-12-18 MinkNet, and the flow-warped frame": notes/2026-12-18-minknet-warped-context.md
+          - "2026-12-18 Carried colours and rollout training": notes/2026-12-18-carried-colours-rollout-training.md
+          - "2026-12-18 The denoiser's attention heads": notes/2026-12-18-attention-heads-noise.md
+          - "2026-12-18 Stage 1 in a rollout": notes/2026-12-18-stage1-in-a-rollout.md
+          - "2026-12-18 Rollouts that do not drift, and drawer": notes/2026-12-18-no-drift-drawer-ablation.md
+          - "2026-12-15 Learned dynamics": notes/2026-12-15-learned-dynamics.md
+          - "2026-12-15 Visual planning with the learned stage 1": notes/2026-12-15-visual-planning.md
+          - "2026-12-15 Training on estimated flow": notes/2026-12-15-estimated-flow.md
+          - "2026-12-15 Robosuite-push": notes/2026-12-15-robosuite-push.md
+          - "2026-12-13 The first ablation, inside the plateau": notes/2026-12-13-first-ablation.md
   - API reference:
       - "Base: errors, files, progress, the training loop, registries": api/base.md
       - Geometry: api/geometry.md

@@ -45,7 +45,7 @@ def lr_schedule(optimizer: torch.optim.Optimizer, warmup_steps: int, steps: int 
 
     A cosine decay averages out the late steps' gradient noise, which is what
     the moving points' error is made of once stage 1 is past its plateau
-    (docs/results.md, "Stage 1 past its plateau").
+    (docs/notes/2026-12-15-learned-dynamics.md, "Longer, with a cosine learning-rate decay").
     """
     warmup_steps = check_int("warmup_steps", warmup_steps, 0)
     if decay not in LR_DECAYS:

@@ -328,6 +328,6 @@ def _demo_readme(report: dict, metrics_md: str, window: int, wall: float) -> str
         "FlowDreamer's full table (`eval/metrics.md`):\n", metrics_md,
         "\nFiles:\n", *[f"- `{k}`: {v}" for k, v in report["files"].items()],
         "\nA demo budget, trained with pcflow's recipe (`pcflow train --recipe pcflow`): the models are far from "
-        "converged; docs/results.md has the ablation.\n",
+        "converged; docs/results.md, \"The world model on push\", has the ablation.\n",
     ]
     return "\n".join(lines)

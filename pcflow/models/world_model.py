@@ -263,7 +263,8 @@ _SIZES: dict[str, dict[str, Any]] = {
 
 #: Sampler per size. The pixel presets predict the clean target and start at t = 999 ("trailing"), so
 #: DDIM with 2 steps matches 20 steps (measured on push: 11.50 vs 11.47 dB moving-region rollout PSNR,
-#: 4.5x faster; docs/results.md); SD 2.1 keeps the paper's PNDM with 20 steps.
+#: 4.5x faster; docs/notes/2026-12-15-learned-dynamics.md, "Sampler steps vs quality"); SD 2.1 keeps the
+#: paper's PNDM with 20 steps.
 _SAMPLERS: dict[str, dict[str, Any]] = {
     "tiny": {"scheduler": "ddim", "num_inference_steps": 2},
     "small": {"scheduler": "ddim", "num_inference_steps": 2},

@@ -215,7 +215,7 @@ class FlowAdvection(PlanningModel):
     segmentation) give the body centroids.
 
     Two corrections keep a learned flow from falling apart over a horizon
-    (measured in docs/results.md, "Visual planning with the learned stage 1"): each body's predicted
+    (measured in docs/notes/2026-12-15-visual-planning.md): each body's predicted
     flow is replaced by the rigid motion that fits it best
     (:func:`~pcflow.geometry.flow.fit_segment_motion`), so bodies stay whole and the
     static scene stays put; and the surface a moved body uncovers is filled

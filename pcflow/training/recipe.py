@@ -1,8 +1,9 @@
 """Training recipes: the defaults ``pcflow train`` fills in for every option left unset.
 
 ``pcflow`` (the default) is what measured best on this project's data (docs/training.md, "The
-recipe"; docs/results.md has the runs); ``paper`` is the FlowDreamer paper's set-up (AdamW 1e-4
-constant, no warm-up, plain MSE on raw actions, teacher forcing, no augmentation), one option away::
+recipe"; docs/results.md has today's runs, docs/notes/ how they were found); ``paper`` is the
+FlowDreamer paper's set-up (AdamW 1e-4 constant, no warm-up, plain MSE on raw actions, teacher
+forcing, no augmentation), one option away::
 
     pcflow train --stage1-only --data data/push --out runs/stage1          # stage 1, the pcflow recipe
     pcflow train --data data/push --out runs/fd --recipe paper              # the world model, the paper's
@@ -55,7 +56,8 @@ _PAPER = Recipe(steps=1000, batch_size=8, lr=1e-4, warmup_steps=0, lr_decay="con
 
 #: ``(recipe, stage1_only) -> Recipe``
 RECIPES: dict[tuple[str, bool], Recipe] = {
-    # push 64x64, 3 seeds (docs/results.md): objects 0.27x zero flow, effector 0.06x, all moving 0.10x
+    # push 64x64, 3 seeds (docs/results.md, "Stage 1 on push: the recipe"): objects 0.28x zero flow,
+    # effector 0.06x, all moving 0.10x
     ("pcflow", True): Recipe(steps=4500, batch_size=16, lr=1e-3, warmup_steps=100, lr_decay="cosine",
                              flow_loss="balanced", action_normalization="bounds", stage1_xyz=True,
                              stage1_previous_flow=True, stage1_unroll=1, mirror=True, mirror_average=True,

@@ -132,7 +132,8 @@ class TrainConfig:
         stage1_steps: SepTrain's flow-only steps before the diffusion stage (0: same as ``steps``).
         stage1_rgb: stage 1 reads the frame's colours (the paper). ``--no-stage1-rgb`` predicts flow from
             depth and the action alone, so stage 2's predicted RGB cannot mislead it in a rollout (on push
-            it is still the worse world model: docs/results.md, "Stage 1 in a rollout").
+            it is still the worse world model: docs/notes/2026-12-18-stage1-in-a-rollout.md, "A stage 1 that reads
+            no colours").
         stage1_xyz: the 2-D U-Net also reads the camera-frame xyz point map *(recipe)* (MinkUNet34B
             always does: there it changes nothing).
         stage1_rgb_noise: colour-noise augmentation of stage 1's input in training (the largest noise

@@ -195,7 +195,7 @@ def test_predict_is_seeded_and_reverse_flow_hook(batches):
     fed = model.predict(frame, actions, seed=3, num_inference_steps=3, flow=-a.flow)
     assert torch.equal(reversed_.next_rgb, fed.next_rgb)
     assert torch.equal(reversed_.next_depth, a.next_depth)  # depth follows the forward flow
-    assert model.config.scheduler == "ddim"  # the pixel presets' default (docs/results.md, sampler steps)
+    assert model.config.scheduler == "ddim"  # the pixel presets' default (docs/notes/2026-12-15-learned-dynamics.md)
     pndm = model.predict(frame, actions, seed=3, num_inference_steps=3, scheduler="pndm")
     assert not torch.equal(pndm.next_rgb, a.next_rgb)
 
