@@ -53,7 +53,7 @@ def demo(config: tyro.conf.OmitArgPrefixes[DemoConfig]) -> None:
     """The end-to-end demo: collect a push data set, train FlowDreamer (and Vanilla beside it), evaluate,
     write a report folder.
 
-    About 8 minutes on 2 CPU cores. With --geometry-only: the geometry demo alone
+    About 4 minutes on 2 CPU cores. With --geometry-only: the geometry demo alone
     (ray-cast RGB-D -> point clouds -> ground-truth scene flow -> splatting,
     checked physically against the next frame's depth).
     """

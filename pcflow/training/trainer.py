@@ -300,17 +300,18 @@ class TrainConfig:
 
     def for_data(self, source) -> TrainConfig:
         """This config with the options the recipe leaves to the data filled in from ``source``'s train
-        episodes (itself when there are none): ``mirror`` and ``mirror_average`` on where they record a
-        symmetry, ``stage1_unroll`` the recipe's rollout length or the longest episode's, if shorter.
+        episodes: ``mirror`` and ``mirror_average`` on where they record a symmetry (off without any),
+        ``stage1_unroll`` the recipe's rollout length or the longest episode's, if shorter.
         :func:`train` runs, records and resumes the config this returns."""
         unset = [name for name in _DATA_DEPENDENT if getattr(self, name) is None]
-        train_ids = source.episode_ids("train")
-        if not unset or not train_ids:
+        if not unset:
             return self
-        symmetry = Mirror.from_metadata(source.metadata("train", train_ids[0]))
-        longest = max(source.num_steps("train", e) for e in train_ids)
+        train_ids = source.episode_ids("train")
+        symmetry = Mirror.from_metadata(source.metadata("train", train_ids[0])) if train_ids else None
+        unroll = recipe(self.recipe, self.stage1_only).stage1_unroll
+        longest = max((source.num_steps("train", e) for e in train_ids), default=unroll)
         filled = {"mirror": symmetry is not None, "mirror_average": symmetry is not None,
-                  "stage1_unroll": max(1, min(recipe(self.recipe, self.stage1_only).stage1_unroll, longest))}
+                  "stage1_unroll": max(1, min(unroll, longest))}
         return dataclasses.replace(self, **{name: filled[name] for name in unset})
 
     def to_dict(self) -> dict[str, Any]:
