@@ -370,7 +370,8 @@ def ablate(config: AblationConfig) -> dict[str, Any]:
 
     def add_row(label: str, runs: list[dict[str, Any]]) -> dict[str, Any]:
         keys = ("psnr", "psnr_moving", "ssim", "ssim_moving", "flow_epe_cm", "flow_epe_moving_cm",
-                "zero_flow_epe_moving_cm", "flow_moving_ratio", "lpips", "fid", "fvd", "dinov2", "clip")
+                "zero_flow_epe_moving_cm", "flow_moving_ratio", "flow_moving_ratio_effector",
+                "flow_moving_ratio_objects", "lpips", "fid", "fvd", "dinov2", "clip")
         stats = {k: _mean_std([m.get(k) for m in runs]) for k in keys}
         name = f"{label} (n={len(runs)})"
         table_rows.append((name, {k: v[0] for k, v in stats.items()}))

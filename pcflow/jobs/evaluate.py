@@ -81,6 +81,8 @@ METRIC_COLUMNS = (
     ("flow_epe_cm", "flow EPE (cm) ↓", "{:.2f}"),
     ("flow_epe_moving_cm", "EPE moving (cm) ↓", "{:.2f}"),
     ("flow_moving_ratio", "EPE / zero flow (moving) ↓", "{:.2f}"),
+    ("flow_moving_ratio_effector", "effector ↓", "{:.2f}"),
+    ("flow_moving_ratio_objects", "objects ↓", "{:.2f}"),
 )
 
 #: per predicted frame: full-frame and moving-region PSNR / SSIM

@@ -68,6 +68,10 @@ def test_ablation_tables_every_variant_and_resumes(store, tmp_path):
         assert row in table
     header = next(line for line in table.splitlines() if line.startswith("| Method | PSNR"))
     assert "PSNR moving ↑" in header and "EPE moving (cm) ↓" in header and "EPE / zero flow (moving) ↓" in header
+    # per body: the ray-cast tabletop has no effector, so every moving point is an object's
+    assert "objects ↓" in header and "effector ↓" not in header
+    assert summary["flowdreamer"]["flow_moving_ratio_objects"]["mean"] == pytest.approx(
+        summary["flowdreamer"]["flow_moving_ratio"]["mean"])
     copy = summary["copy_context_frame"]
     copy_row = next(line for line in table.splitlines() if line.startswith("| Copy the context frame"))
     assert copy_row.startswith(f"| Copy the context frame (reference) | {copy['psnr']:.2f} | {copy['psnr_moving']:.2f} |")
