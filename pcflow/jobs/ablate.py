@@ -31,7 +31,7 @@ from typing import Any, Literal
 import numpy as np
 
 from pcflow._checks import check_positive
-from pcflow.data.datasets import TransitionDataset
+from pcflow.data.datasets import TransitionDataset, open_source
 from pcflow.data.store import EpisodeStore, is_store
 from pcflow.io import atomic_write_bytes, read_json
 from pcflow.jobs.collect import CollectConfig, collect
@@ -225,7 +225,7 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
                                context_noise_sample=config.context_noise_sample,
                                warped_context=config.warped_context and VARIANTS[variant].uses_flow,
                                checkpoint_every=max(1, config.steps // 4), log_every=max(1, config.steps // 20),
-                               tensorboard=False)
+                               tensorboard=False).for_data(open_source(config.data))  # as train() records it
     if done.is_file():
         # a finished run is only reused for the options it was trained with, so a table never mislabels a run
         trained_with = read_json(run / RUN_CONFIG, "re-run that variant and seed in a new --out")

@@ -23,7 +23,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Literal
 
-__all__ = ["RECIPES", "Recipe", "RecipeName", "recipe"]
+__all__ = ["RECIPES", "TASK_CHANGES", "Recipe", "RecipeName", "recipe"]
 
 RecipeName = Literal["pcflow", "paper"]
 
@@ -48,6 +48,7 @@ class Recipe:
     object_oversample: float
     crop_size: int
     whole_frame_steps: int
+    action_history: int = 0
 
 
 _PAPER = Recipe(steps=1000, batch_size=8, lr=1e-4, warmup_steps=0, lr_decay="constant", flow_loss="mse",
@@ -70,9 +71,18 @@ RECIPES: dict[tuple[str, bool], Recipe] = {
     ("paper", False): _PAPER,
 }
 
+#: what the ``pcflow`` recipe changes for a task (the ``"task"`` each episode's metadata records), for
+#: stage 1 alone and the world model alike. robosuite-push: the arm's velocity carries over between
+#: steps, so both stages also see the previous action (3 seeds of the world-model ablation: 14.13 dB
+#: on the moving region against 13.53 without, Vanilla 12.99; stage 1 over the rollout 0.47x against
+#: 0.59x zero flow)
+TASK_CHANGES: dict[str, dict[str, object]] = {"robosuite-push": {"action_history": 1}}
 
-def recipe(name: str, stage1_only: bool) -> Recipe:
-    """The :class:`Recipe` called ``name`` for stage 1 alone or for the world model."""
+
+def recipe(name: str, stage1_only: bool, task: str | None = None) -> Recipe:
+    """The :class:`Recipe` called ``name`` for stage 1 alone or for the world model, with the
+    :data:`TASK_CHANGES` of ``task`` for the ``pcflow`` recipe (the paper's is one set-up for every task)."""
     if (name, bool(stage1_only)) not in RECIPES:
         raise ValueError(f"unknown recipe {name!r}; recipes: {sorted({n for n, _ in RECIPES})}")
-    return RECIPES[name, bool(stage1_only)]
+    changes = TASK_CHANGES.get(task, {}) if name == "pcflow" else {}
+    return dataclasses.replace(RECIPES[name, bool(stage1_only)], **changes)

@@ -77,7 +77,7 @@ _CHECKPOINT_FIX = ("the checkpoint is damaged: delete this step_* folder to resu
 
 
 #: recipe options whose value depends on the data (:meth:`TrainConfig.for_data`)
-_DATA_DEPENDENT = ("mirror", "mirror_average", "stage1_unroll")
+_DATA_DEPENDENT = ("mirror", "mirror_average", "stage1_unroll", "action_history")
 
 #: Options that name files: a relative and an absolute spelling of one path are the same option.
 _PATH_OPTIONS = ("data", "pretrained_path")
@@ -89,8 +89,8 @@ class TrainConfig:
 
     Options marked *(recipe)* default to None, which :attr:`recipe` fills in (the value for stage 1
     alone or for the world model: :mod:`pcflow.training.recipe`); giving one sets it. The recipe's
-    ``mirror``, ``mirror_average`` and ``stage1_unroll`` depend on the data: they stay None until
-    :meth:`for_data` (which :func:`train` calls) fills them in.
+    ``mirror``, ``mirror_average``, ``stage1_unroll`` and ``action_history`` depend on the data: they
+    stay None until :meth:`for_data` (which :func:`train` calls) fills them in.
 
     Attributes:
         data: an episode store or a paper-format folder (its train split is used).
@@ -120,8 +120,9 @@ class TrainConfig:
             ``bounds`` (the task's bounds recorded in the data, else the training
             actions' min/max), ``data`` (training min/max) or ``none`` (raw, the
             official code). The bounds are saved with the model.
-        action_history: the earlier actions both stages also see (0: the paper); try 1-2 for
-            a robosuite arm, whose velocity carries over between steps (:mod:`pcflow.data.actions`).
+        action_history: the earlier actions both stages also see (0: the paper) *(recipe: 1 for
+            robosuite-push, whose arm's velocity carries over between steps, else 0;*
+            :mod:`pcflow.data.actions`).
         context_noise_max: context-frame noise augmentation of stage 2 (the
             largest noise level on the context latent; 0: off, the paper). Keeps
             autoregressive rollouts from drifting (docs/world_model.md).
@@ -150,12 +151,12 @@ class TrainConfig:
             recipe's, for a world model: 4, or the longest train episode's steps where shorter.
         mirror: mirror each training item with probability 1/2 in the symmetry plane of the task that
             collected ``data`` (recorded in its episodes: ``Mirror.from_metadata``; push: ``x -> -x``, the action
-            ``(-dx, dy)``), for both stages (:mod:`pcflow.data.augment`) *(recipe: where the data
-            records a symmetry)*. Off: the paper. ``--mirror`` is refused for data without a symmetry.
+            ``(-dx, dy)``), for both stages (:mod:`pcflow.data.augment`) *(recipe: for stage 1 alone,
+            where the data records a symmetry)*. Off: the paper. ``--mirror`` is refused for data without a symmetry.
         mirror_average: stage 1 predicts the mean of its flow on the frame and, reflected back, on the
             frame's mirror image in eval mode (``BackboneConfig.mirror_normal``: exactly equivariant, two
-            passes; training runs one), saved with the model *(recipe: where the data records a
-            symmetry)*. Off: the paper.
+            passes; training runs one), saved with the model *(recipe: for stage 1 alone, where the data
+            records a symmetry)*. Off: the paper.
         object_oversample: draw the training items in which an object (a body other than the effector,
             :mod:`pcflow.data.bodies`) moves this many times as often as the others, with replacement
             (1: each item once per epoch) *(recipe)*. Data without recorded body poses, or in which no
@@ -205,7 +206,7 @@ class TrainConfig:
     alpha: float = 1.0
     flow_loss: Literal["balanced", "balanced_epe", "mse"] | None = None
     action_normalization: Literal["bounds", "data", "none"] | None = None
-    action_history: int = 0
+    action_history: int | None = None
     context_noise_max: float = 0.0
     context_noise_sample: float = 0.0
     warped_context: bool = False
@@ -244,10 +245,10 @@ class TrainConfig:
                   "stage1_previous_flow": variant.has_backbone, "mirror_average": variant.has_backbone}
         unset = {option.name for option in dataclasses.fields(defaults) if getattr(self, option.name) is None}
         for name in unset:
-            value = getattr(defaults if usable.get(name, True) else off, name)
-            # what depends on the data stays None until for_data() (train() calls it), unless it is off
-            on = value is True or (type(value) is int and value > 1)  # mirror on, or rollouts of several steps
-            setattr(self, name, None if name in _DATA_DEPENDENT and on else value)
+            if not usable.get(name, True):
+                setattr(self, name, getattr(off, name))
+            elif name not in _DATA_DEPENDENT:  # what depends on the data stays None until for_data()
+                setattr(self, name, getattr(defaults, name))
         # a recipe's warm-up and whole-frame steps are spans of its own budget: a run too short for them (a
         # cosine decay must start after the warm-up) gets a fifth and a quarter of its steps instead
         if isinstance(self.steps, int):
@@ -263,7 +264,7 @@ class TrainConfig:
         if self.crop_size and not self.stage1_only:
             raise ValueError("crop_size trains stage 1 alone on crops (stage 2's latent of a crop would be a few "
                              "pixels): pass --crop-size 0 for a world model, or --stage1-only")
-        if self.crop_size and self.stage1_unroll != 1:
+        if self.crop_size and (defaults.stage1_unroll if self.stage1_unroll is None else self.stage1_unroll) > 1:
             raise ValueError("crop_size crops single transitions, stage1_unroll trains on windows: pass "
                              "--crop-size 0 with --stage1-unroll > 1")
         if self.crop_size and self.whole_frame_steps > self.steps:
@@ -275,7 +276,8 @@ class TrainConfig:
             raise ValueError(f"mirror_average averages stage 1's flow; the {self.preset} preset has none: leave it off")
         for name in ("steps", "batch_size", "grad_accum", "log_every", "checkpoint_every", "keep_checkpoints"):
             setattr(self, name, check_int(name, getattr(self, name)))
-        self.action_history = check_int("action_history", self.action_history, minimum=0)
+        if self.action_history is not None:
+            self.action_history = check_int("action_history", self.action_history, minimum=0)
         if self.stage1_unroll is not None:
             self.stage1_unroll = check_int("stage1_unroll", self.stage1_unroll)
         if self.stage1_unroll is not None and self.stage1_unroll > 1 and not (self.stage1_only or variant.joint):
@@ -300,18 +302,22 @@ class TrainConfig:
 
     def for_data(self, source) -> TrainConfig:
         """This config with the options the recipe leaves to the data filled in from ``source``'s train
-        episodes: ``mirror`` and ``mirror_average`` on where they record a symmetry (off without any),
-        ``stage1_unroll`` the recipe's rollout length or the longest episode's, if shorter.
+        episodes: the recipe's values for the task they record (:data:`~pcflow.training.recipe.TASK_CHANGES`),
+        ``mirror`` and ``mirror_average`` on only where they record a symmetry, ``stage1_unroll`` no longer
+        than the longest episode.
         :func:`train` runs, records and resumes the config this returns."""
         unset = [name for name in _DATA_DEPENDENT if getattr(self, name) is None]
         if not unset:
             return self
         train_ids = source.episode_ids("train")
-        symmetry = Mirror.from_metadata(source.metadata("train", train_ids[0])) if train_ids else None
-        unroll = recipe(self.recipe, self.stage1_only).stage1_unroll
-        longest = max((source.num_steps("train", e) for e in train_ids), default=unroll)
-        filled = {"mirror": symmetry is not None, "mirror_average": symmetry is not None,
-                  "stage1_unroll": max(1, min(unroll, longest))}
+        metadata = source.metadata("train", train_ids[0]) if train_ids else {}
+        symmetry = Mirror.from_metadata(metadata)
+        defaults = recipe(self.recipe, self.stage1_only, metadata.get("task"))
+        longest = max((source.num_steps("train", e) for e in train_ids), default=defaults.stage1_unroll)
+        filled = {"mirror": defaults.mirror and symmetry is not None,
+                  "mirror_average": defaults.mirror_average and symmetry is not None,
+                  "stage1_unroll": max(1, min(defaults.stage1_unroll, longest)),
+                  "action_history": defaults.action_history}
         return dataclasses.replace(self, **{name: filled[name] for name in unset})
 
     def to_dict(self) -> dict[str, Any]:

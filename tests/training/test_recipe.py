@@ -13,6 +13,8 @@ from safetensors.torch import load_file
 from backbones import FlowBackbone
 from pcflow.data.bodies import EFFECTOR, OBJECT, body_groups, effector_body_names
 from pcflow.data.datasets import open_source
+from pcflow.data.raycast import raycast_episode
+from pcflow.data.store import EpisodeStore
 from pcflow.training.checkpoints import load_model
 from pcflow.training.recipe import RECIPES
 from pcflow.training.trainer import StepBatchSampler, TrainConfig, _build_model, train
@@ -34,9 +36,11 @@ def test_the_paper_recipe_is_the_papers_set_up(tmp_path):
     for stage1_only in (False, True):
         config = TrainConfig(data=data, out=tmp_path / "run", recipe="paper", stage1_only=stage1_only)
         assert (config.lr, config.warmup_steps, config.lr_decay) == (1e-4, 0, "constant")
-        assert (config.flow_loss, config.action_normalization, config.stage1_unroll) == ("mse", "none", 1)
+        assert (config.flow_loss, config.action_normalization) == ("mse", "none")
         assert not (config.stage1_xyz or config.stage1_previous_flow or config.mirror or config.mirror_average)
         assert (config.object_oversample, config.crop_size) == (1.0, 0)
+        filled = config.for_data(open_source(data))
+        assert (filled.mirror, filled.mirror_average, filled.stage1_unroll, filled.action_history) == (False, False, 1, 0)
     model = _build_model(TrainConfig(data=data, out=tmp_path / "run", recipe="paper", size="tiny"), open_source(data), 3)
     backbone = model.backbone.config
     assert backbone.loss == "mse" and backbone.action_low is None and not backbone.use_xyz
@@ -47,8 +51,9 @@ def test_the_pcflow_recipe_fills_what_is_unset_and_keeps_what_is_given(tmp_path)
     stage1 = TrainConfig(stage1_only=True)
     assert dataclasses.asdict(RECIPES["pcflow", True]) == {
         **{name: getattr(stage1, name) for name in dataclasses.asdict(RECIPES["pcflow", True])},
-        "mirror": True, "mirror_average": True}
-    assert stage1.mirror is None and stage1.mirror_average is None  # on where the data records a symmetry
+        "mirror": True, "mirror_average": True, "stage1_unroll": 1, "action_history": 0}
+    # left to the data: the mirror where it records a symmetry, the task's changes, the episodes' length
+    assert stage1.mirror is None and stage1.mirror_average is None and stage1.action_history is None
     given = TrainConfig(stage1_only=True, lr=5e-4, crop_size=0, mirror=False)
     assert (given.lr, given.crop_size, given.mirror, given.steps) == (5e-4, 0, False, 4500)
     short = TrainConfig(stage1_only=True, steps=40)  # too short for the recipe's warm-up and whole-frame steps
@@ -66,6 +71,20 @@ def test_the_pcflow_recipe_fills_what_is_unset_and_keeps_what_is_given(tmp_path)
         TrainConfig(crop_size=16)
     with pytest.raises(ValueError, match="has none"):
         TrainConfig(preset="vanilla", stage1_only=True)
+
+
+def test_a_task_changes_the_pcflow_recipe_by_what_its_episodes_record(tmp_path):
+    store = EpisodeStore(tmp_path / "store", mode="a")
+    for i, task in enumerate(("robosuite-push", "robosuite-push")):
+        episode = raycast_episode(seed=i, num_steps=3, image_size=16)
+        store.write_episode("train", f"{i:06d}", dataclasses.replace(episode, metadata={**episode.metadata,
+                                                                                          "task": task}))
+    source = open_source(tmp_path / "store")
+    for stage1_only in (False, True):
+        assert TrainConfig(stage1_only=stage1_only).for_data(source).action_history == 1  # the arm's velocity
+        assert TrainConfig(stage1_only=stage1_only, recipe="paper").for_data(source).action_history == 0
+        assert TrainConfig(stage1_only=stage1_only, action_history=2).for_data(source).action_history == 2
+    assert TrainConfig().for_data(open_source(raycast_store(tmp_path / "raycast", episodes=2, steps=3))).action_history == 0
 
 
 def test_weighted_sampler_draws_in_proportion_and_resumes_where_it_was():
