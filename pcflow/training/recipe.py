@@ -57,7 +57,7 @@ _PAPER = Recipe(steps=1000, batch_size=8, lr=1e-4, warmup_steps=0, lr_decay="con
 
 #: ``(recipe, stage1_only) -> Recipe``
 RECIPES: dict[tuple[str, bool], Recipe] = {
-    # push 64x64, 3 seeds (docs/results.md, "Stage 1 on push: the recipe"): objects 0.28x zero flow,
+    # push 64x64, 5 seeds (docs/results.md, "Stage 1 on push: the recipe"): objects 0.27x zero flow,
     # effector 0.06x, all moving 0.10x
     ("pcflow", True): Recipe(steps=4500, batch_size=16, lr=1e-3, warmup_steps=100, lr_decay="cosine",
                              flow_loss="balanced", action_normalization="bounds", stage1_xyz=True,
