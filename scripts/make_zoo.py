@@ -122,7 +122,7 @@ def commands(name: str, plan_seeds: list[int]) -> dict[str, list[str]]:
 
 def make(name: str, plan_seeds: list[int]) -> None:
     model = MODELS[name]
-    log = run_dir(name) / "zoo.log"
+    log = ROOT / "outputs" / "zoo" / "logs" / f"{name}.log"  # beside the run: train refuses foreign files in it
     for stage, args in commands(name, plan_seeds).items():
         done = {"eval": run_dir(name) / "eval" / "metrics.json", "plan": run_dir(name) / "plan" / "results.json"}
         if stage in done and done[stage].is_file():
