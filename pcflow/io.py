@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from pcflow.errors import OutputFolderError, PcflowError, file_message
+from pcflow.zoo import resolve_model
 
 __all__ = ["atomic_write_bytes", "save_png", "save_gif", "to_uint8", "to_uint8_image", "read_json", "load_safetensors",
            "check_output_dir", "markdown_table", "write_pretrained", "read_pretrained", "pretrained_format", "PRETRAINED_CONFIG",
@@ -198,9 +199,10 @@ def read_pretrained(path: str | Path, format: str, what: str, hint: str, fix: st
         fix: the fix of a damaged ``config.json``.
         error: the :class:`~pcflow.errors.PcflowError` subclass raised for a damaged file.
 
-    A missing folder or file raises ``FileNotFoundError``; pickled weights are refused, never loaded.
+    ``path`` may name a shipped model (:func:`pcflow.zoo.resolve_model`). A missing folder or file raises
+    ``FileNotFoundError``; pickled weights are refused, never loaded.
     """
-    path = Path(path)
+    path = resolve_model(path)
     if not path.is_dir():
         raise FileNotFoundError(f"no {what} checkpoint folder at {str(path)!r}")
     weights = path / PRETRAINED_WEIGHTS

@@ -21,7 +21,9 @@ Budget on 2 CPU cores, one thread per run, two runs at a time: about 15 min per 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -131,8 +133,201 @@ def make(name: str, plan_seeds: list[int]) -> None:
         run(python, args, log)
 
 
-def ship(name: str, plan_seeds: list[int]) -> None:
-    raise SystemExit("shipping is not written yet")
+#: the metrics each kind's card check compares (keys of pcflow eval's metrics.json)
+CHECK_METRICS = {"stage1": ("flow_moving_ratio_true_frames", "flow_moving_ratio_true_frames_objects",
+                            "flow_moving_ratio"),
+                 "world_model": ("psnr", "psnr_moving", "flow_moving_ratio_first_step")}
+#: the card check's episodes: seeded apart from training, test split only, a few seconds to collect
+CHECK_SEED = 20_000
+#: fp16 weights are shipped when no headline score moves more than this against fp32
+FP16_TOLERANCE = {"ratio": 0.01, "psnr_db": 0.05}
+
+
+def _metrics(path: Path) -> dict:
+    return json.loads(path.read_text())
+
+
+def _collect_options(name: str) -> dict:
+    """The CollectConfig options of ``name``'s collection command (``--task-options`` as a dict)."""
+    args, options = MODELS[MODELS[name].data_of or name].collect, {}
+    i = 0
+    while i < len(args):
+        key = args[i][2:].replace("-", "_")
+        values = []
+        i += 1
+        while i < len(args) and not args[i].startswith("--"):
+            values.append(args[i])
+            i += 1
+        options[key] = values
+    parsed = {"task": options["task"][0], "steps": int(options["steps"][0]), "image_size": int(options["image_size"][0])}
+    pairs = options.get("task_options", [])
+    parsed["task_options"] = {pairs[j]: int(pairs[j + 1]) for j in range(0, len(pairs), 2)}
+    return parsed
+
+
+def _close(a: dict, b: dict, keys: tuple[str, ...], tolerance: dict) -> bool:
+    return all(abs(a[k] - b[k]) <= (tolerance["psnr_db"] if k.startswith("psnr") else tolerance["ratio"] * abs(a[k]))
+               for k in keys)
+
+
+def _write_model(model, folder: Path, half: bool) -> None:
+    """``model`` (in fp16 when ``half``) as ``save_pretrained`` into ``folder``, replacing it whole."""
+    staging = folder.with_name(f".{folder.name}.staging")
+    shutil.rmtree(staging, ignore_errors=True)
+    (model.half() if half else model).save_pretrained(staging)
+    for kept in ("README.md", "card.json"):
+        if (folder / kept).is_file():
+            shutil.copy2(folder / kept, staging / kept)
+    shutil.rmtree(folder, ignore_errors=True)
+    staging.rename(folder)
+
+
+def ship(name: str, plan_seeds: list[int], commit: str) -> None:
+    """Write ``pcflow/zoo/<name>``: the weights (fp16 where that loses nothing measured), ``card.json``
+    and ``README.md``, after scoring the shipped copy on the test split and on fresh check episodes."""
+    from pcflow.jobs.zoo import CHECK_TOLERANCE, score_fresh_episodes
+    from pcflow.training.checkpoints import load_model
+    from pcflow.zoo import CARD_JSON, ZOO_DIR
+
+    spec, run_folder, folder = MODELS[name], run_dir(name), ZOO_DIR / name
+    kind = "stage1" if "--stage1-only" in spec.train else "world_model"
+    stages = commands(name, plan_seeds)
+    trained = _metrics(run_folder / "eval" / "metrics.json")
+    log = ROOT / "outputs" / "zoo" / "logs" / f"{name}.log"
+    shipped_eval = run_folder / "eval_shipped"
+    eval_args = ["eval", "--ckpt", str(folder.relative_to(ROOT)), *stages["eval"][3:-4], "--out",
+                 str(shipped_eval.relative_to(ROOT)), "--gifs", "0"]
+    half = True
+    for half in (True, False):
+        model = load_model(run_folder)
+        _write_model(model, folder, half)
+        shutil.rmtree(shipped_eval, ignore_errors=True)
+        run(MAIN_PYTHON, eval_args, log)
+        shipped = _metrics(shipped_eval / "metrics.json")
+        if _close(trained, shipped, CHECK_METRICS[kind], FP16_TOLERANCE):
+            break
+    check = {"collect": {**_collect_options(name), "episodes": 4, "seed": CHECK_SEED, "split_fractions": [0, 0, 1]},
+             "eval": {"window": 15}, "tolerance": CHECK_TOLERANCE}
+    check["metrics"] = score_fresh_episodes(folder, {**check, "metrics": CHECK_METRICS[kind]}, run_folder / "check")
+    card = {
+        "name": name, "kind": kind, "task": spec.task, "precision": "fp16" if half else "fp32",
+        "commit": commit, "commands": {stage: f"pcflow {' '.join(args)}" for stage, args in stages.items()},
+        "train_seconds": _train_seconds(run_folder), "parameters": sum(p.numel() for p in model.parameters()),
+        "scores": {"trained_fp32": trained, "shipped": shipped},
+        "check": check,
+    }
+    if "plan" in stages:
+        planning = _metrics(run_folder / "plan" / "results.json")
+        card["planning"] = {key: planning[key] for key in ("success_per_seed", "success_mean", "success_min",
+                                                            "success_max", "final_goal_distance_m", "seconds_per_step")}
+        card["planning"]["episodes_per_seed"] = planning["config"]["episodes"]
+    if name == "push64":
+        card["vanilla"] = _metrics(run_dir("push64-vanilla") / "eval" / "metrics.json")
+        card["commands"]["vanilla"] = " && ".join(f"pcflow {' '.join(args)}"
+                                                  for args in commands("push64-vanilla", plan_seeds).values())
+    card["summary"] = _summary(card)
+    (folder / CARD_JSON).write_text(json.dumps(card, indent=2) + "\n")
+    (folder / "README.md").write_text(model_card(card))
+    print(f"[zoo] shipped {name}: {card['summary']} ({card['precision']}, "
+          f"{(folder / 'model.safetensors').stat().st_size / 1e6:.1f} MB)", flush=True)
+
+
+def _train_seconds(run_folder: Path) -> float:
+    """The training wall time: the last ``elapsed_s`` of the run's log.csv (it adds up across resumes)."""
+    rows = (run_folder / "log.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    return float(rows[-1].split(",")[header.index("elapsed_s")])
+
+
+def _ratio(metrics: dict, key: str) -> str:
+    value = metrics.get(key)
+    return "-" if value is None else f"{value:.3f}"
+
+
+def _summary(card: dict) -> str:
+    scores = card["scores"]["shipped"]
+    if card["kind"] == "stage1":
+        line = (f"moving-point EPE / zero flow {scores['flow_moving_ratio_true_frames']:.2f} on true frames "
+                f"(objects {scores['flow_moving_ratio_true_frames_objects']:.2f}), {scores['flow_moving_ratio']:.2f} "
+                "over 15-step rollouts")
+        if "planning" in card:
+            line += f"; plans {card['planning']['success_mean']:.2f}"
+        return line
+    return (f"moving region {scores['psnr_moving']:.2f} dB over 15-step rollouts (copying the frame "
+            f"{scores['copy_frame']['psnr_moving']:.2f}, Vanilla {card['vanilla']['psnr_moving']:.2f}); stage 1 "
+            f"{scores['flow_moving_ratio_first_step']:.2f}x zero flow on the first step")
+
+
+def _flow_rows(metrics: dict, rows: tuple[tuple[str, str], ...]) -> list[str]:
+    return [f"| {label} | {_ratio(metrics, f'flow_moving_ratio{suffix}')} | "
+            f"{_ratio(metrics, f'flow_moving_ratio{suffix}_effector')} | "
+            f"{_ratio(metrics, f'flow_moving_ratio{suffix}_objects')} |" for suffix, label in rows]
+
+
+def model_card(card: dict) -> str:
+    """The README.md of a shipped model, from its ``card.json``."""
+    name, kind, shipped, fp32 = card["name"], card["kind"], card["scores"]["shipped"], card["scores"]["trained_fp32"]
+    what = ("Stage 1 of FlowDreamer alone (the flow backbone), trained with `pcflow train --stage1-only`, "
+            "for planning with the 3-D flow cost and for inspecting predicted flow"
+            if kind == "stage1" else
+            "The FlowDreamer world model (stage 1 flow backbone + stage 2 flow-conditioned generator, trained end "
+            "to end)")
+    data = card["commands"]["collect" if "collect" in card["commands"] else "vanilla"]
+    lines = [
+        f"# {name}", "",
+        f"{what}, on the `{card['task']}` task at 64x64. {card['summary'].capitalize()}.", "",
+        "| | |", "|---|---|",
+        f"| kind | {'stage 1 (`backbones.FlowBackbone`)' if kind == 'stage1' else '`pcflow.models.WorldModel`'}, "
+        f"{card['parameters'] / 1e6:.2f} M parameters |",
+        f"| weights | {card['precision']} safetensors (scores below: the shipped copy against fp32) |",
+        f"| training | the `pcflow` recipe, {card['train_seconds'] / 60:.0f} min on one CPU thread |",
+        f"| made at commit | `{card['commit']}`, by `python scripts/make_zoo.py {name}` |", "",
+        "## Use", "",
+        "```python",
+        (f'from backbones import load_backbone\n\nstage1 = load_backbone("{name}")' if kind == "stage1" else
+         f'from pcflow.models import WorldModel\n\nmodel = WorldModel.from_pretrained("{name}")'),
+        "```", "",
+        "```bash",
+        f"pcflow eval --ckpt {name} --data YOUR_STORE --out outputs/eval_{name}",
+        *([f"pcflow plan --model {name} --task {card['task']} --cost flow"] if "planning" in card else []),
+        *([f"pcflow view YOUR_STORE --ckpt {name}"] if kind == "world_model" else []),
+        "```", "",
+        "## Scores", "",
+        f"On the {shipped['windows']} test windows of its data (15 steps each, rolled out from one context frame; "
+        f"`{card['commands']['eval']}`). Moving-point EPE / zero flow (lower is better; zero flow is 1):", "",
+        "| stage 1 | all moving points | effector | objects |", "|---|---:|---:|---:|",
+    ]
+    if kind == "stage1":
+        lines += _flow_rows(shipped, (("_true_frames", "on every true test frame"),
+                                      ("", "over its own 15-step rollouts")))
+        lines += _flow_rows(fp32, (("_true_frames", "the same, fp32 weights"),))
+    else:
+        lines += _flow_rows(shipped, (("_first_step", "first step (true context frame)"),
+                                      ("", "over the 15-step rollout")))
+        vanilla, copy = card["vanilla"], shipped["copy_frame"]
+        lines += ["", "Predicted frames over the rollout, PSNR (dB):", "",
+                  "| | full frame | moving region |", "|---|---:|---:|",
+                  f"| {name} | {shipped['psnr']:.2f} | {shipped['psnr_moving']:.2f} |",
+                  f"| {name}, fp32 weights | {fp32['psnr']:.2f} | {fp32['psnr_moving']:.2f} |",
+                  f"| Vanilla (no flow), same data and budget | {vanilla['psnr']:.2f} | {vanilla['psnr_moving']:.2f} |",
+                  f"| copying the context frame | {copy['psnr']:.2f} | {copy['psnr_moving']:.2f} |"]
+    if "planning" in card:
+        plan = card["planning"]
+        seeds = len(plan["success_per_seed"])
+        lines += ["", f"Planning (`{card['commands']['plan']}`): MPPI with the 3-D flow cost, "
+                      f"{plan['episodes_per_seed']} layouts x {seeds} planner seed{'s' * (seeds > 1)}; success "
+                      f"**{plan['success_mean']:.2f}** [{plan['success_min']:.2f}, {plan['success_max']:.2f}], final goal "
+                      f"distance {plan['final_goal_distance_m']:.3f} m, {plan['seconds_per_step']:.1f} s per step."]
+    check = card["check"]
+    lines += ["", "## How it was made", "", "```bash", *card["commands"].values(), "```", "",
+              f"Data: `{data}`.", "",
+              "## Its check", "",
+              f"`tests/test_zoo.py` collects {check['collect']['episodes']} fresh episodes (seed "
+              f"{check['collect']['seed']}, none of them trained on) and scores this model on them; it must score "
+              f"within {check['tolerance']['ratio']:.0%} (ratios) and {check['tolerance']['psnr_db']} dB (PSNR) of:",
+              "", "| metric | value |", "|---|---:|",
+              *[f"| `{key}` | {value:.4f} |" for key, value in check["metrics"].items()], ""]
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -140,10 +335,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("models", nargs="+", choices=sorted(MODELS))
     parser.add_argument("--plan-seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--ship", action="store_true", help="write the package's model folders of made models")
+    parser.add_argument("--commit", default=None, help="the commit the models were made at (default: HEAD)")
     args = parser.parse_args(argv)
+    commit = args.commit or subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                                           text=True, check=True).stdout.strip()
     for name in args.models:
         if args.ship:
-            ship(name, args.plan_seeds)
+            ship(name, args.plan_seeds, commit)
         else:
             make(name, args.plan_seeds)
 

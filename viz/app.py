@@ -32,6 +32,7 @@ import torch
 from pcflow._checks import check_int
 from pcflow._optional import require
 from pcflow.data.actions import previous_actions
+from pcflow.data.bodies import BODY_GROUPS, body_groups
 from pcflow.data.datasets import carried_flows, open_source
 from pcflow.data.episode import Episode
 from pcflow.data.store import SPLITS
@@ -40,8 +41,9 @@ from pcflow.io import to_uint8, to_uint8_image
 from pcflow.metrics import MOVING_THRESHOLD_M, FlowErrors
 from viz.scene import FlowFrame, FlowScene, flow_frame_from_rgbd
 
-__all__ = ["EpisodeBrowser", "FlowViewer", "StepPrediction", "TrainingView", "browse_data", "flow_error_text",
-           "show_flow", "world_model_predictor"]
+__all__ = ["EpisodeBrowser", "FlowViewer", "StepPrediction", "TrainingView", "body_error_text", "browse_data",
+           "flow_error_text",
+           "show_flow", "stage1_predictor", "world_model_predictor"]
 
 
 def _viser():
@@ -131,6 +133,11 @@ def show_flow(points, flow=None, colors=None, pred_flow=None, host: str = "127.0
     return viewer
 
 
+def _moving_text(errors: dict) -> str:
+    return (f"{100 * errors['epe_moving_m']:.2f} cm vs zero flow {100 * errors['zero_flow_epe_moving_m']:.2f} cm "
+            f"(ratio {errors['moving_ratio']:.2f})")
+
+
 def flow_error_text(frame: FlowFrame) -> str:
     """Markdown line: the end-point error of ``frame``'s predicted flow on its ``(N, 3)`` points, on all of
     them and on the moving ones (ground truth above :data:`~pcflow.metrics.MOVING_THRESHOLD_M`) beside the
@@ -144,8 +151,25 @@ def flow_error_text(frame: FlowFrame) -> str:
     if not errors["points_moving"]:
         return text + f"; no point moves more than {MOVING_THRESHOLD_M * 1e3:g} mm"
     return text + (f"; **moving** ({errors['points_moving']} points, > {MOVING_THRESHOLD_M * 1e3:g} mm) "
-                   f"{100 * errors['epe_moving_m']:.2f} cm vs zero flow {100 * errors['zero_flow_epe_moving_m']:.2f} cm "
-                   f"(ratio {errors['moving_ratio']:.2f})")
+                   + _moving_text(errors))
+
+
+def body_error_text(episode: Episode, t: int, pred_flow: np.ndarray) -> str:
+    """Markdown lines: the moving-point error of ``(H, W, 3)`` ``pred_flow`` on step t, for the effector and
+    for the objects apart (:mod:`pcflow.data.bodies`); empty when the episode names no bodies."""
+    if not episode.metadata.get("body_names"):
+        return ""
+    groups = body_groups(episode.metadata)[episode.segmentation[t]]
+    lines = []
+    for code, name in enumerate(BODY_GROUPS, start=1):
+        keep = episode.flow_valid[t] & (groups == code)
+        errors = FlowErrors().update(torch.from_numpy(pred_flow[keep]), torch.from_numpy(episode.flow[t][keep]))
+        summary = errors.summary()
+        if summary["points_moving"]:
+            lines.append(f"- **{name}** ({summary['points_moving']} moving points) {_moving_text(summary)}")
+        else:
+            lines.append(f"- **{name}**: still")
+    return "\n\n" + "\n".join(lines)
 
 
 @dataclass
@@ -177,6 +201,7 @@ class _ImagePanel:
         with self.server.atomic():
             self.frame_t.image = to_uint8_image(frame_t)
             self.gt_next.image = to_uint8_image(gt_next)
+            self.predicted_next.visible = predicted_next is not None  # stage 1 alone predicts no frame
             if predicted_next is not None:
                 self.predicted_next.image = to_uint8_image(predicted_next)
 
@@ -249,7 +274,7 @@ class EpisodeBrowser(FlowViewer):
         )
         self.update(shown)
         if self.flow_error is not None:
-            self.flow_error.content = flow_error_text(shown)
+            self.flow_error.content = flow_error_text(shown) + body_error_text(episode, t, prediction.flow)
         self.images.show(episode.rgb[t], episode.rgb[t + 1], None if prediction is None else prediction.next_rgb)
         return shown
 
@@ -320,34 +345,63 @@ class TrainingView(FlowViewer):
         return shown
 
 
-def world_model_predictor(model, seed: int = 0, num_inference_steps: int | None = None) -> Predictor:
-    """A :data:`Predictor` from a trained ``pcflow.models.WorldModel``: one-step
-    predictions from the ground-truth frame t (teacher forcing), seeded per step."""
+def _model_inputs(episode: Episode, t: int, action_history: int, reads_previous_flow: bool):
+    """Frame t of ``episode`` as a model reads it: ``(frame, actions (1, A), past_actions (1, k, A),
+    previous_flow (1, 3, H, W) or None)``, the previous flow carried from the true flow of step t-1."""
+    frame = RGBDFrame.from_numpy(episode.rgb[t], episode.depth[t], episode.intrinsics,
+                                 T_world_camera=episode.T_world_camera[t])
+    actions = torch.from_numpy(episode.actions[t : t + 1])
+    past = torch.from_numpy(previous_actions(episode.actions, t, action_history))[None]
+    previous_flow = None
+    if reads_previous_flow and t > 0:
+        previous_flow = torch.from_numpy(carried_flows(
+            episode.depth[t - 1:t + 1], episode.flow[t - 1:t], episode.flow_valid[t - 1:t], episode.intrinsics,
+            episode.T_world_camera[t - 1:t + 1])).permute(0, 3, 1, 2)
+    return frame, actions, past, previous_flow
+
+
+def _cached(predict_step: Callable[[Episode, int], StepPrediction]) -> Predictor:
+    """``predict_step`` remembered per (episode, t), so that browsing back and forth predicts once."""
     cache: dict[tuple[int, int], StepPrediction] = {}
 
     def predict(episode: Episode, t: int) -> StepPrediction:
         key = (id(episode), t)
         if key not in cache:
-            frame = RGBDFrame.from_numpy(episode.rgb[t], episode.depth[t], episode.intrinsics,
-                                         T_world_camera=episode.T_world_camera[t])
-            actions = torch.from_numpy(episode.actions[t : t + 1])
-            past = torch.from_numpy(previous_actions(episode.actions, t, model.config.action_history))[None]
-            previous_flow = None
-            if model.reads_previous_flow and t > 0:
-                previous_flow = torch.from_numpy(carried_flows(
-                    episode.depth[t - 1:t + 1], episode.flow[t - 1:t], episode.flow_valid[t - 1:t], episode.intrinsics,
-                    episode.T_world_camera[t - 1:t + 1])).permute(0, 3, 1, 2)
-            next_rgb, flow, _ = model.predict(frame, actions, seed=seed + t, num_inference_steps=num_inference_steps,
-                                              past_actions=past, previous_flow=previous_flow)
             if len(cache) > 256:  # bound the memory of a long browsing session
                 cache.clear()
-            cache[key] = StepPrediction(
-                flow=flow[0].permute(1, 2, 0).numpy(),
-                next_rgb=to_uint8(next_rgb[0].permute(1, 2, 0)),
-            )
+            cache[key] = predict_step(episode, t)
         return cache[key]
 
     return predict
+
+
+def world_model_predictor(model, seed: int = 0, num_inference_steps: int | None = None) -> Predictor:
+    """A :data:`Predictor` from a trained ``pcflow.models.WorldModel``: one-step
+    predictions from the ground-truth frame t (teacher forcing), seeded per step."""
+
+    def predict_step(episode: Episode, t: int) -> StepPrediction:
+        frame, actions, past, previous_flow = _model_inputs(episode, t, model.config.action_history,
+                                                            model.reads_previous_flow)
+        with torch.no_grad():
+            next_rgb, flow, _ = model.predict(frame, actions, seed=seed + t, num_inference_steps=num_inference_steps,
+                                              past_actions=past, previous_flow=previous_flow)
+        return StepPrediction(flow=flow[0].permute(1, 2, 0).numpy(), next_rgb=to_uint8(next_rgb[0].permute(1, 2, 0)))
+
+    return _cached(predict_step)
+
+
+def stage1_predictor(backbone) -> Predictor:
+    """A :data:`Predictor` from stage 1 trained alone (a ``backbones.FlowBackbone``): its flow from the
+    ground-truth frame t, no next frame."""
+
+    def predict_step(episode: Episode, t: int) -> StepPrediction:
+        frame, actions, past, previous_flow = _model_inputs(episode, t, backbone.config.action_history,
+                                                            backbone.config.use_previous_flow)
+        with torch.no_grad():
+            prediction = backbone.eval()(frame, actions, past_actions=past, previous_flow=previous_flow)
+        return StepPrediction(flow=prediction.image[0].permute(1, 2, 0).numpy())
+
+    return _cached(predict_step)
 
 
 def browse_data(path, predictor: Predictor | None = None, splits: Sequence[str] | None = None,

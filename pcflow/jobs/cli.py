@@ -24,6 +24,7 @@ from pcflow.jobs.demo import DemoConfig, run_demo, run_world_model_demo
 from pcflow.jobs.evaluate import EvalConfig
 from pcflow.jobs.evaluate import evaluate as run_evaluate
 from pcflow.jobs.view import ViewConfig
+from pcflow.jobs.zoo import shipped_lines
 from pcflow.jobs.view import view as run_view
 from pcflow.planning import planning_table, run_planning
 from pcflow.planning.runner import PlanConfig
@@ -35,7 +36,7 @@ from viz.app import TrainingView
 __all__ = ["main"]
 
 def info() -> None:
-    """Print versions, the compute device and which optional parts are installed."""
+    """Print versions, the compute device, which optional parts are installed and the shipped models."""
     rows = {"pcflow": pcflow.__version__, "python": sys.version.split()[0], "torch": torch.__version__,
             "cuda": torch.cuda.is_available()}
     for name, (purpose, install) in OPTIONAL_PACKAGES.items():
@@ -47,6 +48,9 @@ def info() -> None:
     width = max(map(len, rows))
     for key, value in rows.items():
         print(f"{key:<{width}}  {value}")
+    print("\nshipped models (--ckpt NAME, --model NAME; model cards in pcflow/zoo/NAME/README.md):")
+    for line in shipped_lines() or ["none"]:
+        print(f"  {line}")
 
 
 def demo(config: tyro.conf.OmitArgPrefixes[DemoConfig]) -> None:

@@ -7,8 +7,9 @@ from pathlib import Path
 
 import tyro
 
-from pcflow.training.checkpoints import load_checkpoint_model
-from viz.app import browse_data, world_model_predictor
+from backbones import FlowBackbone
+from pcflow.training.checkpoints import load_model
+from viz.app import browse_data, stage1_predictor, world_model_predictor
 from viz.screenshot import screenshot as take_screenshot
 
 __all__ = ["ViewConfig", "view"]
@@ -24,8 +25,9 @@ class ViewConfig:
         port: first port to try; a busy port moves on to the next free one.
         fps: playback rate of the Play checkbox.
         max_arrows: flow segments drawn per overlay.
-        ckpt: a trained world model (``pcflow train`` output or its ``model/`` folder): shows its
-            predicted flow, the flow error and the predicted next frame for every step.
+        ckpt: a trained model: a run folder of ``pcflow train``, a model folder or a shipped model's name
+            (``pcflow info`` lists them). Shows its predicted flow and flow error (all moving points, the
+            effector and the objects) for every step, and a world model's predicted next frame.
         num_inference_steps: sampler steps for those predictions (default: the model's).
         screenshot: write a headless-Chromium screenshot of the viewer to this PNG and exit.
     """
@@ -44,8 +46,9 @@ def view(config: ViewConfig) -> None:
     """Serve the viewer until Ctrl-C (or write the screenshot and return)."""
     predictor = None
     if config.ckpt is not None:
-        predictor = world_model_predictor(load_checkpoint_model(config.ckpt),
-                                          num_inference_steps=config.num_inference_steps)
+        model = load_model(config.ckpt)
+        predictor = (stage1_predictor(model) if isinstance(model, FlowBackbone) else
+                     world_model_predictor(model, num_inference_steps=config.num_inference_steps))
     browser = browse_data(config.path, predictor=predictor, host=config.host, port=config.port, fps=config.fps,
                           max_arrows=config.max_arrows)
     if config.screenshot is not None:

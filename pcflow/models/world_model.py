@@ -691,11 +691,12 @@ class WorldModel(nn.Module):
 
     @classmethod
     def from_pretrained(cls, path: str | Path, map_location: str | torch.device = "cpu") -> WorldModel:
-        """Load a folder written by :meth:`save_pretrained` (safetensors only; pickles are refused)."""
+        """Load a folder written by :meth:`save_pretrained`, or a shipped model by name (``"push64"``,
+        :mod:`pcflow.zoo`). Safetensors only; pickles are refused."""
         fix = "undo the hand edit, or re-save the checkpoint (WorldModel.save_pretrained)"
         document, weights = read_pretrained(path, FORMAT, "world-model", "pass the model/ folder of a pcflow run", fix,
                                             error=CheckpointError)
-        config_path = Path(path) / CONFIG_NAME
+        config_path = weights.parent / CONFIG_NAME
         try:
             config = WorldModelConfig.from_dict(document)
         except ValueError as e:

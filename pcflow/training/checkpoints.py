@@ -18,6 +18,7 @@ import torch
 from backbones import BACKBONE_FORMAT, load_backbone
 from pcflow.errors import CheckpointError
 from pcflow.io import PRETRAINED_CONFIG, PRETRAINED_WEIGHTS, pretrained_format
+from pcflow.zoo import resolve_model
 
 __all__ = ["CHECKPOINTS", "CHECKPOINT_FILES", "LATEST", "MODEL_DIR", "STATE_JSON", "STATE_TENSORS", "latest_checkpoint",
            "load_checkpoint_model", "load_model", "model_folder"]
@@ -61,9 +62,9 @@ def latest_checkpoint(out: Path) -> Path | None:
 
 def model_folder(path: str | Path) -> Path:
     """The ``save_pretrained`` folder a run folder (its final ``model/``, else its latest checkpoint's),
-    a checkpoint folder or a model folder holds. A file raises :class:`~pcflow.errors.CheckpointError`,
-    a folder without a model ``FileNotFoundError``."""
-    path = Path(path)
+    a checkpoint folder, a model folder or a shipped model's name (:mod:`pcflow.zoo`) holds. A file raises
+    :class:`~pcflow.errors.CheckpointError`, a folder without a model or an unknown name ``FileNotFoundError``."""
+    path = resolve_model(path)
     if path.is_file():
         raise CheckpointError(f"--ckpt {path} is a file: pass the run folder of pcflow train (or its model/ folder)",
                               path)

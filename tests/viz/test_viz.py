@@ -77,6 +77,58 @@ def test_flow_error_numbers_on_moving_points(browser, episode):
         plain.close()
 
 
+def test_flow_error_numbers_per_body(episode):
+    """The effector's and the objects' moving-point numbers, each by hand from the segmentation."""
+    import dataclasses
+
+    from viz.app import body_error_text
+
+    named = dataclasses.replace(episode, metadata={**episode.metadata, "effector_bodies": ["object1"]})
+    t = 0
+    pred = 0.5 * named.flow[t]
+    text = body_error_text(named, t, pred)
+    ids = named.segmentation[t]
+    for name, bodies in (("effector", [1]), ("objects", [0, 2, 3])):
+        keep = named.flow_valid[t] & np.isin(ids, bodies)
+        magnitude = np.linalg.norm(named.flow[t][keep], axis=-1)
+        moving = magnitude > 1e-3
+        if moving.any():
+            assert (f"**{name}** ({moving.sum()} moving points) {100 * 0.5 * magnitude[moving].mean():.2f} cm vs "
+                    f"zero flow {100 * magnitude[moving].mean():.2f} cm (ratio 0.50)") in text, text
+        else:
+            assert f"**{name}**: still" in text, text
+    assert "ratio 0.50" in text
+    unnamed = dataclasses.replace(episode, metadata={"task": "recording"})
+    assert body_error_text(unnamed, t, pred) == ""  # no body names, no per-body numbers
+
+
+def test_stage1_predictions_are_shown():
+    """A stage 1 trained alone (`pcflow view DATA --ckpt STAGE1`): its splatted flow reaches the scene, no frame."""
+    from backbones import make_backbone
+    from pcflow.geometry.frames import RGBDFrame
+    from viz.app import stage1_predictor
+
+    episode = raycast_episode(seed=5, num_steps=2, image_size=32)
+    torch.manual_seed(0)
+    backbone = make_backbone("unet2d", preset="tiny", action_dim=episode.action_dim).eval()
+    app = EpisodeBrowser(["ep"], lambda name: episode, predictor=stage1_predictor(backbone), port=18620,
+                         verbose=False)
+    try:
+        app.frame_slider.value = 1
+        frame = RGBDFrame.from_numpy(episode.rgb[1], episode.depth[1], episode.intrinsics,
+                                     T_world_camera=episode.T_world_camera[1])
+        with torch.no_grad():
+            flow = backbone(frame, torch.from_numpy(episode.actions[1:2])).image
+        valid = episode.flow_valid[1] & (episode.depth[1] > 0)
+        expected = flow[0].permute(1, 2, 0).numpy()[valid] @ episode.T_world_camera[1][:3, :3].T
+        assert np.abs(expected).max() > 0
+        assert np.allclose(app.scene.flows()["pred"], expected, atol=1e-5)
+        assert "**Flow EPE**" in app.flow_error.content
+        assert not app.images.predicted_next.visible
+    finally:
+        app.close()
+
+
 def test_slider_moves_points_and_arrows(browser, episode):
     before = browser.scene.cloud.points.copy()
     node_count = len(browser.server.scene._handle_from_node_name)
