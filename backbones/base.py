@@ -41,7 +41,7 @@ from pcflow.data.batch import TransitionBatch, require_previous_flow
 from pcflow.errors import CheckpointError, file_message
 from pcflow.geometry.frames import RGBDFrame, mirror_vector_image
 from pcflow.geometry.points import PointCloud
-from pcflow.io import PRETRAINED_CONFIG, load_safetensors, read_pretrained, write_pretrained
+from pcflow.io import PRETRAINED_CONFIG, check_pretrained_weights, load_safetensors, read_pretrained, write_pretrained
 from pcflow.registry import Registry
 
 __all__ = [
@@ -379,12 +379,13 @@ def make_backbone(name: str, preset: str | None = None, **overrides: Any) -> Flo
 
 
 def load_backbone(path: str | Path, map_location: str | torch.device = "cpu") -> FlowBackbone:
-    """Load a folder written by :meth:`FlowBackbone.save_pretrained` (safetensors only; pickles are refused)."""
+    """Load a folder written by :meth:`FlowBackbone.save_pretrained`, or a shipped stage 1 by name
+    (``"push64-stage1"``, :mod:`pcflow.zoo`). Safetensors only; pickles are refused."""
     fix = "undo the hand edit, or re-save the backbone (FlowBackbone.save_pretrained)"
     config, weights = read_pretrained(path, BACKBONE_FORMAT, "backbone", "pass a folder FlowBackbone.save_pretrained "
                                       "wrote (a world model's folder loads with WorldModel.from_pretrained)", fix,
                                       error=CheckpointError)
-    config_path = Path(path) / PRETRAINED_CONFIG
+    config_path = weights.parent / PRETRAINED_CONFIG
     try:
         options = dict(config)
         backbone = backbone_config(options.pop("name"), **options).build()
@@ -397,4 +398,5 @@ def load_backbone(path: str | Path, map_location: str | torch.device = "cpu") ->
         backbone.load_state_dict(state)
     except RuntimeError as e:
         raise CheckpointError(file_message(weights, f"does not match its config.json ({e})", fix), weights) from e
+    check_pretrained_weights(weights, CheckpointError)
     return backbone.to(map_location)

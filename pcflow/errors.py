@@ -13,7 +13,9 @@ pcflow's readers keeps working. The subclasses say which kind of thing is bad:
 * :class:`~pcflow.data.store.EpisodeStoreError`: an episode store or a
   paper-format folder (defined beside the store; a subclass of this class);
 * :class:`CheckpointError`: a world-model or trainer checkpoint;
-* :class:`OutputFolderError`: a job's ``--out`` that it must not write into.
+* :class:`OutputFolderError`: a job's ``--out`` that it must not write into;
+* :class:`FolderLockedError`: a folder another job is writing (``pcflow.locks``);
+* :class:`DiskFullError`: a write that failed for want of space, quota or a writable file system.
 
 This module imports nothing heavy: ``import pcflow.errors`` stays cheap.
 """
@@ -22,7 +24,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["PcflowError", "CheckpointError", "OutputFolderError", "file_message"]
+__all__ = ["PcflowError", "CheckpointError", "DiskFullError", "FolderLockedError", "OutputFolderError", "file_message"]
 
 
 class PcflowError(ValueError):
@@ -42,6 +44,15 @@ class CheckpointError(PcflowError):
 
 class OutputFolderError(PcflowError):
     """A job's output folder it refuses to write into (a file, or a folder holding someone else's files)."""
+
+
+class FolderLockedError(PcflowError):
+    """A folder another process is writing: a second writer would interleave its files with the first's."""
+
+
+class DiskFullError(PcflowError):
+    """A job's write failed for want of space (``ENOSPC``), quota (``EDQUOT``) or a writable file system
+    (``EROFS``); the message says what was finished and kept, and how to resume."""
 
 
 def file_message(path: str | Path, problem: str, fix: str) -> str:

@@ -8,6 +8,8 @@ header error (``docs/reliability.md``, "Files and checkpoints").
 
 from __future__ import annotations
 
+import errno
+import hashlib
 import json
 import os
 import tempfile
@@ -21,9 +23,10 @@ import torch
 from pcflow.errors import OutputFolderError, PcflowError, file_message
 from pcflow.zoo import resolve_model
 
-__all__ = ["atomic_write_bytes", "save_png", "save_gif", "to_uint8", "to_uint8_image", "read_json", "load_safetensors",
-           "check_output_dir", "markdown_table", "write_pretrained", "read_pretrained", "pretrained_format", "PRETRAINED_CONFIG",
-           "PRETRAINED_WEIGHTS"]
+__all__ = ["DISK_FULL_ERRNOS", "PRETRAINED_CONFIG", "PRETRAINED_WEIGHTS", "atomic_write_bytes", "check_output_dir",
+           "check_pretrained_weights", "check_sha256", "disk_full_message", "is_disk_full", "load_safetensors", "markdown_table",
+           "pretrained_format", "read_json", "read_pretrained", "save_gif", "save_png", "save_safetensors", "to_uint8",
+           "to_uint8_image", "write_pretrained"]
 
 #: the two files of a ``save_pretrained`` folder (diffusers' layout)
 PRETRAINED_CONFIG = "config.json"
@@ -154,6 +157,29 @@ def load_safetensors(path: str | Path, fix: str, device: str | torch.device = "c
                                        "damaged or not a safetensors file", fix), path) from e
 
 
+#: the write failures that mean "no room here" rather than a bug: no space, over quota, a read-only file system
+DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS})
+
+
+def is_disk_full(error: BaseException) -> bool:
+    """Whether ``error`` is an ``OSError`` of :data:`DISK_FULL_ERRNOS` (also as the cause of another error)."""
+    while error is not None:
+        if isinstance(error, OSError) and error.errno in DISK_FULL_ERRNOS:
+            return True
+        error = error.__cause__ or error.__context__
+    return False
+
+
+def disk_full_message(error: OSError, folder: str | Path, kept: str, resume: str) -> str:
+    """The one line of a write that failed for want of room: what failed where, what is kept, how to resume."""
+    while not (isinstance(error, OSError) and error.errno in DISK_FULL_ERRNOS):
+        error = error.__cause__ or error.__context__
+    where = f" ({error.filename})" if error.filename else ""
+    return (f"{folder}: {error.strerror or os.strerror(error.errno)}{where}. Everything written before is whole "
+            f"(files are written under temporary names and renamed); {kept}. Free space (or quota, or mount it "
+            f"writable) and run the same command again: {resume}")
+
+
 def check_output_dir(path: str | Path, option: str = "--out") -> Path:
     """Check ``path`` can be a job's output folder: an existing folder, or creatable (no file in the way).
 
@@ -164,26 +190,53 @@ def check_output_dir(path: str | Path, option: str = "--out") -> Path:
     for candidate in (path, *path.parents):
         if candidate.is_dir():
             return path
-        if candidate.exists():
+        if candidate.exists() and not candidate.is_dir():  # is_dir again: another process may have just made it
             where = "is a file" if candidate == path else f"is inside {candidate}, which is a file"
             raise OutputFolderError(f"{option} {path} {where}, not a folder: pass a folder path "
                                     "(a new or empty folder for a new job)", candidate)
     return path
 
 
-def write_pretrained(path: str | Path, format: str, config: dict, module: torch.nn.Module) -> Path:
-    """Write a ``save_pretrained`` folder: ``config.json`` (``{"format", "version", "config"}``) and
-    ``model.safetensors`` (the module's state, CPU, no pickles), each atomically."""
-    from safetensors.torch import save_file
+def save_safetensors(tensors: dict[str, torch.Tensor], path: str | Path, metadata: dict[str, str] | None = None) -> str:
+    """Write ``tensors`` as a safetensors file atomically (:func:`atomic_write_bytes`, so a full disk is an
+    ``OSError`` and the old file stays whole); returns the file's sha256 (hex), which readers check it by."""
+    from safetensors.torch import save
 
+    data = save(tensors, metadata=metadata)
+    atomic_write_bytes(path, data)
+    return hashlib.sha256(data).hexdigest()
+
+
+def check_sha256(path: str | Path, expected: str | None, fix: str, error: type[PcflowError] = PcflowError) -> None:
+    """Raise ``error`` naming ``path`` when its sha256 is not ``expected`` (None: nothing recorded, not checked)."""
+    if expected is None:
+        return
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 24), b""):
+            digest.update(block)
+    if digest.hexdigest() != expected:
+        raise error(file_message(path, f"is damaged: its sha256 is {digest.hexdigest()[:12]}..., not the "
+                                       f"{expected[:12]}... recorded when it was written (changed bytes)", fix), path)
+
+
+def check_pretrained_weights(weights: Path, error: type[PcflowError] = PcflowError) -> None:
+    """Raise ``error`` when the bytes of a ``save_pretrained`` folder's weights are not those its ``config.json``
+    recorded (``"weights_sha256"``; folders written before it was recorded are not checked). Called after the
+    weights loaded, so that a truncated file or weights of another model get their own, more precise message."""
+    document = read_json(weights.parent / PRETRAINED_CONFIG, "re-copy the folder", error=error)
+    check_sha256(weights, document.get("weights_sha256"), "re-copy the folder, or re-save the model", error)
+
+
+def write_pretrained(path: str | Path, format: str, config: dict, module: torch.nn.Module) -> Path:
+    """Write a ``save_pretrained`` folder: ``model.safetensors`` (the module's state, CPU, no pickles), then
+    ``config.json`` (``{"format", "version", "config", "weights_sha256"}``), each atomically."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    document = {"format": format, "version": 1, "config": config}
-    atomic_write_bytes(path / PRETRAINED_CONFIG, json.dumps(document, indent=2).encode())
     state = {k: v.detach().contiguous().cpu().clone() for k, v in module.state_dict().items()}
-    tmp = path / (PRETRAINED_WEIGHTS + ".tmp")
-    save_file(state, str(tmp), metadata={"format": format})
-    tmp.replace(path / PRETRAINED_WEIGHTS)
+    sha256 = save_safetensors(state, path / PRETRAINED_WEIGHTS, metadata={"format": format})
+    document = {"format": format, "version": 1, "config": config, "weights_sha256": sha256}
+    atomic_write_bytes(path / PRETRAINED_CONFIG, json.dumps(document, indent=2).encode())
     return path
 
 
@@ -200,9 +253,10 @@ def read_pretrained(path: str | Path, format: str, what: str, hint: str, fix: st
         error: the :class:`~pcflow.errors.PcflowError` subclass raised for a damaged file.
 
     ``path`` may name a shipped model (:func:`pcflow.zoo.resolve_model`). A missing folder or file raises
-    ``FileNotFoundError``; pickled weights are refused, never loaded.
+    ``FileNotFoundError``; pickled weights are refused, never loaded. Once the weights are loaded,
+    :func:`check_pretrained_weights` checks their bytes.
     """
-    path = resolve_model(path)
+    path = resolve_model(path, f"{what} checkpoint")
     if not path.is_dir():
         raise FileNotFoundError(f"no {what} checkpoint folder at {str(path)!r}")
     weights = path / PRETRAINED_WEIGHTS

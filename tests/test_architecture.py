@@ -18,7 +18,7 @@ PACKAGES = ("pcflow", "backbones", "viz")
 #: layer -> the module-name prefixes that belong to it (the longest matching prefix wins)
 LAYERS = {
     "base": ("pcflow.errors", "pcflow.io", "pcflow.progress", "pcflow.optim", "pcflow.registry", "pcflow._optional",
-             "pcflow._checks", "pcflow.zoo"),
+             "pcflow._checks", "pcflow.zoo", "pcflow.locks", "pcflow.signals"),
     "geometry": ("pcflow.geometry", "pcflow"),  # the package's __init__ re-exports the geometry API
     "metrics": ("pcflow.metrics",),
     "data": ("pcflow.data",),

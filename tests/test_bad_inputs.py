@@ -52,6 +52,7 @@ from pcflow.geometry.camera import pixel_rays
 from pcflow.geometry.splat import sample_depth
 from pcflow.jobs.collect import CollectConfig, collect
 from pcflow.jobs.evaluate import EvalConfig, evaluate
+from pcflow.locks import LOCK_NAME
 from pcflow.models import WorldModel, world_model_config
 from pcflow.training.checkpoints import latest_checkpoint, load_checkpoint_model
 from pcflow.training.trainer import TrainConfig, train
@@ -582,9 +583,19 @@ def truncate(path: Path, fraction: float = 0.5) -> Path:
     return path
 
 
+def flip_last_byte(path: Path) -> Path:
+    """Change one byte of a safetensors file's tensor data (its end), leaving the header whole."""
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0x5A
+    path.write_bytes(bytes(data))
+    return path
+
+
 def snapshot(folder: Path) -> dict[str, bytes]:
-    """Every file under ``folder`` with its bytes: what a refused job must leave as it was."""
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+    """Every file under ``folder`` with its bytes: what a refused job must leave as it was (all but the writer
+    lock's record of its last holder, which a job refused after locking rewrites)."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file() and p.name != LOCK_NAME}
 
 
 # --- paper format
@@ -909,6 +920,8 @@ FILE_CASES = [
     ("ckpt-weights-other-variant", lambda f, t: model_with_weights(
         f, t, lambda p: shutil.copy(f.vanilla / "model.safetensors", p)), C,
      "model.safetensors does not match this flowdreamer world model; missing: backbone"),
+    ("ckpt-weights-changed-bytes", lambda f, t: model_with_weights(f, t, flip_last_byte), C,
+     "model/model.safetensors is damaged: its sha256 is"),
     ("ckpt-pickled-weights-only", lambda f, t: WorldModel.from_pretrained(_pickled_folder(t)), C,
      "holds pickled weights ['pytorch_model.bin'], which pcflow refuses to load"),
     ("ckpt-a-file", lambda f, t: load_checkpoint_model(_write(t / "model.safetensors", b"x")), C,
@@ -927,6 +940,9 @@ FILE_CASES = [
      "step_00000002 holds a trainer state this run cannot restore (ValueError"),
     ("resume-state-tensors-truncated", lambda f, t: resume_with(f, t, in_latest("trainer_state.safetensors", truncate)), C,
      "step_00000002/trainer_state.safetensors is not a readable safetensors file"),
+    ("resume-state-tensors-changed-bytes", lambda f, t: resume_with(f, t, in_latest("trainer_state.safetensors",
+                                                                                  flip_last_byte)), C,
+     "step_00000002/trainer_state.safetensors is damaged: its sha256 is"),
     ("resume-state-tensors-a-pickle", lambda f, t: resume_with(f, t, in_latest(
         "trainer_state.safetensors", lambda p: p.write_bytes(pickle_that_writes(t / "x")))), C,
      "trainer_state.safetensors is not a readable safetensors file"),
@@ -1294,6 +1310,28 @@ def test_truncated_checkpoint_gives_a_clear_error_or_the_exact_weights(files, tm
     if model is not None:
         expected = WorldModel.from_pretrained(files.model).state_dict()
         assert all(torch.equal(v, expected[k]) for k, v in model.state_dict().items())
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_changed_bytes_in_weights_are_always_detected(files, tmp_path, data):
+    """1-4 changed bytes anywhere in a model.safetensors pcflow wrote: always a CheckpointError naming it (its
+    header no longer parses, or the bytes no longer match the sha256 its config.json records)."""
+    folder = tmp_path / "model"
+    if not folder.exists():
+        shutil.copytree(files.model, folder)
+    path = folder / "model.safetensors"
+    original = path.read_bytes()
+    changed = bytearray(original)
+    for at in data.draw(st.sets(st.integers(0, len(changed) - 1), min_size=1, max_size=4), label="offsets"):
+        changed[at] = (changed[at] + data.draw(st.integers(1, 255), label="delta")) % 256
+    path.write_bytes(bytes(changed))
+    try:
+        with pytest.raises(CheckpointError) as error:
+            load_checkpoint_model(folder)
+        assert str(path) in str(error.value)
+    finally:
+        path.write_bytes(original)
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

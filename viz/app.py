@@ -39,6 +39,7 @@ from pcflow.data.store import SPLITS
 from pcflow.geometry.frames import RGBDFrame
 from pcflow.io import to_uint8, to_uint8_image
 from pcflow.metrics import MOVING_THRESHOLD_M, FlowErrors
+from pcflow.signals import Interrupted
 from viz.scene import FlowFrame, FlowScene, flow_frame_from_rgbd
 
 __all__ = ["EpisodeBrowser", "FlowViewer", "StepPrediction", "TrainingView", "body_error_text", "browse_data",
@@ -103,12 +104,12 @@ class FlowViewer:
             self.server.stop()
 
     def serve_forever(self) -> None:
-        """Block until interrupted (Ctrl-C), then stop the server."""
+        """Block until interrupted (Ctrl-C, or SIGTERM), then stop the server."""
         print(f"pcflow viewer at {self.url} (Ctrl-C to stop)")
         try:
             while True:
                 time.sleep(1.0)
-        except KeyboardInterrupt:
+        except (KeyboardInterrupt, Interrupted):
             pass
         finally:
             self.close()

@@ -59,6 +59,7 @@ from pcflow.data.window import Window, check_window_range
 from pcflow.errors import OutputFolderError, PcflowError
 from pcflow.geometry.camera import CameraIntrinsics
 from pcflow.io import check_output_dir, read_json
+from pcflow.locks import folder_entries
 
 __all__ = [
     "EpisodeStore", "EpisodeStoreError", "STORE_FORMAT", "STORE_VERSION", "SPLITS",
@@ -167,7 +168,7 @@ def replace_job_store(path: str | Path, mark: dict, job: str, what: str = "store
     """
     path = Path(path)
     if path.exists() or path.is_symlink():
-        empty = path.is_dir() and not path.is_symlink() and not any(path.iterdir())
+        empty = path.is_dir() and not path.is_symlink() and not folder_entries(path)
         if not empty:
             own = False
             if not path.is_symlink() and is_store(path):
@@ -257,7 +258,7 @@ class EpisodeStore:
     def _create(self, collection: dict | None) -> None:
 
         zarr = _zarr()
-        if self.root.exists() and any(self.root.iterdir()):
+        if self.root.exists() and folder_entries(self.root):
             raise EpisodeStoreError(f"{self.root} exists and is not an episode store (no zarr.json); "
                                     "choose an empty or new folder", self.root)
         # Built beside its final place and renamed in, so a kill during creation never leaves a

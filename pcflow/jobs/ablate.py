@@ -33,7 +33,7 @@ import numpy as np
 from pcflow._checks import check_positive
 from pcflow.data.datasets import TransitionDataset, open_source
 from pcflow.data.store import EpisodeStore, is_store
-from pcflow.io import atomic_write_bytes, read_json
+from pcflow.io import atomic_write_bytes, check_output_dir, read_json
 from pcflow.jobs.collect import CollectConfig, collect
 from pcflow.jobs.evaluate import (
     COPY_FRAME_NAME,
@@ -43,6 +43,7 @@ from pcflow.jobs.evaluate import (
     metrics_table,
     score_next_frame,
 )
+from pcflow.locks import writer_lock
 from pcflow.metrics import MOVING_THRESHOLD_M, FeatureMetricPaths, pearson_r
 from pcflow.models.variants import VARIANTS, VariantName, get_variant
 from pcflow.training.trainer import MODEL_DIR, REUSE_MAY_CHANGE, RUN_CONFIG, TrainConfig, changed_options, model_changes, train
@@ -348,7 +349,14 @@ def _scatter(path: Path, points: dict[str, tuple[list[float], list[float], list[
 
 
 def ablate(config: AblationConfig) -> dict[str, Any]:
-    """Run the ablation of the module docstring; returns ``results.json``'s content."""
+    """Run the ablation of the module docstring; returns ``results.json``'s content. Holds the writer lock
+    of ``config.out`` (:mod:`pcflow.locks`) throughout."""
+    check_output_dir(config.out)
+    with writer_lock(config.out, "pcflow ablate"):
+        return _ablate(config)
+
+
+def _ablate(config: AblationConfig) -> dict[str, Any]:
     import torch
 
     start = time.perf_counter()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import signal
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,6 +16,7 @@ import tyro
 import pcflow
 from pcflow._optional import OPTIONAL_PACKAGES
 from pcflow.errors import PcflowError
+from pcflow.io import disk_full_message, is_disk_full
 from pcflow.jobs.ablate import AblationConfig
 from pcflow.jobs.ablate import ablate as run_ablate
 from pcflow.jobs.collect import CollectConfig, ConvertConfig
@@ -24,10 +26,12 @@ from pcflow.jobs.demo import DemoConfig, run_demo, run_world_model_demo
 from pcflow.jobs.evaluate import EvalConfig
 from pcflow.jobs.evaluate import evaluate as run_evaluate
 from pcflow.jobs.view import ViewConfig
-from pcflow.jobs.zoo import shipped_lines
 from pcflow.jobs.view import view as run_view
+from pcflow.jobs.zoo import shipped_lines
 from pcflow.planning import planning_table, run_planning
 from pcflow.planning.runner import PlanConfig
+from pcflow.signals import Interrupted, exit_code, raise_on_signals, signal_name
+from pcflow.training.checkpoints import CHECKPOINTS
 from pcflow.training.trainer import TrainConfig
 from pcflow.training.trainer import train as run_train
 from viz import save_flow_legend
@@ -125,6 +129,10 @@ def train(command: tyro.conf.OmitArgPrefixes[TrainCommand]) -> None:
         print(f"watch the training run live at {live.url}")
     try:
         result = run_train(config, step_callback=live)
+        if result.interrupted is not None:
+            print(f"pcflow train: interrupted by {signal_name(result.interrupted)} at step {result.step}; checkpoint "
+                  f"written ({config.out / CHECKPOINTS}); the same command resumes", file=sys.stderr)
+            raise SystemExit(exit_code(result.interrupted))
         if result.model_dir is not None:
             what = f"{config.preset}'s stage 1 alone" if config.stage1_only else config.preset
             print(f"trained {what} for {result.step} steps ({result.samples_per_second:.2f} samples/s): "
@@ -244,19 +252,36 @@ def main(argv: list[str] | None = None) -> None:
 
     User errors end with a one-line message (``pcflow: error: ...``) and exit
     status 2 instead of a traceback: every :class:`~pcflow.errors.PcflowError`
-    (bad files, checkpoints, output folders; the base class of pcflow's user
-    errors), a ``ValueError`` raised by pcflow's own argument checks, a missing
-    file, and an ``ImportError`` for a missing optional dependency. Anything
+    (bad files, checkpoints, output folders, a folder another job writes; the
+    base class of pcflow's user errors), a ``ValueError`` raised by pcflow's own
+    argument checks, a missing file, an ``ImportError`` for a missing optional
+    dependency, and a full disk (``ENOSPC``, ``EDQUOT``, ``EROFS``). Anything
     else (a bug, or an error from inside torch or numpy) keeps its traceback.
     ``PCFLOW_TRACEBACK=1`` shows the traceback of user errors too.
+
+    SIGINT (Ctrl-C) and SIGTERM stop a job with one line and the shell's exit
+    status (130, 143); ``pcflow train`` first finishes its step and writes a
+    checkpoint (:mod:`pcflow.signals`).
     """
+    job = (argv if argv is not None else sys.argv[1:])[:1]
     try:
-        tyro.extras.subcommand_cli_from_dict(SUBCOMMANDS, args=argv, prog="pcflow",
-                                             description="pcflow: point-cloud RGB-D world models with 3D scene flow.")
+        with raise_on_signals():
+            tyro.extras.subcommand_cli_from_dict(SUBCOMMANDS, args=argv, prog="pcflow",
+                                                 description="pcflow: point-cloud RGB-D world models with 3D scene "
+                                                             "flow.")
+    except (Interrupted, KeyboardInterrupt) as interruption:
+        signum = getattr(interruption, "signum", signal.SIGINT)
+        if job == ["view"]:  # Ctrl-C is how a viewer is closed
+            raise SystemExit(0) from None
+        print(f"pcflow {' '.join(job)}: interrupted by {signal_name(signum)}; what it finished is kept (whole "
+              "episodes, checkpoints and reports); the same command resumes", file=sys.stderr)
+        raise SystemExit(exit_code(signum)) from None
     except Exception as error:
-        if not _user_error(error) or os.environ.get("PCFLOW_TRACEBACK"):
+        if os.environ.get("PCFLOW_TRACEBACK") or not (_user_error(error) or is_disk_full(error)):
             raise
-        print(f"pcflow: error: {error}", file=sys.stderr)
+        message = str(error) if _user_error(error) else disk_full_message(
+            error, "pcflow " + " ".join(job), "what the job finished is kept", "it redoes only what was not finished")
+        print(f"pcflow: error: {message}", file=sys.stderr)
         raise SystemExit(2) from None
 
 

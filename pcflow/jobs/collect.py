@@ -18,6 +18,7 @@ something else is refused, never overwritten.
 from __future__ import annotations
 
 import multiprocessing
+import signal
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
@@ -35,6 +36,9 @@ from pcflow.data.paper import PaperFormat, is_paper_format, write_paper_episode
 from pcflow.data.raycast import RAYCAST_TASK, raycast_episode
 from pcflow.data.recording import RecordingFormat, check_depth_model, is_recording
 from pcflow.data.store import SPLITS, EpisodeStore, EpisodeStoreError, assign_splits, episode_seed, is_store
+from pcflow.errors import DiskFullError
+from pcflow.io import disk_full_message, is_disk_full
+from pcflow.locks import writer_lock
 from pcflow.progress import progress_bar
 
 __all__ = ["CollectConfig", "CollectReport", "ConvertConfig", "collect", "convert", "known_tasks", "make_episode"]
@@ -164,6 +168,46 @@ class CollectConfig:
         self.task_options = dict(self.task_options or {})
 
 
+def _ignore_interrupts() -> None:
+    """Collection workers leave SIGINT to the parent, which stops the pool (Ctrl-C reaches the whole group)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _run_jobs(store: EpisodeStore, recorded: dict, jobs: list[_Job], workers: int, config: CollectConfig,
+              episodes: int, skipped: int, task: str) -> int:
+    """Collect ``jobs`` into ``store`` (in this process, or a pool of ``workers``); the transitions written.
+
+    Interrupted (a signal, an error), the pool cancels what has not started and lets the episodes being
+    written finish, so only whole episodes are left behind."""
+    transitions = 0
+    bar = progress_bar(total=episodes, initial=skipped, desc=f"collect {task}", unit="episode",
+                       disable=not config.progress)
+    try:
+        if workers == 1 or len(jobs) <= 1:
+            for job in jobs:
+                transitions += _collect_one(str(store.root), recorded, job)
+                bar.update(1)
+            return transitions
+        context = multiprocessing.get_context(config.start_method)
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context,
+                                   initializer=_ignore_interrupts)
+        try:
+            pending = {pool.submit(_collect_one, str(store.root), recorded, job) for job in jobs}
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    transitions += future.result()
+                    bar.update(1)
+        except BrokenProcessPool as e:
+            raise RuntimeError(f"a collection worker died; the finished episodes in {store.root} are kept "
+                               "and re-running the same command resumes") from e
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+        return transitions
+    finally:
+        bar.close()
+
+
 def collect(config: CollectConfig) -> CollectReport:
     """Collect ``config.episodes`` episodes of ``config.task`` into the store at ``config.out`` (resumable)."""
     import time
@@ -175,34 +219,22 @@ def collect(config: CollectConfig) -> CollectReport:
     recorded = {"task": task, "num_steps": config.steps, "seed": seed, "image_size": config.image_size,
                 "policy": config.policy, "split_fractions": fractions, "task_kwargs": config.task_options}
     store = EpisodeStore(config.out, mode="a", collection=recorded)
-    cleaned = store.clean_partial()
-    present = set(store.episodes())
-    jobs = [job for job in (_Job(i, split, episode_seed(seed, i)) for i, split in enumerate(splits))
-            if (job.split, f"{job.index:06d}") not in present or not _finished(store, job, recorded)]
-    skipped = episodes - len(jobs)
-    start, transitions = time.perf_counter(), 0
-    bar = progress_bar(total=episodes, initial=skipped, desc=f"collect {task}", unit="episode",
-                       disable=not config.progress)
-    try:
-        if workers == 1 or len(jobs) <= 1:
-            for job in jobs:
-                transitions += _collect_one(str(store.root), recorded, job)
-                bar.update(1)
-        else:
-            context = multiprocessing.get_context(config.start_method)
-            with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
-                pending = {pool.submit(_collect_one, str(store.root), recorded, job) for job in jobs}
-                try:
-                    while pending:
-                        finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                        for future in finished:
-                            transitions += future.result()
-                            bar.update(1)
-                except BrokenProcessPool as e:
-                    raise RuntimeError(f"a collection worker died; the finished episodes in {store.root} are kept "
-                                       "and re-running the same command resumes") from e
-    finally:
-        bar.close()
+    with writer_lock(store.root, "pcflow collect"):
+        cleaned = store.clean_partial()
+        present = set(store.episodes())
+        jobs = [job for job in (_Job(i, split, episode_seed(seed, i)) for i, split in enumerate(splits))
+                if (job.split, f"{job.index:06d}") not in present or not _finished(store, job, recorded)]
+        skipped = episodes - len(jobs)
+        start = time.perf_counter()
+        try:
+            transitions = _run_jobs(store, recorded, jobs, workers, config, episodes, skipped, task)
+        except OSError as e:
+            if not is_disk_full(e):
+                raise
+            kept = len(store.episodes())
+            raise DiskFullError(disk_full_message(
+                e, store.root, f"its {kept} finished episodes are kept, and the one being written is removed when "
+                f"collection resumes", f"{episodes - kept} episodes remain"), store.root) from e
     return CollectReport(root=store.root, requested=episodes, skipped=skipped, collected=len(jobs),
                          transitions=transitions, seconds=time.perf_counter() - start, cleaned_partial=cleaned)
 
@@ -297,7 +329,6 @@ def convert(config: ConvertConfig) -> int:
                   "depth_model": None if depth_model is None else str(depth_model),
                   "split_fractions": list(reader.split_fractions) if layout == "recording" else None}
         writer = EpisodeStore(dst, mode="a", collection=record)
-        writer.clean_partial()
 
         def write(split: str, episode_id: str, episode: Episode) -> None:
             if estimate_flow:
@@ -313,8 +344,11 @@ def convert(config: ConvertConfig) -> int:
                                         "that sort before earlier ones, which moves splits): convert into a new "
                                         "folder, or put the episodes in train/, val/, test/ folders", writer.root)
             return writer.has_episode(split, episode_id)
-    todo = [(s, e) for s in SPLITS for e in reader.episode_ids(s) if not exists(s, e)]
-    for split, episode_id in progress_bar(todo, desc=f"convert {src.name} -> {dst.name}", unit="episode",
-                                          disable=not progress):
-        write(split, episode_id, reader.read_episode(split, episode_id))
+    with writer_lock(dst, "pcflow convert"):
+        if layout != "store":
+            writer.clean_partial()  # under the lock: a half-written episode is no other writer's
+        todo = [(s, e) for s in SPLITS for e in reader.episode_ids(s) if not exists(s, e)]
+        for split, episode_id in progress_bar(todo, desc=f"convert {src.name} -> {dst.name}", unit="episode",
+                                              disable=not progress):
+            write(split, episode_id, reader.read_episode(split, episode_id))
     return len(todo)

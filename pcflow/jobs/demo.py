@@ -30,11 +30,13 @@ from pcflow.geometry.camera import CameraIntrinsics, project_points
 from pcflow.geometry.flow import flow_to_rgb, rigid_body_flow
 from pcflow.geometry.points import PointCloud
 from pcflow.geometry.splat import intrinsics_matrices, sample_depth
-from pcflow.io import atomic_write_bytes, markdown_table, save_png
+from pcflow.io import atomic_write_bytes, check_output_dir, markdown_table, save_png
 from pcflow.jobs.collect import CollectConfig, collect, known_tasks
 from pcflow.jobs.evaluate import EvalConfig, evaluate
+from pcflow.locks import writer_lock
 from pcflow.progress import progress_bar
 from pcflow.training.trainer import TrainConfig, train
+from pcflow.zoo import shipped_models
 
 __all__ = ["DemoConfig", "depth_consistency", "run_demo", "run_world_model_demo"]
 
@@ -199,11 +201,17 @@ def _evaluate_with_threads(config: EvalConfig, threads: int) -> dict:
 
 def run_world_model_demo(config: DemoConfig) -> dict:
     """Collect -> train -> evaluate -> report (see :class:`DemoConfig`), in under 8 minutes on 2 CPU cores (3.7-3.9 min
-    measured over seeds 0-2).
+    measured over seeds 0-2). Holds the writer lock of ``config.out`` (:mod:`pcflow.locks`) throughout.
 
     Returns:
         the report (also ``out/report.json``).
     """
+    check_output_dir(config.out)
+    with writer_lock(config.out, "pcflow demo"):
+        return _world_model_demo(config)
+
+
+def _world_model_demo(config: DemoConfig) -> dict:
     import time
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
@@ -237,9 +245,12 @@ def run_world_model_demo(config: DemoConfig) -> dict:
     evaluations = {variant: (run, None) for variant, run in variants.items()}
     if config.copy_static_mm is not None:
         evaluations["flowdreamer_static_copied"] = (variants["flowdreamer"], config.copy_static_mm)
+    shipped = _SHIPPED_MODEL in shipped_models() and task == "push" and size == 64
+    if shipped:  # what a trained model looks like on the same test windows (pcflow/zoo/push64/README.md)
+        evaluations[_SHIPPED_MODEL] = (Path(_SHIPPED_MODEL), None)
     eval_configs = [EvalConfig(ckpt=run, data=data, out=out / ("eval" if name == "flowdreamer" else f"eval_{name}"),
                                window=window, seed=seed, num_inference_steps=num_inference_steps, scheduler="ddim",
-                               copy_static_mm=copy_static_mm, gifs=2 if name == "flowdreamer" else 0)
+                               copy_static_mm=copy_static_mm, gifs=2 if name in ("flowdreamer", _SHIPPED_MODEL) else 0)
                     for name, (run, copy_static_mm) in evaluations.items()]
     # two at a time, one thread each, as the training
     with ProcessPoolExecutor(max_workers=min(2, len(eval_configs)), mp_context=get_context("spawn")) as pool:
@@ -258,6 +269,11 @@ def run_world_model_demo(config: DemoConfig) -> dict:
                                                      "flow_moving_ratio_first_step_objects")},
         "stage1_rollout": {k: metrics[k] for k in ("flow_moving_ratio", "flow_moving_ratio_effector",
                                                   "flow_moving_ratio_objects")},
+        "shipped": None if not shipped else {
+            "name": _SHIPPED_MODEL, **{k: results[_SHIPPED_MODEL][k] for k in (
+                "flow_moving_ratio_first_step", "flow_moving_ratio_first_step_effector",
+                "flow_moving_ratio_first_step_objects", "flow_moving_ratio", "flow_moving_ratio_effector",
+                "flow_moving_ratio_objects")}},
         "t+1": {"psnr_moving": {v: r["psnr_moving_per_step"][0] for v, r in results.items()} | {
                     "copy_frame": copy["psnr_moving_per_step"][0]},
                 "psnr": {v: r["psnr_per_step"][0] for v, r in results.items()} | {"copy_frame": copy["psnr_per_step"][0]}},
@@ -271,6 +287,8 @@ def run_world_model_demo(config: DemoConfig) -> dict:
                   "run/log.csv": "training losses and moving-point flow errors", "geometry/": "the geometry demo",
                   "data/": "the collected store",
                   **({"eval_vanilla/metrics.md": "Vanilla's table"} if compare_vanilla else {}),
+                  **({f"eval_{_SHIPPED_MODEL}/rollout_00.gif": f"the shipped {_SHIPPED_MODEL} model on the same "
+                      "test windows (GT | prediction | GT flow | predicted flow)"} if shipped else {}),
                   **({"eval_flowdreamer_static_copied/metrics.md": "FlowDreamer's, frame t copied outside the "
                       "predicted motion"} if config.copy_static_mm is not None else {})},
     }
@@ -280,13 +298,18 @@ def run_world_model_demo(config: DemoConfig) -> dict:
     return report
 
 
+#: the shipped model the demo scores beside the one it trains (pcflow.zoo), and its name in the report
+_SHIPPED_MODEL = "push64"
+_SHIPPED_LABEL = "push64 (shipped)"
+
+
 def _ratio(value: float | None) -> str:
     return "–" if value is None else f"{value:.2f}x"
 
 
 def _demo_readme(report: dict, metrics_md: str, window: int, wall: float) -> str:
     """The demo's README.md: what stage 1 learnt on moving points, t+1 on the moving region, the tables."""
-    stage1, t1 = report["stage1_first_step"], report["t+1"]
+    stage1, t1, shipped = report["stage1_first_step"], report["t+1"], report["shipped"]
 
     def dB(value) -> str:
         return "–" if value is None else f"{value:.2f} dB"
@@ -294,7 +317,7 @@ def _demo_readme(report: dict, metrics_md: str, window: int, wall: float) -> str
     rows = [[name, dB(t1["psnr_moving"].get(key)), dB(t1["psnr"].get(key)),
              dB(report["window_mean"][key]["psnr_moving"]), dB(report["window_mean"][key]["psnr"])]
             for key, name in (("flowdreamer", "FlowDreamer"), ("flowdreamer_static_copied", "FlowDreamer, static copied"),
-                              ("vanilla", "Vanilla"), ("copy_frame", "Copy frame t"))
+                              ("vanilla", "Vanilla"), (_SHIPPED_MODEL, _SHIPPED_LABEL), ("copy_frame", "Copy frame t"))
             if key in t1["psnr"]]
     table = markdown_table(["", "t+1 moving region", "t+1 full frame", "window, moving region", "window, full frame"],
                            rows)
@@ -314,9 +337,12 @@ def _demo_readme(report: dict, metrics_md: str, window: int, wall: float) -> str
         "No moving point in the test windows.\n",
         "Per body, as EPE / zero flow on the moving points, on the first steps and over the whole rollout (stage 1 "
         "fed the world model's own frames):\n",
-        markdown_table(["", "first step", f"{window}-step rollout"],
+        markdown_table(["", "first step", f"{window}-step rollout",
+                        *([f"{_SHIPPED_LABEL}: first step", "rollout"] if shipped else [])],
                        [[name, _ratio(stage1.get(f"flow_moving_ratio_first_step{key}")),
-                         _ratio(report["stage1_rollout"].get(f"flow_moving_ratio{key}"))]
+                         _ratio(report["stage1_rollout"].get(f"flow_moving_ratio{key}")),
+                         *([_ratio(shipped.get(f"flow_moving_ratio_first_step{key}")),
+                            _ratio(shipped.get(f"flow_moving_ratio{key}"))] if shipped else [])]
                         for key, name in (("", "all moving points"), ("_effector", "effector (the pusher)"),
                                           ("_objects", "objects (the blocks)"))]),
         "## Next frames\n",
@@ -330,5 +356,8 @@ def _demo_readme(report: dict, metrics_md: str, window: int, wall: float) -> str
         "\nFiles:\n", *[f"- `{k}`: {v}" for k, v in report["files"].items()],
         "\nA demo budget, trained with pcflow's recipe (`pcflow train --recipe pcflow`): the models are far from "
         "converged; docs/results.md, \"The world model on push\", has the ablation.\n",
+        *([f"\n{_SHIPPED_LABEL}: the FlowDreamer model that ships with pcflow, trained with the same recipe for "
+           f"longer on other push episodes (its card: `pcflow/zoo/{_SHIPPED_MODEL}/README.md`), scored on the same "
+           f"test windows; its rollout: `eval_{_SHIPPED_MODEL}/rollout_00.gif`.\n"] if shipped else []),
     ]
     return "\n".join(lines)

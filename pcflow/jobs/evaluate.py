@@ -51,6 +51,7 @@ from pcflow.data.store import EpisodeStore, replace_job_store
 from pcflow.errors import OutputFolderError
 from pcflow.geometry.flow import flow_to_rgb
 from pcflow.io import atomic_write_bytes, check_output_dir, markdown_table, read_json, save_gif, save_png, to_uint8
+from pcflow.locks import writer_lock
 from pcflow.metrics import (
     PSNR_CAP_DB,
     FeatureMetricPaths,
@@ -486,8 +487,15 @@ def evaluate_stage1(config: EvalConfig, backbone, progress: bool = True) -> dict
 def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     """Run the protocol of the module docstring; returns the metrics (also in ``out/metrics.json``).
 
-    ``model`` (a :class:`~pcflow.models.WorldModel`) is used instead of loading ``config.ckpt``.
+    ``model`` (a :class:`~pcflow.models.WorldModel`) is used instead of loading ``config.ckpt``. Holds the
+    writer lock of ``config.out`` (:mod:`pcflow.locks`) while it writes.
     """
+    check_output_dir(config.out)
+    with writer_lock(config.out, "pcflow eval"):
+        return _evaluate(config, model)
+
+
+def _evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     device = torch.device(config.device if config.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))
     if model is None:
         model = load_model(config.ckpt, device)

@@ -55,7 +55,14 @@ from pcflow.data.datasets import WindowBatch
 from pcflow.errors import CheckpointError, file_message
 from pcflow.geometry.depth import carry_colors, carry_flow, geometric_next_depth, motion_footprint
 from pcflow.geometry.frames import RGBDFrame
-from pcflow.io import PRETRAINED_CONFIG, PRETRAINED_WEIGHTS, load_safetensors, read_pretrained, write_pretrained
+from pcflow.io import (
+    PRETRAINED_CONFIG,
+    PRETRAINED_WEIGHTS,
+    check_pretrained_weights,
+    load_safetensors,
+    read_pretrained,
+    write_pretrained,
+)
 from pcflow.models.generator import SCHEDULERS, GeneratorConfig
 from pcflow.models.variants import VARIANTS, Variant, VariantName, get_variant
 from pcflow.optim import optimise
@@ -709,6 +716,7 @@ class WorldModel(nn.Module):
         state = load_safetensors(weights, "re-copy it, or re-save the checkpoint", device=map_location,
                                  error=CheckpointError)
         model.load_weights(state, source=str(weights))
+        check_pretrained_weights(weights, CheckpointError)
         return model.to(map_location)
 
     def load_weights(self, state: dict[str, torch.Tensor], source: str = "state dict") -> None:

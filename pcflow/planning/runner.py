@@ -36,6 +36,7 @@ from pcflow.io import (
     save_gif,
     to_uint8_image,
 )
+from pcflow.locks import writer_lock
 from pcflow.planning.costs import COSTS, Cost, CostName
 from pcflow.planning.goals import Observation, goal_bodies, observed_previous_flow, render_goal
 from pcflow.planning.models import FlowAdvection, PlanningModel, SimulatorModel, WorldModelPixels
@@ -290,8 +291,13 @@ def run_planning(config: PlanConfig) -> dict:
     Returns the report dict (also ``results.json``): per-seed success rates,
     their mean/min/max, mean final goal distance (m) and planning s/step.
     """
-    env = make_env(config.task, seed=config.task_seed, image_size=config.image_size, **config.task_options())
     out = check_output_dir(config.out)
+    with writer_lock(out, "pcflow plan"):
+        return _plan(config, out)
+
+
+def _plan(config: PlanConfig, out: Path) -> dict:
+    env = make_env(config.task, seed=config.task_seed, image_size=config.image_size, **config.task_options())
     store = None
     try:
         model = load_planning_model(config.model, config.cost, env, config)

@@ -49,11 +49,22 @@ from pcflow.data.actions import action_bounds
 from pcflow.data.augment import Mirror, MovingCrops
 from pcflow.data.batch import TransitionBatch
 from pcflow.data.datasets import TransitionDataset, WindowBatch, WindowDataset, open_source
-from pcflow.errors import CheckpointError, OutputFolderError, PcflowError, file_message
-from pcflow.io import atomic_write_bytes, check_output_dir, load_safetensors, read_json
+from pcflow.errors import CheckpointError, DiskFullError, OutputFolderError, PcflowError, file_message
+from pcflow.io import (
+    atomic_write_bytes,
+    check_output_dir,
+    check_sha256,
+    disk_full_message,
+    is_disk_full,
+    load_safetensors,
+    read_json,
+    save_safetensors,
+)
+from pcflow.locks import folder_entries, writer_lock
 from pcflow.models.variants import VariantName, get_variant
 from pcflow.optim import LR_DECAYS, adamw, lr_schedule
 from pcflow.progress import progress_bar
+from pcflow.signals import StopRequest, stop_requests
 from pcflow.training.checkpoints import (
     CHECKPOINT_FILES,
     CHECKPOINTS,
@@ -341,6 +352,7 @@ class TrainResult:
         history: per-step losses of this invocation (rank-0 view, averaged over ranks).
         samples_per_second: global training throughput of this invocation (excluding start-up).
         finished: whether ``step == steps``.
+        interrupted: the signal (SIGINT, SIGTERM) that stopped the run early with a checkpoint, else None.
     """
 
     out: Path
@@ -349,6 +361,7 @@ class TrainResult:
     history: list[dict[str, float]] = field(default_factory=list)
     samples_per_second: float = 0.0
     finished: bool = False
+    interrupted: int | None = None
 
 
 def micro_batch_seed(seed: int, step: int, micro_batch: int) -> int:
@@ -459,8 +472,6 @@ def _optimizer_from_tensors(tensors: dict[str, torch.Tensor], plain: dict) -> di
 
 def _save_checkpoint(out: Path, step: int, model, optimizer, scheduler, config: TrainConfig, keep: int) -> Path:
     """Write ``checkpoints/step_{step:08d}`` atomically (a temp folder renamed), then point ``latest`` at it."""
-    from safetensors.torch import save_file
-
     root = out / CHECKPOINTS
     name = f"step_{step:08d}"
     tmp = root / f".{name}.tmp"
@@ -471,13 +482,14 @@ def _save_checkpoint(out: Path, step: int, model, optimizer, scheduler, config: 
     if torch.cuda.is_available():
         for i, s in enumerate(torch.cuda.get_rng_state_all()):
             tensors[f"rng.cuda.{i}"] = s
-    save_file(tensors, str(tmp / STATE_TENSORS))
+    tensors_sha256 = save_safetensors(tensors, tmp / STATE_TENSORS)
     np_state = np.random.get_state()
     py_state = random.getstate()
     document = {
         "step": step, "config": config.to_dict(), "optimizer": plain, "scheduler": scheduler.state_dict(),
         "rng": {"numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]],
                 "python": [py_state[0], list(py_state[1]), py_state[2]]},
+        "tensors_sha256": tensors_sha256,
     }
     atomic_write_bytes(tmp / STATE_JSON, json.dumps(document).encode())
     final = root / name
@@ -574,6 +586,7 @@ def _load_checkpoint(path: Path, model, optimizer, scheduler) -> int:
             path / MODEL_DIR)
     model.load_weights(saved.state_dict(), source=str(path / MODEL_DIR))
     tensors = load_safetensors(path / STATE_TENSORS, _CHECKPOINT_FIX, error=CheckpointError)
+    check_sha256(path / STATE_TENSORS, document.get("tensors_sha256"), _CHECKPOINT_FIX, CheckpointError)
     try:
         optimizer.load_state_dict(_optimizer_from_tensors(tensors, document["optimizer"]))
         scheduler.load_state_dict(document["scheduler"])
@@ -597,7 +610,7 @@ def _check_run_folder(out: Path) -> None:
     """``out`` must be new, empty, or a pcflow training run (its config.json says so): train writes config.json,
     log.csv, checkpoints/ and model/ there and must not overwrite anyone else's files."""
     check_output_dir(out)
-    if not out.is_dir() or not any(out.iterdir()):
+    if not out.is_dir() or not folder_entries(out):
         return
     config_path = out / RUN_CONFIG
     if config_path.is_file():
@@ -611,7 +624,7 @@ def _check_run_folder(out: Path) -> None:
             what = f"its {RUN_CONFIG} is not a pcflow train config (no {sorted(_RUN_KEYS - set(document))})"
     else:
         what = f"it has no {RUN_CONFIG} of a pcflow run"
-    entries = sorted(p.name for p in out.iterdir())
+    entries = [p.name for p in folder_entries(out)]
     listing = ", ".join(entries[:8]) + (f" and {len(entries) - 8} more" if len(entries) > 8 else "")
     raise OutputFolderError(f"--out {out} is a folder that is not a pcflow training run ({what}; it holds {listing}): "
                             f"pcflow train would overwrite its {RUN_CONFIG} and {LOG_CSV}, so it refuses: pass a new or "
@@ -804,8 +817,24 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
     device = _device(config, local_rank)
     out = config.out
     # Start-up checks everything before anything is written: the output folder, the data, the resume state
-    # (options, step), the model and the checkpoint it loads. A refused run leaves the folder as it was.
+    # (options, step), the model and the checkpoint it loads. A refused run leaves the folder as it was
+    # (the writer lock takes back its file when the run fails).
     _check_run_folder(out)
+    try:
+        with writer_lock(out, "pcflow train") if rank == 0 else nullcontext():
+            return _train(config, step_callback, rank, world_size, device)
+    except OSError as e:
+        if not is_disk_full(e):
+            raise
+        latest = latest_checkpoint(out)
+        kept = ("no checkpoint was complete yet" if latest is None else
+                f"{latest.name}, the last complete checkpoint, is kept")
+        raise DiskFullError(disk_full_message(e, out, kept, "the run resumes from it"), out) from e
+
+
+def _train(config: TrainConfig, step_callback: StepCallback | None, rank: int, world_size: int,
+           device: torch.device) -> TrainResult:
+    out = config.out
     if not config.data.exists():
         raise PcflowError(f"--data {config.data} does not exist: pass an episode store (pcflow collect --out) or a "
                           "paper-format folder", config.data)
@@ -868,56 +897,58 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
                        desc=f"train {config.preset}{' stage 1' if config.stage1_only else ''}",
                        disable=rank != 0 or not config.progress)
     model.train()
-    step, t0, timed_from = start, time.perf_counter(), None
-    try:
-        for batch in loader:
-            if step == start + 1:
-                timed_from = time.perf_counter()  # the first step pays for allocation and worker start-up
-            batch = batch.to(device)
-            if mirror is not None:  # drawn from (seed, step, rank), so a resumed run mirrors the same items
-                draws = torch.Generator().manual_seed(micro_batch_seed(config.seed, step, _MIRROR_STREAM + rank))
-                batch = mirror.apply(batch, mirror.draw(batch.batch_size, draws))
-            if crops is not None and step < config.steps - config.whole_frame_steps:
-                draws = torch.Generator().manual_seed(micro_batch_seed(config.seed, step, _CROP_STREAM + rank))
-                batch = crops.apply(batch, draws)
-            optimizer.zero_grad(set_to_none=True)
-            parts: list[dict[str, float]] = []
-            for j in range(config.grad_accum):
-                part = batch if micro == batch.batch_size else batch[j * micro:(j + 1) * micro]
-                generator = torch.Generator(device=device).manual_seed(
-                    micro_batch_seed(config.seed, step, rank * config.grad_accum + j))
-                sync = world_size == 1 or j == config.grad_accum - 1
-                with (nullcontext() if sync else step_module.no_sync()), _autocast(config.precision, device):
-                    losses = step_module(part, generator)
-                (losses["loss"] / config.grad_accum).backward()
-                parts.append({key: float(value.detach()) for key, value in losses.items()})
-            if config.grad_clip_norm > 0:
-                torch.nn.utils.clip_grad_norm_(parameters, config.grad_clip_norm)
-            optimizer.step()
-            scheduler.step()
-            step += 1
-            sums = _mean_over_micro_batches(parts, world_size, device)
-            history.append(sums)
-            bar.update(1)
-            bar.set_postfix({k: f"{v:.4f}" for k, v in sums.items()}, refresh=False)
-            if logger is not None and (step % config.log_every == 0 or step == end):
-                rate = _rate(timed_from, step - start - 1, config.batch_size * world_size)
-                logger.log({"step": step, **sums, "lr": scheduler.get_last_lr()[0], "samples_per_s": rate,
-                            "elapsed_s": time.perf_counter() - t0})
-            if step_callback is not None and rank == 0:
-                step_callback(step, model, batch.transition(0) if isinstance(batch, WindowBatch) else batch, sums)
-            out_of_time = _out_of_time(config.time_budget_s, t0, world_size, device)
-            if step % config.checkpoint_every == 0 or step == end or out_of_time:
-                if rank == 0:
-                    _save_checkpoint(out, step, model, optimizer, scheduler, config, config.keep_checkpoints)
-                if world_size > 1:
-                    dist.barrier()
-            if out_of_time:
-                break
-    finally:
-        bar.close()
-        if logger is not None:
-            logger.close()
+    step, t0, timed_from, stop = start, time.perf_counter(), None, 0
+    # a signal asks the loop to stop after its step, with a checkpoint (pcflow.signals); a second stops at once
+    with stop_requests() as request:
+        try:
+            for batch in loader:
+                if step == start + 1:
+                    timed_from = time.perf_counter()  # the first step pays for allocation and worker start-up
+                batch = batch.to(device)
+                if mirror is not None:  # drawn from (seed, step, rank), so a resumed run mirrors the same items
+                    draws = torch.Generator().manual_seed(micro_batch_seed(config.seed, step, _MIRROR_STREAM + rank))
+                    batch = mirror.apply(batch, mirror.draw(batch.batch_size, draws))
+                if crops is not None and step < config.steps - config.whole_frame_steps:
+                    draws = torch.Generator().manual_seed(micro_batch_seed(config.seed, step, _CROP_STREAM + rank))
+                    batch = crops.apply(batch, draws)
+                optimizer.zero_grad(set_to_none=True)
+                parts: list[dict[str, float]] = []
+                for j in range(config.grad_accum):
+                    part = batch if micro == batch.batch_size else batch[j * micro:(j + 1) * micro]
+                    generator = torch.Generator(device=device).manual_seed(
+                        micro_batch_seed(config.seed, step, rank * config.grad_accum + j))
+                    sync = world_size == 1 or j == config.grad_accum - 1
+                    with (nullcontext() if sync else step_module.no_sync()), _autocast(config.precision, device):
+                        losses = step_module(part, generator)
+                    (losses["loss"] / config.grad_accum).backward()
+                    parts.append({key: float(value.detach()) for key, value in losses.items()})
+                if config.grad_clip_norm > 0:
+                    torch.nn.utils.clip_grad_norm_(parameters, config.grad_clip_norm)
+                optimizer.step()
+                scheduler.step()
+                step += 1
+                sums = _mean_over_micro_batches(parts, world_size, device)
+                history.append(sums)
+                bar.update(1)
+                bar.set_postfix({k: f"{v:.4f}" for k, v in sums.items()}, refresh=False)
+                if logger is not None and (step % config.log_every == 0 or step == end):
+                    rate = _rate(timed_from, step - start - 1, config.batch_size * world_size)
+                    logger.log({"step": step, **sums, "lr": scheduler.get_last_lr()[0], "samples_per_s": rate,
+                                "elapsed_s": time.perf_counter() - t0})
+                if step_callback is not None and rank == 0:
+                    step_callback(step, model, batch.transition(0) if isinstance(batch, WindowBatch) else batch, sums)
+                stop = _stop_reason(config.time_budget_s, t0, request, world_size, device)
+                if step % config.checkpoint_every == 0 or step == end or stop:
+                    if rank == 0:
+                        _save_checkpoint(out, step, model, optimizer, scheduler, config, config.keep_checkpoints)
+                    if world_size > 1:
+                        dist.barrier()
+                if stop:
+                    break
+        finally:
+            bar.close()
+            if logger is not None:
+                logger.close()
     model_dir = None
     if step == config.steps and rank == 0:
         model_dir = model.save_pretrained(out / MODEL_DIR)
@@ -925,7 +956,7 @@ def train(config: TrainConfig, step_callback: StepCallback | None = None) -> Tra
         dist.barrier()
     return TrainResult(out=out, model_dir=model_dir, step=step, history=history,
                        samples_per_second=_rate(timed_from, step - start - 1, config.batch_size * world_size),
-                       finished=step == config.steps)
+                       finished=step == config.steps, interrupted=stop if stop > 0 else None)
 
 
 #: the most memory ``cache_data=None`` lets the train split take
@@ -951,14 +982,15 @@ def _mean_over_micro_batches(parts: list[dict[str, float]], world_size: int, dev
     return dict(zip(keys, (totals[0] / totals[1]).tolist()))  # 0 / 0 = NaN
 
 
-def _out_of_time(budget_s: float, t0: float, world_size: int, device: torch.device) -> bool:
-    """Whether the time budget is spent, decided by rank 0 so that every rank stops at the same step."""
-    if not budget_s:
-        return False
-    spent = torch.tensor(float(time.perf_counter() - t0 > budget_s), device=device)
+def _stop_reason(budget_s: float, t0: float, request: StopRequest, world_size: int, device: torch.device) -> int:
+    """Why the loop stops after this step: 0 it goes on, -1 the time budget is spent, else the number of the
+    signal that asked it to stop; decided by rank 0 so that every rank stops at the same step."""
+    reason = request.signum or (-1 if budget_s and time.perf_counter() - t0 > budget_s else 0)
     if world_size > 1:
-        dist.broadcast(spent, src=0)
-    return bool(spent)
+        decided = torch.tensor(reason, device=device)
+        dist.broadcast(decided, src=0)
+        reason = int(decided)
+    return reason
 
 
 def _rate(timed_from: float | None, steps: int, global_batch: int) -> float:

@@ -16,6 +16,7 @@ model card, and ``card.json``, the card's numbers and the fresh-episode check it
 
 A path that exists always wins over a shipped name, so a local folder called ``push64`` is
 loaded from disk; a name that is neither raises ``FileNotFoundError`` listing the shipped names.
+Resolving a name reads only this package's folders, never the network.
 """
 
 from __future__ import annotations
@@ -42,10 +43,10 @@ def shipped_card(name: str) -> dict:
     return json.loads((folder / CARD_JSON).read_text())
 
 
-def resolve_model(name_or_path: str | Path) -> Path:
+def resolve_model(name_or_path: str | Path, what: str = "model") -> Path:
     """The folder ``name_or_path`` names: itself when it exists, else the shipped model of that name.
 
-    Raises ``FileNotFoundError`` listing the shipped models when it is neither.
+    Raises ``FileNotFoundError`` (``"no {what} folder at ..."``) listing the shipped models when it is neither.
     """
     path = Path(name_or_path)
     if path.exists():
@@ -53,5 +54,5 @@ def resolve_model(name_or_path: str | Path) -> Path:
     shipped = shipped_models()
     if str(name_or_path) in shipped:
         return shipped[str(name_or_path)]
-    raise FileNotFoundError(f"{str(name_or_path)!r} is neither a folder nor a shipped model; shipped models: "
-                            f"{', '.join(shipped) or 'none'} (pcflow info lists them)")
+    raise FileNotFoundError(f"no {what} folder at {str(name_or_path)!r}, nor a shipped model of that name (shipped "
+                            f"models: {', '.join(shipped) or 'none'}; pcflow info lists them)")

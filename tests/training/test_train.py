@@ -143,6 +143,7 @@ def test_resume_restores_the_optimiser(data, tmp_path):
     # forge a checkpoint whose optimiser lost its moments
     document = json.loads((checkpoint / "trainer_state.json").read_text())
     document["optimizer"]["state"] = {}
+    del document["tensors_sha256"]  # a forger would drop the record of the tensors it replaces
     (checkpoint / "trainer_state.json").write_text(json.dumps(document))
     save_file(tensors, str(state))
     train(tiny(data, tmp_path / "restart", steps=2))
