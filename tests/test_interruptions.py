@@ -186,6 +186,47 @@ def test_collect_stops_cleanly_on_sigterm_and_resumes_to_the_same_store(tmp_path
             assert np.array_equal(getattr(a, field), getattr(b, field)), (episode_id, field)
 
 
+def test_convert_stops_cleanly_on_sigterm_and_resumes_to_the_same_episodes(tmp_path):
+    from pcflow.data.paper import PaperFormat
+
+    store = raycast_store(tmp_path / "store", episodes=16, steps=4)
+    paper = tmp_path / "paper"
+    process = subprocess.Popen([*PCFLOW, "convert", str(store), str(paper), "--no-progress"], env=ENV,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for(lambda: len(list(paper.glob("*/*/annotation.json"))) >= 1, process)
+    process.send_signal(signal.SIGTERM)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 143 and "interrupted by SIGTERM" in stderr and "Traceback" not in stderr, stderr
+    for out in (paper, tmp_path / "reference"):
+        subprocess.run([*PCFLOW, "convert", str(store), str(out), "--no-progress"], env=ENV, check=True,
+                       capture_output=True)
+    resumed, reference = PaperFormat(paper), PaperFormat(tmp_path / "reference")
+    for split in ("train", "val", "test"):
+        assert resumed.episode_ids(split) == reference.episode_ids(split) == EpisodeStore(store).episode_ids(split)
+        for episode_id in resumed.episode_ids(split):
+            a, b = resumed.read_episode(split, episode_id), reference.read_episode(split, episode_id)
+            assert np.array_equal(a.depth, b.depth) and np.array_equal(a.rgb, b.rgb), episode_id
+
+
+def test_plan_stops_cleanly_on_sigterm_and_reruns_to_the_same_report(tmp_path):
+    import json
+
+    args = ["plan", "--model", "random", "--episodes", "3", "--steps", "20", "--seeds", "0", "--gif-episodes", "0"]
+    process = subprocess.Popen([*PCFLOW, *args, "--out", str(tmp_path / "plan")], env=ENV, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    wait_for(lambda: (tmp_path / "plan" / LOCK_NAME).is_file(), process)
+    process.send_signal(signal.SIGTERM)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 143 and "interrupted by SIGTERM" in stderr and "Traceback" not in stderr, stderr
+    assert not (tmp_path / "plan" / "results.json").exists()  # no half report
+    reports = []
+    for out in ("plan", "reference"):
+        subprocess.run([*PCFLOW, *args, "--out", str(tmp_path / out)], env=ENV, check=True, capture_output=True)
+        report = json.loads((tmp_path / out / "results.json").read_text())
+        reports.append([(e["success"], e["final_goal_distance"]) for e in report["episodes"]])
+    assert reports[0] == reports[1]
+
+
 # ------------------------------------------------------------------ a full disk
 @pytest.fixture
 def small_disk(tmp_path):
