@@ -1,10 +1,10 @@
 """Interchangeable flow backbones: RGB-D frame + action -> per-point 3D scene flow.
 
 ``make_backbone(name, preset=None, **options)`` builds one by name; every
-backbone is a :class:`FlowBackbone` with one interface (see :mod:`backbones.base`).
+backbone is a ``FlowBackbone`` with one interface (see ``backbones.base``).
 Registered: ``unet2d`` (conditional 2-D U-Net, pure torch) and ``minkunet34b``
 (sparse-conv MinkUNet34B with FiLM; MinkowskiEngine is imported only when one
-is built). :func:`train_backbone` trains any of them on flow alone.
+is built). ``train_backbone`` trains any of them on flow alone.
 """
 
 from backbones.base import (

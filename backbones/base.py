@@ -10,13 +10,13 @@ scene flow::
     loss = backbone.loss(prediction, batch)        # MSE in the config's flow units
 
 Actions are in the robot's units: a config with ``action_low`` / ``action_high``
-maps them to ``[-1, 1]`` inside :meth:`FlowBackbone.forward`
-(:mod:`pcflow.data.actions`; a world model builds its backbone with its own
+maps them to ``[-1, 1]`` inside ``FlowBackbone.forward``
+(``pcflow.data.actions``; a world model builds its backbone with its own
 bounds, so the backbone takes robot units inside it as well as alone).
 
 Flow scale lives in the config (``flow_scale``; the paper regresses flow x 100,
 i.e. centimetres): networks produce scaled flow internally, the interface
-always speaks metres, and :meth:`FlowBackbone.loss` compares in scaled units,
+always speaks metres, and ``FlowBackbone.loss`` compares in scaled units,
 so callers never see the scale.
 
 Registry (nerfstudio / LeRobot style): ``name -> config dataclass -> config.build()``.
@@ -110,7 +110,7 @@ class BackboneConfig:
             by a few far-off ones (docs/backbones.md).
         moving_threshold_m: what the two balanced losses count as moving, metres per step.
         action_history: ``k``, the earlier actions each prediction also sees (``past_actions``;
-            see :mod:`pcflow.data.actions`): the network's action input is ``A * (k + 1)`` wide.
+            see ``pcflow.data.actions``): the network's action input is ``A * (k + 1)`` wide.
         use_rgb: read the frame's colours (the paper). ``False`` predicts flow from geometry and
             the action alone, so stage 2's predicted RGB cannot mislead it in a rollout
             (docs/backbones.md, "Colours or geometry only").
@@ -123,18 +123,18 @@ class BackboneConfig:
             more input channels, in the config's flow units): what a body that keeps moving after a push
             (the drawer coasting on its damper) carries from one step into the next, which one frame does
             not show. Datasets load it with ``previous_flow=True``
-            (:func:`~pcflow.data.datasets.carried_flows`); rollouts carry the predicted flow along
-            (:func:`~pcflow.geometry.depth.carry_flow`).
+            (``carried_flows``); rollouts carry the predicted flow along
+            (``carry_flow``).
         mirror_normal, mirror_action_signs: mirror averaging over a task's reflection symmetry (both set,
-            as a :class:`~pcflow.data.augment.Mirror`'s fields; None: off, the paper). In eval mode each
+            as a ``Mirror``'s fields; None: off, the paper). In eval mode each
             prediction is the mean of the network's on the input and, reflected back, on the input's
             mirror image (the frame flipped, the action and the previous flow reflected), so it is exactly
             equivariant to the reflection, at two network passes. Training mode runs one pass: train
             with the mirror augmentation so that both views are in distribution. Set it on a trained
-            backbone with :meth:`FlowBackbone.set_mirror_average` (docs/backbones.md).
+            backbone with ``FlowBackbone.set_mirror_average`` (docs/backbones.md).
     """
 
-    #: the registered name (set by :func:`register_backbone`).
+    #: the registered name (set by ``register_backbone``).
     name: ClassVar[str] = ""
     #: named sets of field overrides, e.g. ``"tiny"`` for tests.
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
@@ -197,7 +197,7 @@ class BackboneConfig:
 class FlowBackbone(nn.Module):
     """Base module: checks inputs, builds the cloud, splats, and computes the loss.
 
-    Subclasses implement :meth:`predict_scaled`, which returns the network's
+    Subclasses implement ``predict_scaled``, which returns the network's
     per-point flow in scaled units (``flow * config.flow_scale``).
     """
 
@@ -208,7 +208,7 @@ class FlowBackbone(nn.Module):
     def predict_scaled(self, frame: RGBDFrame, actions: torch.Tensor, points: PointCloud,
                        previous_flow: torch.Tensor | None) -> torch.Tensor:
         """``(P, 3)`` flow x ``flow_scale`` for ``points`` (already checked against ``frame``); ``actions``
-        ``(B, config.action_input_dim)`` as the network sees them (:func:`~pcflow.data.actions.network_actions`);
+        ``(B, config.action_input_dim)`` as the network sees them (``network_actions``);
         ``previous_flow`` ``(B, 3, H, W)`` x ``flow_scale`` when ``config.use_previous_flow``, else None."""
         raise NotImplementedError
 
@@ -228,7 +228,7 @@ class FlowBackbone(nn.Module):
                 (None: zeros, nothing moving); ignored unless ``config.use_previous_flow``.
 
         Returns:
-            a :class:`FlowPrediction`, flow in metres.
+            a ``FlowPrediction``, flow in metres.
         """
         points = self.check_inputs(frame, actions, points)
         if self.training and self.config.use_rgb and self.config.rgb_noise_max > 0:
@@ -254,7 +254,7 @@ class FlowBackbone(nn.Module):
         return self.predict_scaled(frame, actions, points, self._previous_flow(frame, previous_flow))
 
     def set_mirror_average(self, mirror: Mirror | None) -> None:
-        """Turn mirror averaging (:attr:`BackboneConfig.mirror_normal`) on with ``mirror``'s reflection, or
+        """Turn mirror averaging (``BackboneConfig.mirror_normal``) on with ``mirror``'s reflection, or
         off with None; checked as the config checks it, and saved with the backbone."""
         normal, signs = (None, None) if mirror is None else (mirror.world_normal, mirror.action_signs)
         self.config = dataclasses.replace(self.config, mirror_normal=normal, mirror_action_signs=signs)
@@ -269,14 +269,14 @@ class FlowBackbone(nn.Module):
         return previous_flow.to(frame.depth) * self.config.flow_scale
 
     def _noised_colours(self, frame: RGBDFrame) -> RGBDFrame:
-        """``frame`` with :attr:`BackboneConfig.rgb_noise_max`'s colour noise (a level per sample)."""
+        """``frame`` with ``BackboneConfig.rgb_noise_max``'s colour noise (a level per sample)."""
         rgb = frame.rgb
         level = torch.rand(rgb.shape[0], 1, 1, 1, device=rgb.device, dtype=rgb.dtype) * self.config.rgb_noise_max
         noised = (rgb + level * torch.randn_like(rgb)).clamp(0.0, 1.0)
         return dataclasses.replace(frame, rgb=noised)
 
     def predict_transitions(self, batch: TransitionBatch, points: PointCloud | None = None) -> FlowPrediction:
-        """:meth:`forward` on a batch's frame, actions, ``past_actions`` and ``previous_flow``; a backbone
+        """``forward`` on a batch's frame, actions, ``past_actions`` and ``previous_flow``; a backbone
         with an action history or ``use_previous_flow`` refuses a batch loaded without it (zeros would
         silently stand in for every one)."""
         require_past_actions(batch.past_actions, self.config.action_history, "backbone")
@@ -321,13 +321,14 @@ class FlowBackbone(nn.Module):
         static = per_point[~moving].mean() if bool((~moving).any()) else per_point.new_zeros(())
         return static + (per_point[moving].mean() if bool(moving.any()) else 0.0)
 
-    def save_pretrained(self, path: str | Path) -> Path:
-        """Write ``config.json`` (the registered name and every option) and ``model.safetensors``.
+    def save_pretrained(self, path: str | Path, trained_on: dict | None = None) -> Path:
+        """Write ``config.json`` (the registered name and every option, and ``trained_on``: what the data was,
+        ``pcflow.io.trained_on``) and ``model.safetensors``.
 
-        A stage 1 trained alone (:func:`~backbones.train_backbone`) reloads with
-        :func:`load_backbone`, e.g. for 3-D flow planning (``pcflow plan --model FOLDER --cost flow``).
+        A stage 1 trained alone (``train_backbone``) reloads with
+        ``load_backbone``, e.g. for 3-D flow planning (``pcflow plan --model FOLDER --cost flow``).
         """
-        return write_pretrained(path, BACKBONE_FORMAT, self.config.to_dict(), self)
+        return write_pretrained(path, BACKBONE_FORMAT, self.config.to_dict(), self, trained_on)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
@@ -359,7 +360,7 @@ def end_point_error(prediction: FlowPrediction, batch: TransitionBatch) -> float
 # ----------------------------------------------------------------- registry
 #: name -> backbone config class (``@register_backbone(name)`` adds one)
 BACKBONES: Registry[BackboneConfig] = Registry("backbone")
-#: class decorator: register a :class:`BackboneConfig` subclass under a name
+#: class decorator: register a ``BackboneConfig`` subclass under a name
 register_backbone = BACKBONES.register
 
 
@@ -374,13 +375,13 @@ def backbone_config(name: str, preset: str | None = None, **overrides: Any) -> B
 
 
 def make_backbone(name: str, preset: str | None = None, **overrides: Any) -> FlowBackbone:
-    """Build backbone ``name`` (see :func:`backbone_config`)."""
+    """Build backbone ``name`` (see ``backbone_config``)."""
     return BACKBONES.build(name, preset=preset, **overrides)
 
 
 def load_backbone(path: str | Path, map_location: str | torch.device = "cpu") -> FlowBackbone:
-    """Load a folder written by :meth:`FlowBackbone.save_pretrained`, or a shipped stage 1 by name
-    (``"push64-stage1"``, :mod:`pcflow.zoo`). Safetensors only; pickles are refused."""
+    """Load a folder written by ``FlowBackbone.save_pretrained``, or a shipped stage 1 by name
+    (``"push64-stage1"``, ``pcflow.zoo``). Safetensors only; pickles are refused."""
     fix = "undo the hand edit, or re-save the backbone (FlowBackbone.save_pretrained)"
     config, weights = read_pretrained(path, BACKBONE_FORMAT, "backbone", "pass a folder FlowBackbone.save_pretrained "
                                       "wrote (a world model's folder loads with WorldModel.from_pretrained)", fix,

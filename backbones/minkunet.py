@@ -9,7 +9,7 @@ with the matching encoder output and followed by a stage; a 1x1 conv to 3
 channels (flow x ``flow_scale``). Convolutions have no bias except the last,
 as in the example.
 
-Every one of its 62 BatchNorms is replaced by :class:`FiLMNorm`: a per-sample
+Every one of its 62 BatchNorms is replaced by ``FiLMNorm``: a per-sample
 instance norm without affine parameters (each sample's voxels are normalised
 by their own statistics, so batch size 1 works, which plain BatchNorm does not),
 then ``x * (1 + gamma) + beta`` with ``gamma, beta`` a zero-initialised linear
@@ -17,12 +17,12 @@ map of an action embedding, gathered per voxel through the sparse tensor's
 batch index ``x.C[:, 0]`` (row order in a sparse tensor is arbitrary). At init
 the output does not depend on the action; after one optimiser step it does.
 
-Input: the cloud voxelised by :meth:`pcflow.PointCloud.voxelize` (voxels
+Input: the cloud voxelised by ``pcflow.PointCloud.voxelize`` (voxels
 ``floor(position / voxel_size)`` per cloud, the ``[batch, i, j, k]``
 coordinates MinkowskiEngine takes) with features xyz (metres) + RGB in
 ``[-1, 1]`` (xyz only when ``use_rgb=False``) + the scaled previous flow (with
 ``use_previous_flow``), averaged per voxel. Output: every input point gets its voxel's
-flow (:meth:`~pcflow.geometry.points.Voxelization.gather`), in the input's
+flow (``gather``), in the input's
 point order.
 
 MinkowskiEngine is imported when the module is built, not when this file is.
@@ -57,7 +57,7 @@ def import_minkowski():
 @register_backbone("minkunet34b")
 @dataclass
 class MinkUNet34BFlowConfig(BackboneConfig):
-    """Options of :class:`MinkUNet34BFlow`.
+    """Options of ``MinkUNet34BFlow``.
 
     Attributes:
         voxel_size: voxel edge in metres (the paper gives none; 1 cm resolves
@@ -218,7 +218,7 @@ class MinkUNet34BFlow(FlowBackbone):
     def sparse_input(self, frame: RGBDFrame, points: PointCloud, previous_flow: torch.Tensor | None = None):
         """The voxelised cloud as a ``ME.SparseTensor`` (features: per-voxel mean xyz, + RGB when
         ``use_rgb``, + the scaled previous flow when given) and its
-        :class:`~pcflow.geometry.points.Voxelization`."""
+        ``Voxelization``."""
         ME = import_minkowski()
         features = [points.positions]
         if self.config.use_rgb:

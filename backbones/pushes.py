@@ -4,7 +4,7 @@ Each transition: a table, a red box and a static green sphere (random places
 per transition), rendered exactly (ray-cast depth and segmentation) at t; the
 action ``a`` ``(2,)`` in ``[-1, 1]^2`` translates the box by ``max_push * a``
 metres in the table plane; frame t+1 is rendered after the move, and the
-ground-truth flow comes from the poses (:func:`pcflow.rigid_body_flow`). The
+ground-truth flow comes from the poses (``pcflow.rigid_body_flow``). The
 flow is therefore a function of the action and of where the box is, so
 "the action changes the flow" is learnable. Needs no simulator.
 """
@@ -44,7 +44,7 @@ def push_batches(
         max_push: box displacement in metres at ``|a_i| = 1``.
 
     Returns:
-        :class:`TransitionBatch` es with ``actions`` ``(B, 2)``, flow in metres
+        ``TransitionBatch`` es with ``actions`` ``(B, 2)``, flow in metres
         (camera frame of t), ``flow_valid`` = frame t's valid depth.
     """
     if num_batches <= 0 or batch_size <= 0:

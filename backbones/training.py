@@ -41,7 +41,7 @@ def train_backbone(
         grad_clip_norm: clip the global gradient norm (None: no clipping).
         seed: seeds torch's RNG for the run (restored afterwards), so a run is
             reproducible given the backbone's initial weights.
-        warmup_steps, lr_decay, on_step: see :func:`pcflow.optim.optimise`.
+        warmup_steps, lr_decay, on_step: see ``pcflow.optim.optimise``.
 
     Returns:
         the loss of every step (scaled units, e.g. cm^2 for ``flow_scale=100``).
@@ -62,7 +62,7 @@ def evaluate_backbone(backbone: FlowBackbone, batches: Iterable[TransitionBatch]
                       moving_threshold_m: float | None = None) -> dict[str, float]:
     """Flow errors over ``batches`` (one pass), pooled over the points with valid ground truth.
 
-    Returns :meth:`pcflow.metrics.FlowErrors.summary` (``epe_m``,
+    Returns ``pcflow.metrics.FlowErrors.summary`` (``epe_m``,
     ``epe_moving_m``, ``epe_static_m``, the zero-flow EPE of each,
     ``moving_ratio``, point counts; metres) plus ``mse_scaled`` and
     ``zero_flow_mse_scaled``: the plain MSE in the loss's scaled units, for the
@@ -98,9 +98,9 @@ def own_rollout(backbone: FlowBackbone, windows: WindowBatch, last_step: int
 
     Each next frame is the current one's points moved by the predicted flow, as a world model's rollout
     moves them with ``carry_stage1_colors``: the depth z-buffered and hole-filled
-    (:func:`~pcflow.geometry.depth.geometric_next_depth`), the colours carried with the points
-    (:func:`~pcflow.geometry.depth.carry_colors`), and, for windows loaded with ``previous_flow``, the
-    predicted flow too (:func:`~pcflow.geometry.depth.carry_flow`: the next step's previous flow; the first
+    (``geometric_next_depth``), the colours carried with the points
+    (``carry_colors``), and, for windows loaded with ``previous_flow``, the
+    predicted flow too (``carry_flow``: the next step's previous flow; the first
     step reads the true one). Where no point lands, the true next frame's colours
     stand in for what stage 2 would paint there. Each transition's target is the ground-truth flow of its
     step at each pixel, where it is known and the rolled-out frame has depth. The rollout runs without
@@ -132,7 +132,7 @@ def own_rollout(backbone: FlowBackbone, windows: WindowBatch, last_step: int
 def unrolled_flow_loss(backbone: FlowBackbone, windows: WindowBatch, step: int, true_loss: torch.Tensor) -> torch.Tensor:
     """Stage 1's loss when it trains on its own rollouts: the mean of ``true_loss`` (its loss on the true
     frame of ``step``) and its loss on its own ``step``-step rollout from the windows' first frame
-    (:func:`own_rollout`; the rollout itself runs without gradients). ``step`` 0 is the true frame."""
+    (``own_rollout``; the rollout itself runs without gradients). ``step`` 0 is the true frame."""
     if not step:
         return true_loss
     unrolled = own_rollout(backbone, windows, step)[0][step]
@@ -155,7 +155,7 @@ def rollout_batches(backbone: FlowBackbone, windows: Iterable[WindowBatch], gene
     """Transitions for training stage 1 on its own rollouts (``train_backbone(backbone, rollout_batches(...))``).
 
     For each window batch of ``L`` steps, a step ``k`` drawn from ``[0, L)`` (``generator``): the
-    transition whose frame is stage 1's own ``k``-step rollout (:func:`own_rollout`, with the weights of
+    transition whose frame is stage 1's own ``k``-step rollout (``own_rollout``, with the weights of
     that moment). ``L = 1`` is plain teacher forcing. ``windows`` is read once.
     """
     for batch in windows:
@@ -166,10 +166,10 @@ def rollout_batches(backbone: FlowBackbone, windows: Iterable[WindowBatch], gene
 @torch.no_grad()
 def evaluate_backbone_rollout(backbone: FlowBackbone, windows: Iterable[WindowBatch],
                               moving_threshold_m: float | None = None) -> list[dict[str, float]]:
-    """Stage 1 rolled out alone over each window (:func:`own_rollout`), scored at every step against the
+    """Stage 1 rolled out alone over each window (``own_rollout``), scored at every step against the
     ground-truth flow of that step at each pixel (where it is known and the true frame has depth).
 
-    Returns one :meth:`pcflow.metrics.FlowErrors.summary` per step, pooled over ``windows``.
+    Returns one ``pcflow.metrics.FlowErrors.summary`` per step, pooled over ``windows``.
     """
     was_training = backbone.training
     backbone.eval()

@@ -48,7 +48,7 @@ LEVEL_MULTIPLIERS = (1, 2, 4, 8, 16)
 @register_backbone("unet2d")
 @dataclass
 class UNet2DFlowConfig(BackboneConfig):
-    """Options of :class:`UNet2DFlow`.
+    """Options of ``UNet2DFlow``.
 
     Attributes:
         base_channels: width of the first level (paper 128, ~140 M parameters).
@@ -180,7 +180,7 @@ class UNet2DFlow(FlowBackbone):
 
     def dense_scaled(self, frame: RGBDFrame, actions: torch.Tensor,
                      previous_flow: torch.Tensor | None = None) -> torch.Tensor:
-        """``(B, 3, H, W)`` flow x ``flow_scale`` at every pixel (``previous_flow`` as :meth:`predict_scaled`)."""
+        """``(B, 3, H, W)`` flow x ``flow_scale`` at every pixel (``previous_flow`` as ``predict_scaled``)."""
         x = self.network_input(frame, previous_flow)
         H, W = x.shape[-2:]
         x = F.pad(x, (0, -W % 16, 0, -H % 16))

@@ -1,4 +1,4 @@
-"""``python -m pcflow``: the command line (:mod:`pcflow.jobs.cli`)."""
+"""``python -m pcflow``: the command line (``pcflow.jobs.cli``)."""
 
 from pcflow.jobs.cli import main
 

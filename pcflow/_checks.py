@@ -1,9 +1,9 @@
 """Argument checks that raise ``ValueError`` naming the argument, what was expected, what arrived and the fix.
 
 One function per rule, shared by every entry point that needs it (see
-``docs/reliability.md``, "Geometry inputs"): :func:`check_transforms` and
-:func:`check_rigid` for poses, :func:`check_depth` for metric depth images and
-:func:`check_rgb` for colour images, used alike by ``RGBDFrame.from_numpy`` and
+``docs/reliability.md``, "Geometry inputs"): ``check_transforms`` and
+``check_rigid`` for poses, ``check_depth`` for metric depth images and
+``check_rgb`` for colour images, used alike by ``RGBDFrame.from_numpy`` and
 the ``RGBDFrame`` constructor.
 """
 
@@ -187,7 +187,7 @@ def check_transforms(
 ) -> torch.Tensor:
     """Check ``T`` is ``(4, 4)`` or ``(B, 4, 4)`` float homogeneous transforms; returns ``T``.
 
-    With ``rigid`` (the default) each must pass :func:`check_rigid`; without it
+    With ``rigid`` (the default) each must pass ``check_rigid``; without it
     (a caller's ``check_rigid=False``) only finiteness, the last row and an
     invertible ``R`` are required. ``batch_size``: a ``(B, 4, 4)`` ``T`` must
     have ``B`` in ``(1, batch_size)``. ``values=False`` checks type, shape and
@@ -240,7 +240,7 @@ def check_depth(
 
     ``nonfinite="invalid"`` turns NaN/inf into 0 instead of raising (the result
     is returned). ``check_range`` refuses depth whose median valid value
-    exceeds :data:`MAX_MEDIAN_DEPTH_M` (millimetres passed as metres). One
+    exceeds ``MAX_MEDIAN_DEPTH_M`` (millimetres passed as metres). One
     ``aminmax`` pass decides the common case; NaN/inf are located only when present.
     """
     if depth.numel() == 0:
@@ -271,7 +271,7 @@ def check_depth(
 
 
 def check_rgb(name: str, rgb: torch.Tensor) -> torch.Tensor:
-    """Check float colours lie in ``[0, 1]`` (within :data:`RGB_SLACK`) and are finite; one ``aminmax`` pass."""
+    """Check float colours lie in ``[0, 1]`` (within ``RGB_SLACK``) and are finite; one ``aminmax`` pass."""
     if rgb.numel() == 0:
         return rgb
     lo, hi = (float(x) for x in torch.aminmax(rgb.detach()))

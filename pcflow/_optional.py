@@ -1,8 +1,8 @@
-"""The optional dependencies: one table, and :func:`require` to import one with an error that says how to get it.
+"""The optional dependencies: one table, and ``require`` to import one with an error that says how to get it.
 
 Heavy or platform-bound packages are imported only where they are used (as
 LeRobot does), so ``import pcflow`` stays light; every such import goes
-through :func:`require`, and ``pcflow info`` lists the same table.
+through ``require``, and ``pcflow info`` lists the same table.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ OPTIONAL_PACKAGES: dict[str, tuple[str, str]] = {
 
 
 def require(name: str) -> ModuleType:
-    """``import name`` (a key of :data:`OPTIONAL_PACKAGES`); if it is missing, an ``ImportError`` saying what
+    """``import name`` (a key of ``OPTIONAL_PACKAGES``); if it is missing, an ``ImportError`` saying what
     needs it and how to install it, with the original failure."""
     purpose, install = OPTIONAL_PACKAGES[name]
     try:

@@ -1,6 +1,6 @@
-"""pcflow's user errors: one base class, :class:`PcflowError`, for input the user can fix.
+"""pcflow's user errors: one base class, ``PcflowError``, for input the user can fix.
 
-A :class:`PcflowError` means "this file, folder, checkpoint or option cannot be
+A ``PcflowError`` means "this file, folder, checkpoint or option cannot be
 used as it is", never "pcflow has a bug". Its message names the file (or
 option), says what is wrong and what arrived, and ends with the likely fix.
 ``pcflow`` (the command line) prints such errors as one line and exits with
@@ -10,12 +10,12 @@ status 2; every other exception keeps its traceback (see
 It subclasses ``ValueError``, so code that caught ``ValueError`` around
 pcflow's readers keeps working. The subclasses say which kind of thing is bad:
 
-* :class:`~pcflow.data.store.EpisodeStoreError`: an episode store or a
+* ``EpisodeStoreError``: an episode store or a
   paper-format folder (defined beside the store; a subclass of this class);
-* :class:`CheckpointError`: a world-model or trainer checkpoint;
-* :class:`OutputFolderError`: a job's ``--out`` that it must not write into;
-* :class:`FolderLockedError`: a folder another job is writing (``pcflow.locks``);
-* :class:`DiskFullError`: a write that failed for want of space, quota or a writable file system.
+* ``CheckpointError``: a world-model or trainer checkpoint;
+* ``OutputFolderError``: a job's ``--out`` that it must not write into;
+* ``FolderLockedError``: a folder another job is writing (``pcflow.locks``);
+* ``DiskFullError``: a write that failed for want of space, quota or a writable file system.
 
 This module imports nothing heavy: ``import pcflow.errors`` stays cheap.
 """

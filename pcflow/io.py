@@ -1,6 +1,6 @@
 """Atomic file writes, image files, and the shared readers of pcflow's own JSON and safetensors files.
 
-The readers turn a damaged file into one :class:`~pcflow.errors.PcflowError`
+The readers turn a damaged file into one ``PcflowError``
 (or the subclass the caller names) that names the file, says what is wrong and
 the fix, instead of a ``JSONDecodeError``, a bare ``KeyError`` or safetensors'
 header error (``docs/reliability.md``, "Files and checkpoints").
@@ -26,7 +26,7 @@ from pcflow.zoo import resolve_model
 __all__ = ["DISK_FULL_ERRNOS", "PRETRAINED_CONFIG", "PRETRAINED_WEIGHTS", "atomic_write_bytes", "check_output_dir",
            "check_pretrained_weights", "check_sha256", "disk_full_message", "is_disk_full", "load_safetensors", "markdown_table",
            "pretrained_format", "read_json", "read_pretrained", "save_gif", "save_png", "save_safetensors", "to_uint8",
-           "to_uint8_image", "write_pretrained"]
+           "to_uint8_image", "trained_on", "training_differences", "write_pretrained"]
 
 #: the two files of a ``save_pretrained`` folder (diffusers' layout)
 PRETRAINED_CONFIG = "config.json"
@@ -80,7 +80,7 @@ def to_uint8_image(image: torch.Tensor | np.ndarray) -> np.ndarray:
 
 
 def save_png(path: str | Path, image: torch.Tensor | np.ndarray) -> Path:
-    """Write an image (see :func:`to_uint8_image`) as PNG, atomically."""
+    """Write an image (see ``to_uint8_image``) as PNG, atomically."""
     import io
 
     from PIL import Image
@@ -93,7 +93,7 @@ def save_png(path: str | Path, image: torch.Tensor | np.ndarray) -> Path:
 # ------------------------------------------------------------------ reading pcflow's own files
 def save_gif(path: str | Path, frames, fps: float = 4.0) -> Path:
     """Write an animated, looping GIF atomically: ``frames`` a sequence of images (each as
-    :func:`to_uint8_image` takes them: ``(3, H, W)`` float tensors in [0, 1], ``(H, W, 3)`` uint8, ...)."""
+    ``to_uint8_image`` takes them: ``(3, H, W)`` float tensors in [0, 1], ``(H, W, 3)`` uint8, ...)."""
     import io
 
     import imageio.v3 as iio
@@ -162,7 +162,7 @@ DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS})
 
 
 def is_disk_full(error: BaseException) -> bool:
-    """Whether ``error`` is an ``OSError`` of :data:`DISK_FULL_ERRNOS` (also as the cause of another error)."""
+    """Whether ``error`` is an ``OSError`` of ``DISK_FULL_ERRNOS`` (also as the cause of another error)."""
     while error is not None:
         if isinstance(error, OSError) and error.errno in DISK_FULL_ERRNOS:
             return True
@@ -183,7 +183,7 @@ def disk_full_message(error: OSError, folder: str | Path, kept: str, resume: str
 def check_output_dir(path: str | Path, option: str = "--out") -> Path:
     """Check ``path`` can be a job's output folder: an existing folder, or creatable (no file in the way).
 
-    Raises :class:`~pcflow.errors.OutputFolderError` naming ``option`` when
+    Raises ``OutputFolderError`` naming ``option`` when
     ``path`` or one of its parents is a file. Creates nothing.
     """
     path = Path(path)
@@ -198,7 +198,7 @@ def check_output_dir(path: str | Path, option: str = "--out") -> Path:
 
 
 def save_safetensors(tensors: dict[str, torch.Tensor], path: str | Path, metadata: dict[str, str] | None = None) -> str:
-    """Write ``tensors`` as a safetensors file atomically (:func:`atomic_write_bytes`, so a full disk is an
+    """Write ``tensors`` as a safetensors file atomically (``atomic_write_bytes``, so a full disk is an
     ``OSError`` and the old file stays whole); returns the file's sha256 (hex), which readers check it by."""
     from safetensors.torch import save
 
@@ -228,21 +228,25 @@ def check_pretrained_weights(weights: Path, error: type[PcflowError] = PcflowErr
     check_sha256(weights, document.get("weights_sha256"), "re-copy the folder, or re-save the model", error)
 
 
-def write_pretrained(path: str | Path, format: str, config: dict, module: torch.nn.Module) -> Path:
+def write_pretrained(path: str | Path, format: str, config: dict, module: torch.nn.Module,
+                     trained_on: dict | None = None) -> Path:
     """Write a ``save_pretrained`` folder: ``model.safetensors`` (the module's state, CPU, no pickles), then
-    ``config.json`` (``{"format", "version", "config", "weights_sha256"}``), each atomically."""
+    ``config.json`` (``{"format", "version", "config", "weights_sha256"}``, and ``"trained_on"``, what the
+    data was: :func:`trained_on`), each atomically."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous().cpu().clone() for k, v in module.state_dict().items()}
     sha256 = save_safetensors(state, path / PRETRAINED_WEIGHTS, metadata={"format": format})
     document = {"format": format, "version": 1, "config": config, "weights_sha256": sha256}
+    if trained_on is not None:
+        document["trained_on"] = trained_on
     atomic_write_bytes(path / PRETRAINED_CONFIG, json.dumps(document, indent=2).encode())
     return path
 
 
 def read_pretrained(path: str | Path, format: str, what: str, hint: str, fix: str,
                     error: type[PcflowError] = PcflowError) -> tuple[dict, Path]:
-    """The ``config`` entry and the weights path of a folder :func:`write_pretrained` wrote as ``format``.
+    """The ``config`` entry and the weights path of a folder ``write_pretrained`` wrote as ``format``.
 
     Args:
         path: the folder.
@@ -250,11 +254,11 @@ def read_pretrained(path: str | Path, format: str, what: str, hint: str, fix: st
         what: what the folder holds, for messages (``"world-model"``).
         hint: what to pass instead when it is another format (``"pass the model/ folder of a pcflow run"``).
         fix: the fix of a damaged ``config.json``.
-        error: the :class:`~pcflow.errors.PcflowError` subclass raised for a damaged file.
+        error: the ``PcflowError`` subclass raised for a damaged file.
 
-    ``path`` may name a shipped model (:func:`pcflow.zoo.resolve_model`). A missing folder or file raises
+    ``path`` may name a shipped model (``pcflow.zoo.resolve_model``). A missing folder or file raises
     ``FileNotFoundError``; pickled weights are refused, never loaded. Once the weights are loaded,
-    :func:`check_pretrained_weights` checks their bytes.
+    ``check_pretrained_weights`` checks their bytes.
     """
     path = resolve_model(path, f"{what} checkpoint")
     if not path.is_dir():
@@ -276,6 +280,39 @@ def read_pretrained(path: str | Path, format: str, what: str, hint: str, fix: st
     if "config" not in document:
         raise error(file_message(config_path, "is invalid: it has no 'config' entry", fix), config_path)
     return document["config"], weights
+
+
+def trained_on(path: str | Path) -> dict | None:
+    """What a ``save_pretrained`` folder (or a shipped model's name) was trained on: ``{"task", "config",
+    "image_size"}`` as its training episodes recorded them (the task's options in ``config``); None for a
+    folder that does not record it (written before it was recorded, or a model built in code)."""
+    try:
+        document = json.loads((resolve_model(path) / PRETRAINED_CONFIG).read_text())
+    except (OSError, ValueError):
+        return None
+    record = document.get("trained_on") if isinstance(document, dict) else None
+    return record if isinstance(record, dict) else None
+
+
+def training_differences(record: dict | None, task: str | None, task_config: dict | None,
+                         image_size: Sequence[int] | None) -> list[str]:
+    """How the data a model was trained on (``record``, :func:`trained_on`) differs from a task, its options and an
+    image size it is used on, one ``"what: trained value vs here value"`` per difference; empty when they agree
+    or where either side does not say."""
+    if not record:
+        return []
+    differences = []
+    if task is not None and record.get("task") not in (None, task):
+        differences.append(f"task: {record['task']} (trained) vs {task} (here)")
+    trained_config = record.get("config") or {}
+    for key in sorted(set(trained_config) & set(task_config or {})):
+        if trained_config[key] != task_config[key]:
+            differences.append(f"{key}: {trained_config[key]} (trained) vs {task_config[key]} (here)")
+    trained_size = record.get("image_size")
+    if image_size is not None and trained_size is not None and list(trained_size) != list(image_size):
+        differences.append(f"image size: {'x'.join(map(str, trained_size))} (trained) vs "
+                           f"{'x'.join(map(str, image_size))} (here)")
+    return differences
 
 
 def pretrained_format(path: str | Path) -> str | None:

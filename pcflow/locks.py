@@ -1,8 +1,8 @@
 """One writer per folder: the exclusive lock every job that writes a folder holds while it writes.
 
-A job takes :func:`writer_lock` on its output folder (a store, a run, a report) once it has checked
+A job takes ``writer_lock`` on its output folder (a store, a run, a report) once it has checked
 that it may write there and before it writes anything; a second job that asks for the same folder is
-refused at once with :class:`~pcflow.errors.FolderLockedError`, naming the folder and the process
+refused at once with ``FolderLockedError``, naming the folder and the process
 that holds it. Readers (``pcflow eval`` reading a run or a store, ``pcflow view``) take no lock: what
 they read is written atomically (whole episodes and checkpoints are renamed into place).
 
@@ -62,7 +62,7 @@ def writer_lock(folder: str | Path, job: str | None = None) -> Iterator[Path]:
     """Hold the exclusive writer lock of ``folder`` (created if missing) for the ``with`` block.
 
     ``job`` names the writer for the message a second writer gets (default: this command line). Raises
-    :class:`~pcflow.errors.FolderLockedError` at once when another process holds it. A job that fails
+    ``FolderLockedError`` at once when another process holds it. A job that fails
     (refuses its options, say) takes back what the lock added: the lock file it created, and the
     folder, when the lock created it and it is still empty. Take it once per job (it is not re-entrant).
     """

@@ -1,8 +1,8 @@
 """The one small in-process training loop (AdamW) and its learning-rate schedule.
 
-Used by stage-1 training (:func:`backbones.train_backbone`), the in-process
+Used by stage-1 training (``backbones.train_backbone``), the in-process
 world-model trainer and the benchmarks; ``pcflow train`` (the resumable,
-distributed job in :mod:`pcflow.training`) uses :func:`lr_schedule` as well.
+distributed job in ``pcflow.training``) uses ``lr_schedule`` as well.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ __all__ = ["LR_DECAYS", "Batch", "adamw", "cycle_batches", "lr_schedule", "optim
 
 
 class Batch(Protocol):
-    """What the loop needs of a batch (e.g. :class:`pcflow.data.Batch`): a move to a device."""
+    """What the loop needs of a batch (e.g. ``pcflow.data.Batch``): a move to a device."""
 
     def to(self, device: torch.device) -> Any: ...
 
@@ -95,7 +95,7 @@ def optimise(
     resumable, distributed job). ``batches``: a list or DataLoader is cycled
     until ``steps``; a one-shot iterator is read once (training stops early
     when it ends). ``warmup_steps``, ``lr_decay``: the learning-rate schedule
-    (:func:`lr_schedule`: a linear warm-up, then constant or a cosine to 0).
+    (``lr_schedule``: a linear warm-up, then constant or a cosine to 0).
     ``on_step(step, losses)`` runs after every update (step counts from 1),
     e.g. to evaluate a learning curve.
     """

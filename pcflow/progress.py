@@ -3,7 +3,7 @@
 On a terminal, jobs show a tqdm bar redrawn in place. Anywhere else (output
 redirected to a file, CI, a notebook's captured stream) a redrawn bar becomes
 hundreds of carriage-return frames in the log; there the same bar prints one
-plain line at most every :data:`LOG_INTERVAL_S` seconds (and its last state),
+plain line at most every ``LOG_INTERVAL_S`` seconds (and its last state),
 so a log of an hour-long run holds a few hundred readable lines.
 """
 
@@ -38,7 +38,7 @@ def progress_bar(iterable=None, *, total: int | None = None, initial: int = 0, d
     """A ``tqdm`` bar over ``iterable`` (or updated by hand with ``total``) that suits where it is shown.
 
     ``stream`` defaults to stderr. On a terminal: a bar redrawn in place. Otherwise: a line every
-    :data:`LOG_INTERVAL_S` seconds. Call ``set_postfix(..., refresh=False)`` on it, so that a postfix
+    ``LOG_INTERVAL_S`` seconds. Call ``set_postfix(..., refresh=False)`` on it, so that a postfix
     does not force a line per step.
     """
     from tqdm import tqdm

@@ -1,6 +1,6 @@
 """One way to register, configure and build each family of components: backbones, planners, tasks, costs.
 
-A family is a :class:`Registry` of config dataclasses. Each config class has
+A family is a ``Registry`` of config dataclasses. Each config class has
 a ``PRESETS`` class attribute (preset name -> field overrides) and a
 ``build(...)`` method that makes the component; ``registry.config(name,
 preset, **overrides)`` applies the class defaults, then the preset, then the

@@ -2,11 +2,11 @@
 
 Two behaviours, one per kind of job:
 
-* :func:`stop_requests` (``pcflow train``): a signal only *asks* to stop. The training loop finishes
+* ``stop_requests`` (``pcflow train``): a signal only *asks* to stop. The training loop finishes
   its step, writes a checkpoint and returns; a second signal stops at once (the signal's default
   action), which damages nothing, since every checkpoint is written under a temporary name and
   renamed whole.
-* :func:`raise_on_signals` (every other job): a signal raises :class:`Interrupted` in the main
+* ``raise_on_signals`` (every other job): a signal raises ``Interrupted`` in the main
   thread, so the job unwinds through its ``finally`` blocks (temporary files removed, worker pools
   stopped) and the command line prints one line instead of a traceback. What such a job finished is
   kept on disk (whole episodes, whole reports), and rerunning the same command resumes.
@@ -73,7 +73,7 @@ def _handlers(handler) -> Iterator[None]:
 
 @contextlib.contextmanager
 def stop_requests() -> Iterator[StopRequest]:
-    """SIGINT and SIGTERM set the yielded :class:`StopRequest`; a second one stops the process at once."""
+    """SIGINT and SIGTERM set the yielded ``StopRequest``; a second one stops the process at once."""
     request = StopRequest()
 
     def ask(signum, frame) -> None:
@@ -88,7 +88,7 @@ def stop_requests() -> Iterator[StopRequest]:
 
 @contextlib.contextmanager
 def raise_on_signals() -> Iterator[None]:
-    """SIGINT and SIGTERM raise :class:`Interrupted` in the main thread for the ``with`` block."""
+    """SIGINT and SIGTERM raise ``Interrupted`` in the main thread for the ``with`` block."""
 
     def interrupt(signum, frame) -> None:
         signal.signal(signum, signal.SIG_DFL)  # a second signal while unwinding stops at once

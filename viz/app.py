@@ -2,16 +2,16 @@
 
 Two entry points:
 
-* :class:`FlowViewer` / :func:`show_flow` — a server with one :class:`FlowScene`;
+* ``FlowViewer`` / ``show_flow`` — a server with one ``FlowScene``;
   call ``viewer.update(...)`` as often as you like (live mode: a training loop
   or a rollout pushes frames; the nodes are updated in place).
-* :class:`EpisodeBrowser` — episodes with a frame slider, play/pause at a set
+* ``EpisodeBrowser`` — episodes with a frame slider, play/pause at a set
   fps, an episode dropdown, the camera frustum with the RGB image, and GT vs
   predicted next frames (when a predictor is given).
-* :class:`TrainingView` — a training run seen live: every few steps the
+* ``TrainingView`` — a training run seen live: every few steps the
   model's flow and next frame for a training sample (``pcflow train --view``).
 
-Where a model's flow is shown, so is its end-point error (:func:`flow_error_text`):
+Where a model's flow is shown, so is its end-point error (``flow_error_text``):
 on all points, and on the moving ones beside the error of predicting no motion
 there (most of a tabletop is static, where zero flow is right).
 
@@ -80,7 +80,7 @@ class FlowViewer:
                colors=None, flow_valid=None) -> None:
         """Show new data in place.
 
-        ``frame`` is a :class:`FlowFrame`, an :class:`RGBDFrame` (then flows are
+        ``frame`` is a ``FlowFrame``, an ``RGBDFrame`` (then flows are
         ``(B, 3, H, W)`` images, camera frame) or ``(N, 3)`` points (then flows
         and colours are ``(N, 3)``).
         """
@@ -141,7 +141,7 @@ def _moving_text(errors: dict) -> str:
 
 def flow_error_text(frame: FlowFrame) -> str:
     """Markdown line: the end-point error of ``frame``'s predicted flow on its ``(N, 3)`` points, on all of
-    them and on the moving ones (ground truth above :data:`~pcflow.metrics.MOVING_THRESHOLD_M`) beside the
+    them and on the moving ones (ground truth above ``MOVING_THRESHOLD_M``) beside the
     zero-flow EPE on those same points."""
     if frame.gt_flow is None or frame.pred_flow is None:
         raise ValueError("flow_error_text needs a frame with both gt_flow and pred_flow")
@@ -157,7 +157,7 @@ def flow_error_text(frame: FlowFrame) -> str:
 
 def body_error_text(episode: Episode, t: int, pred_flow: np.ndarray) -> str:
     """Markdown lines: the moving-point error of ``(H, W, 3)`` ``pred_flow`` on step t, for the effector and
-    for the objects apart (:mod:`pcflow.data.bodies`); empty when the episode names no bodies."""
+    for the objects apart (``pcflow.data.bodies``); empty when the episode names no bodies."""
     if not episode.metadata.get("body_names"):
         return ""
     groups = body_groups(episode.metadata)[episode.segmentation[t]]
@@ -214,10 +214,10 @@ class EpisodeBrowser(FlowViewer):
         names: episode names for the dropdown.
         load: ``load(name) -> Episode``.
         predictor: optional model predictions per step (shown as predicted
-            flow, flow error with its numbers, :func:`flow_error_text`, and the
+            flow, flow error with its numbers, ``flow_error_text``, and the
             predicted next frame).
         fps: playback rate.
-        Other arguments as :class:`FlowViewer`.
+        Other arguments as ``FlowViewer``.
     """
 
     def __init__(self, names: Sequence[str], load: Callable[[str], Episode], predictor: Predictor | None = None,
@@ -297,7 +297,7 @@ class TrainingView(FlowViewer):
     Every ``every`` steps it predicts sample 0 of the step's batch with the
     model being trained (seeded, so the noise is the same each time) and shows
     its predicted flow against the ground truth in 3D (with its end-point
-    errors, :func:`flow_error_text`), the predicted next frame against the
+    errors, ``flow_error_text``), the predicted next frame against the
     true one, and the step and losses. Training's own random
     streams are untouched, so a run with the view trains exactly as one without.
 
@@ -311,7 +311,7 @@ class TrainingView(FlowViewer):
         every: steps between updates.
         num_inference_steps: sampler steps of the predictions (default: the model's).
         seed: sampling noise of the predictions.
-        Other arguments as :class:`FlowViewer`.
+        Other arguments as ``FlowViewer``.
     """
 
     def __init__(self, every: int = 50, num_inference_steps: int | None = None, seed: int = 0,
@@ -377,7 +377,7 @@ def _cached(predict_step: Callable[[Episode, int], StepPrediction]) -> Predictor
 
 
 def world_model_predictor(model, seed: int = 0, num_inference_steps: int | None = None) -> Predictor:
-    """A :data:`Predictor` from a trained ``pcflow.models.WorldModel``: one-step
+    """A ``Predictor`` from a trained ``pcflow.models.WorldModel``: one-step
     predictions from the ground-truth frame t (teacher forcing), seeded per step."""
 
     def predict_step(episode: Episode, t: int) -> StepPrediction:
@@ -392,7 +392,7 @@ def world_model_predictor(model, seed: int = 0, num_inference_steps: int | None 
 
 
 def stage1_predictor(backbone) -> Predictor:
-    """A :data:`Predictor` from stage 1 trained alone (a ``backbones.FlowBackbone``): its flow from the
+    """A ``Predictor`` from stage 1 trained alone (a ``backbones.FlowBackbone``): its flow from the
     ground-truth frame t, no next frame."""
 
     def predict_step(episode: Episode, t: int) -> StepPrediction:
@@ -407,7 +407,7 @@ def stage1_predictor(backbone) -> Predictor:
 
 def browse_data(path, predictor: Predictor | None = None, splits: Sequence[str] | None = None,
                 **browser_kwargs) -> EpisodeBrowser:
-    """An :class:`EpisodeBrowser` over a pcflow episode store or a paper-format folder.
+    """An ``EpisodeBrowser`` over a pcflow episode store or a paper-format folder.
 
     Episodes are named ``split/episode_id`` and read when selected.
     """

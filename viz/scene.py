@@ -1,8 +1,8 @@
 """Point clouds with 3D scene flow in a viser scene, updated in place.
 
-:class:`FlowScene` owns a fixed set of scene nodes (the cloud, GT / predicted /
+``FlowScene`` owns a fixed set of scene nodes (the cloud, GT / predicted /
 error flow segments, the camera frustum) and a display panel; every
-:meth:`FlowScene.update` rewrites those nodes' arrays inside one
+``FlowScene.update`` rewrites those nodes' arrays inside one
 ``server.atomic()`` block instead of adding nodes, so a live view of a
 training run or a rollout stays cheap and never flickers.
 """
@@ -78,7 +78,7 @@ def flow_frame_from_rgbd(
     flow_valid: torch.Tensor | None = None,
     index: int = 0,
 ) -> FlowFrame:
-    """A :class:`FlowFrame` from sample ``index`` of an RGB-D frame and flow images.
+    """A ``FlowFrame`` from sample ``index`` of an RGB-D frame and flow images.
 
     Args:
         frame: the RGB-D frame t.

@@ -2,7 +2,7 @@
 
 Heavy parts load when used: zarr (the store), OpenCV (estimated flow, video),
 tifffile / imageio-ffmpeg (the paper format), MuJoCo (``pcflow.sim``),
-transformers (depth from a model, :mod:`pcflow.data.recording`).
+transformers (depth from a model, ``pcflow.data.recording``).
 """
 
 from pcflow.data.batch import TransitionBatch

@@ -10,7 +10,7 @@ min/max, and LeRobot with dataset statistics): the bounds are part of the
 model's config, saved in its checkpoint, and callers (``predict``,
 ``rollout``, planners) always pass actions in the robot's units.
 
-Where the bounds come from (:func:`action_bounds`):
+Where the bounds come from (``action_bounds``):
 
 * ``"bounds"``: the task's own action bounds, recorded by ``pcflow collect``
   in every episode's metadata (``action_low`` / ``action_high``); data sets
@@ -23,13 +23,13 @@ Where the bounds come from (:func:`action_bounds`):
 
 Action history (``action_history = k`` in a backbone's or world model's
 config): each prediction also sees the ``k`` actions before its own, oldest
-first, zeros before an episode's start (:func:`previous_actions`). A robosuite
+first, zeros before an episode's start (``previous_actions``). A robosuite
 arm under OSC carries its velocity from one step into the next, so one frame
 and its action do not fix the arm's motion (measured on ``robosuite-push``:
 a linear fit of the end-effector's step from the action explains 79 % of its
 variance, 89 % with the previous action too); the previous actions stand in
 for that velocity. Rollouts and planners move the history along
-(:func:`push_action`).
+(``push_action``).
 """
 
 from __future__ import annotations
@@ -133,8 +133,8 @@ def action_bounds(source, split: str = "train",
     """The normalisation bounds of a data set's actions (see the module docstring).
 
     Args:
-        source: an episode source (:class:`~pcflow.data.store.EpisodeStore`,
-            :class:`~pcflow.data.paper.PaperFormat`).
+        source: an episode source (``EpisodeStore``,
+            ``PaperFormat``).
         split: the split whose episodes decide (the training split: never look at held-out data).
         mode: ``"bounds"``, ``"data"`` or ``"none"``.
 

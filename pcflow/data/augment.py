@@ -2,10 +2,10 @@
 
 A scene whose layout, objects and physics are symmetric in a plane (push: the board is symmetric in
 ``x = 0``, friction is isotropic) has a second valid transition for every recorded one: the world
-reflected in the plane, the action reflected with it. :class:`Mirror` builds it exactly from what a
-transition holds, without rendering: the frames through :meth:`~pcflow.geometry.frames.RGBDFrame.mirror`
+reflected in the plane, the action reflected with it. ``Mirror`` builds it exactly from what a
+transition holds, without rendering: the frames through ``mirror``
 (images flipped left to right, the cameras reflected), the camera-frame flow through
-:func:`~pcflow.geometry.frames.mirror_vector_image`, and each action component multiplied by its sign
+``mirror_vector_image``, and each action component multiplied by its sign
 under the reflection. What a transition does not hold is not reflected: lights placed off the plane
 cast their shadows on the same side in a mirrored frame, so a mirrored frame is a reflected world
 lit from the reflected side.
@@ -18,7 +18,7 @@ Example::
     batches = mirror.randomly(loader, seed=0)       # re-iterable: each batch with a random half mirrored
     train_backbone(backbone, batches, steps=2500)
 
-:class:`MovingCrops` spends a step's compute where the flow is. In push 0.35 % of a frame's pixels
+``MovingCrops`` spends a step's compute where the flow is. In push 0.35 % of a frame's pixels
 move; a ``32 x 32`` crop centred near one of them costs a quarter of the ``64 x 64`` frame and keeps
 the pusher and the blocks it touches. A convolutional stage 1 trains on crops as on frames (each
 crop comes with its cropped camera, so its point map is the frame's), but GroupNorm normalises over
@@ -72,8 +72,8 @@ class Mirror:
 
     @classmethod
     def from_metadata(cls, metadata: dict) -> Mirror | None:
-        """The symmetry an episode's task declared (its metadata's ``"mirror"``, which :mod:`pcflow.sim`
-        records from :attr:`~pcflow.sim.TaskConfig.mirror`), or None: a task without one, a recording,
+        """The symmetry an episode's task declared (its metadata's ``"mirror"``, which ``pcflow.sim``
+        records from ``mirror``), or None: a task without one, a recording,
         or a store collected before the record existed (re-collecting gives the same episodes with it)."""
         record = metadata.get("mirror")
         if record is None:
@@ -122,7 +122,7 @@ class Mirror:
         return dataclasses.replace(batch, **picked, intrinsics=_select_intrinsics(which, flipped, batch.intrinsics))
 
     def apply(self, batch: TransitionBatch | WindowBatch, which: torch.Tensor | None = None):
-        """:meth:`transitions` or :meth:`windows`, by the type of ``batch``."""
+        """``transitions`` or ``windows``, by the type of ``batch``."""
         _check_batch(batch)
         return (self.transitions if isinstance(batch, TransitionBatch) else self.windows)(batch, which)
 
@@ -235,7 +235,7 @@ class MovingCrops:
         return left, top
 
     def apply(self, batch: TransitionBatch, generator: torch.Generator) -> TransitionBatch:
-        """``batch`` with each transition cut to a crop of :meth:`boxes` (:meth:`TransitionBatch.crop`)."""
+        """``batch`` with each transition cut to a crop of ``boxes`` (``TransitionBatch.crop``)."""
         if not isinstance(batch, TransitionBatch):
             raise TypeError(f"MovingCrops crops TransitionBatch, got {type(batch).__name__}")
         return batch.crop(*self.boxes(batch, generator), self.size, self.size)
@@ -248,7 +248,7 @@ class MovingCrops:
 
 
 class CroppedBatches:
-    """An iterable over ``batches`` that crops (:meth:`MovingCrops.apply`) the first ``crop_batches``
+    """An iterable over ``batches`` that crops (``MovingCrops.apply``) the first ``crop_batches``
     it yields, counted over every pass of a cycled loader, and passes the rest whole."""
 
     def __init__(self, crops: MovingCrops, batches: Iterable[TransitionBatch], seed: int = 0,

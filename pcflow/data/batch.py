@@ -26,7 +26,7 @@ class TransitionBatch:
         past_actions: ``(B, k, A)`` the ``k`` actions before ``actions``, oldest first (zeros before an
             episode's start), for models with an action history; None: not loaded.
         previous_flow: ``(B, 3, H, W)`` metres, the previous step's flow on frame t's pixels (zeros at an
-            episode's start; :func:`~pcflow.data.datasets.carried_flows`), for a stage 1 with
+            episode's start; ``carried_flows``), for a stage 1 with
             ``use_previous_flow``; None: not loaded.
     """
 
@@ -55,7 +55,7 @@ class TransitionBatch:
         return self.frame.batch_size
 
     def __getitem__(self, index) -> TransitionBatch:
-        """Transitions by int, slice or index tensor (stays batched, as :meth:`RGBDFrame.__getitem__`)."""
+        """Transitions by int, slice or index tensor (stays batched, as ``RGBDFrame.__getitem__``)."""
         if isinstance(index, int):
             index = slice(index, index + 1 if index != -1 else None)
         return TransitionBatch(self.frame[index], self.actions[index], self.flow[index], self.flow_valid[index],
@@ -64,7 +64,7 @@ class TransitionBatch:
 
     def crop(self, left, top, width: int, height: int) -> TransitionBatch:
         """Each transition cut to its own ``width x height`` box at column ``left[i]``, row ``top[i]``:
-        both frames (:meth:`RGBDFrame.crop`), the flow, its mask and the previous flow alike."""
+        both frames (``RGBDFrame.crop``), the flow, its mask and the previous flow alike."""
         def cut(images: torch.Tensor | None) -> torch.Tensor | None:
             return None if images is None else crop_images(images, left, top, width, height)
         return TransitionBatch(self.frame.crop(left, top, width, height), self.actions, cut(self.flow),

@@ -9,7 +9,7 @@ Collection records the effector's bodies in each episode's metadata (``"effector
 mocap sphere of the built-in tasks, every link of the robosuite arm and gripper); the **objects are
 every other body** (static ones such as the table never move, so they add no moving point). An
 episode's metadata may name them itself (``body_names``, ``effector_bodies``); stores collected
-before the record existed fall back to the built-in tasks' names (:data:`EFFECTOR_PREFIXES`)::
+before the record existed fall back to the built-in tasks' names (``EFFECTOR_PREFIXES``)::
 
     groups = body_groups(source.metadata("test", episode_id))   # (N + 1,) int8, index -1 = no body
     codes = groups[segmentation]                                  # (H, W): 0 none, 1 effector, 2 object
@@ -49,7 +49,7 @@ def effector_body_names(metadata: dict) -> list[str]:
 
 def body_groups(metadata: dict) -> np.ndarray:
     """``(N + 1,)`` int8 lookup from a body index of the episode's segmentation to its group code
-    (:data:`EFFECTOR`, :data:`OBJECT`); the last entry, which index ``-1`` (no body) reads, is 0."""
+    (``EFFECTOR``, ``OBJECT``); the last entry, which index ``-1`` (no body) reads, is 0."""
     names = metadata.get("body_names") or []
     effector = set(effector_body_names(metadata))
     lookup = np.zeros(len(names) + 1, dtype=np.int8)

@@ -44,7 +44,7 @@ __all__ = ["WindowDataset", "TransitionDataset", "WindowBatch", "carried_flows",
 def open_source(path: str | Path, **paper_kwargs) -> EpisodeSource:
     """The episode store or paper-format data set at ``path`` (detected from its files).
 
-    ``paper_kwargs`` (e.g. ``flow_frame``) go to :class:`~pcflow.data.paper.PaperFormat`.
+    ``paper_kwargs`` (e.g. ``flow_frame``) go to ``PaperFormat``.
     """
     path = Path(path)
     if is_store(path):
@@ -70,7 +70,7 @@ class WindowBatch:
         episode_ids, starts: where each window comes from.
         past_actions: ``(B, k, A)`` the ``k`` actions before each window, oldest first, or None.
         previous_flow: ``(B, L, 3, H, W)`` metres, each step's previous ground-truth flow on its first
-            frame's pixels (:func:`carried_flows`), or None.
+            frame's pixels (``carried_flows``), or None.
     """
 
     rgb: torch.Tensor
@@ -115,7 +115,7 @@ class WindowBatch:
         return RGBDFrame(self.rgb[:, index], self.depth[:, index], self.intrinsics, self.T_world_camera[:, index])
 
     def transition(self, step: int) -> TransitionBatch:
-        """Step ``step`` (0 .. L-1) of every window as a :class:`TransitionBatch`."""
+        """Step ``step`` (0 .. L-1) of every window as a ``TransitionBatch``."""
         if not 0 <= step < self.length:
             raise ValueError(f"step must lie in [0, {self.length}), got {step}")
         past = None
@@ -128,7 +128,7 @@ class WindowBatch:
 
 
 def collate_windows(windows: list[Window]) -> WindowBatch:
-    """Stack :class:`Window` samples (one image size) into a :class:`WindowBatch`."""
+    """Stack ``Window`` samples (one image size) into a ``WindowBatch``."""
     if not windows:
         raise ValueError("collate_windows needs at least one window")
     sizes = {w.intrinsics.size for w in windows}
@@ -151,7 +151,7 @@ def collate_windows(windows: list[Window]) -> WindowBatch:
 
 
 def collate_transitions(windows: list[Window]) -> TransitionBatch:
-    """Stack length-1 windows into a :class:`TransitionBatch`."""
+    """Stack length-1 windows into a ``TransitionBatch``."""
     if any(w.length != 1 for w in windows):
         raise ValueError("collate_transitions needs windows of length 1; use collate_windows")
     return collate_windows(windows).transition(0)
@@ -160,12 +160,12 @@ def collate_transitions(windows: list[Window]) -> TransitionBatch:
 def carried_flows(depth: np.ndarray, flow: np.ndarray, flow_valid: np.ndarray, intrinsics: CameraIntrinsics,
                   T_world_camera: np.ndarray) -> np.ndarray:
     """Each transition's ground-truth flow carried onto the pixels of the frame it leads to
-    (:func:`~pcflow.geometry.depth.carry_flow`; zero where it is not known): entry ``j`` is the previous
+    (``carry_flow``; zero where it is not known): entry ``j`` is the previous
     step's motion as frame ``j + 1`` sees it.
 
     Args:
         depth: ``(L+1, H, W)`` metres; flow: ``(L, H, W, 3)`` metres, camera frame of each step's first
-            frame; flow_valid: ``(L, H, W)`` bool; T_world_camera: ``(L+1, 4, 4)`` (as a :class:`Window`'s).
+            frame; flow_valid: ``(L, H, W)`` bool; T_world_camera: ``(L+1, 4, 4)`` (as a ``Window``'s).
 
     Returns:
         ``(L, H, W, 3)`` float32 metres.
@@ -204,16 +204,16 @@ class WindowDataset(Dataset):
     """Windows of ``length`` transitions of every episode of ``split``.
 
     Args:
-        source: an :class:`~pcflow.data.store.EpisodeStore`, a
-            :class:`~pcflow.data.paper.PaperFormat`, or a path to either.
+        source: an ``EpisodeStore``, a
+            ``PaperFormat``, or a path to either.
         split: ``"train"``, ``"val"`` or ``"test"``.
         length: transitions per window (``L``; ``L + 1`` frames).
         stride: steps between window starts (``length`` for non-overlapping
             windows, as the paper's rollouts; 1 for every start).
         action_history: ``k`` > 0 also loads the ``k`` actions before each window
-            (``Window.past_actions``; see :mod:`pcflow.data.actions`).
+            (``Window.past_actions``; see ``pcflow.data.actions``).
         previous_flow: also load each step's previous ground-truth flow on its frame's pixels
-            (``Window.previous_flow``, :func:`carried_flows`), for a stage 1 with ``use_previous_flow``;
+            (``Window.previous_flow``, ``carried_flows``), for a stage 1 with ``use_previous_flow``;
             a window then reads one frame more, the one before it.
         cache: keep every item in memory once read, so a training run's later epochs read no files
             (about 220 KB per 64x64 transition with ``previous_flow``, 16x that at 256x256). Items
@@ -221,8 +221,8 @@ class WindowDataset(Dataset):
             process fills a cache of its own.
 
     Episodes shorter than ``length`` contribute no windows. Items are
-    :class:`~pcflow.data.window.Window` (numpy); batch them with
-    :meth:`collate`.
+    ``Window`` (numpy); batch them with
+    ``collate``.
     """
 
     def __init__(self, source: EpisodeSource | str | Path, split: str, length: int, stride: int = 1,
@@ -277,7 +277,7 @@ class WindowDataset(Dataset):
         return dataclasses.replace(window, **extras) if extras else window
 
     def moves_objects(self, threshold_m: float = 1e-3) -> np.ndarray:
-        """``(N,)`` bool per item: an object (a body other than the effector's, :mod:`pcflow.data.bodies`)
+        """``(N,)`` bool per item: an object (a body other than the effector's, ``pcflow.data.bodies``)
         moves more than ``threshold_m`` (its origin, metres) in one of the window's steps, from the
         recorded body poses (no frames are read). For drawing what rarely moves more often, e.g. the
         blocks of ``push`` (``pcflow train --object-oversample``)."""
@@ -301,8 +301,8 @@ class WindowDataset(Dataset):
 
 
 class TransitionDataset(WindowDataset):
-    """Every transition ``(t, t+1)`` of every episode of ``split``; :meth:`collate` gives a
-    :class:`~pcflow.data.batch.TransitionBatch` (with ``past_actions`` when ``action_history`` > 0, and
+    """Every transition ``(t, t+1)`` of every episode of ``split``; ``collate`` gives a
+    ``TransitionBatch`` (with ``past_actions`` when ``action_history`` > 0, and
     ``previous_flow`` when ``previous_flow``)."""
 
     def __init__(self, source: EpisodeSource | str | Path, split: str, action_history: int = 0,

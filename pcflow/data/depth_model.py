@@ -1,7 +1,7 @@
 """Metric depth from RGB with a pretrained model (Depth Anything v2) loaded from a local folder.
 
 ``pcflow convert --depth-model DIR`` gives RGB-only recordings a depth with it
-(:mod:`pcflow.data.recording`). Weights are never downloaded.
+(``pcflow.data.recording``). Weights are never downloaded.
 """
 
 from __future__ import annotations

@@ -41,7 +41,7 @@ def field_layouts(T: int, H: int, W: int) -> dict[str, tuple[tuple[int | None, .
     """``{field: (shape, dtype)}`` of an episode of ``T`` steps at ``H x W`` (``None``: any size).
 
     The one statement of the layout (the module docstring's table): the
-    :class:`Episode` checks, the episode store's completeness check and the
+    ``Episode`` checks, the episode store's completeness check and the
     paper-format reader all compare against it.
     """
     return {
@@ -63,7 +63,7 @@ def _pretty(shape: tuple[int | None, ...]) -> str:
 
 def layout_mismatch(name: str, shape: tuple[int, ...], dtype, expected: tuple[tuple[int | None, ...], np.dtype],
                     check_dtype: bool = True) -> str | None:
-    """What is wrong with an array of ``shape`` / ``dtype`` against ``expected`` (a :func:`field_layouts`
+    """What is wrong with an array of ``shape`` / ``dtype`` against ``expected`` (a ``field_layouts``
     entry), as ``"name must have shape (4, 16, 16, 3), got (4, 16, 8, 3)"``; None when it matches."""
     want_shape, want_dtype = expected
     shape = tuple(int(s) for s in shape)
@@ -76,7 +76,7 @@ def layout_mismatch(name: str, shape: tuple[int, ...], dtype, expected: tuple[tu
 
 def trajectory_problem(actions: np.ndarray, T_world_camera: np.ndarray) -> str | None:
     """What is wrong with an episode's actions (must be finite) and camera poses (must be rigid, as
-    :func:`~pcflow._checks.check_rigid` demands of every frame); None when both are fine. O(T)."""
+    ``check_rigid`` demands of every frame); None when both are fine. O(T)."""
     import torch
 
 

@@ -1,9 +1,9 @@
 """Estimated 3D scene flow for RGB-D recordings without ground truth, and metric depth alignment.
 
-Scene flow from dense optical flow and the two depth maps (:func:`estimate_scene_flow`):
+Scene flow from dense optical flow and the two depth maps (``estimate_scene_flow``):
 
 1. **Optical flow** both ways, ``o_f`` (t -> t+1) and ``o_b`` (t+1 -> t)
-   (:func:`optical_flow`; OpenCV's DIS at full resolution by default).
+   (``optical_flow``; OpenCV's DIS at full resolution by default).
 2. **Forward-backward check**: pixel ``p`` goes to ``p' = p + o_f(p)``; it is
    kept when ``|o_f(p) + o_b(p')| <= fb_max_px`` (occluded and disoccluded
    pixels, which have no match, fail it). The two estimates of the same
@@ -166,7 +166,7 @@ def estimate_scene_flow(
         intrinsics: the camera (shared by both frames).
         T_world_camera_t, T_world_camera_t1: ``(4, 4)`` camera-to-world poses
             (OpenCV axes); omit both for a static camera.
-        method: optical-flow method, see :func:`optical_flow`.
+        method: optical-flow method, see ``optical_flow``.
         fb_max_px: forward-backward consistency threshold in pixels.
         max_depth_gap: pixels around ``p'`` farther than this (metres) from the
             anchor pixel's depth belong to another surface.
@@ -326,7 +326,7 @@ def flow_estimation_options(**options) -> dict:
 def estimate_episode_flow(episode: Episode, **options) -> Episode:
     """A copy of ``episode`` whose ``flow``/``flow_valid`` are estimated from its RGB-D frames.
 
-    ``options`` go to :func:`estimate_scene_flow` (``method``, ``fb_max_px``,
+    ``options`` go to ``estimate_scene_flow`` (``method``, ``fb_max_px``,
     ``max_depth_gap``, ``max_flow_m``, the ``static_*`` test, ``max_deviation_m``); the metadata records
     ``"flow_source": "estimated"`` and ``"flow_estimation"``: every option,
     defaults included.
@@ -389,7 +389,7 @@ def evaluate_estimated_flow(episode: Episode, min_motion: float = 1e-3, estimate
     Args:
         episode: an episode with ground-truth flow.
         min_motion: the moving threshold in metres.
-        estimated: the estimate to score (default: :func:`estimate_episode_flow` of ``episode`` with ``options``).
+        estimated: the estimate to score (default: ``estimate_episode_flow`` of ``episode`` with ``options``).
 
     Returns:
         ``{"epe_estimated_m", "epe_zero_flow_m", "coverage", "moving_pixels", "scored_moving",

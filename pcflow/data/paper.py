@@ -21,14 +21,14 @@ in the camera frame.
 **Depth files.** The format's ``depth.tiff`` is uint16 millimetres (65535 =
 invalid). A *float* ``depth.tiff`` (float16/32/64) is read as metres, not
 divided by 1000: 0, NaN and inf are invalid, negative values are refused, and
-a file whose valid median exceeds :data:`~pcflow._checks.MAX_MEDIAN_DEPTH_M`
+a file whose valid median exceeds ``MAX_MEDIAN_DEPTH_M``
 (millimetres stored as floats) is refused with the fix. A ``UserWarning``
 says so once per data set. Other dtypes are refused.
 
 **Errors.** Every problem of an episode folder (a missing, truncated or
 damaged file, bad JSON or a missing key in ``annotation.json``, an array of the
 wrong size, invalid intrinsics or poses) raises
-:class:`~pcflow.data.store.EpisodeStoreError` naming the file and the fix.
+``EpisodeStoreError`` naming the file and the fix.
 
 The format has no flow mask and no segmentation: the reader marks flow valid
 where frame t has depth, and segmentation is ``-1`` unless pcflow wrote the
@@ -43,7 +43,7 @@ states, metadata) under ``annotation.json["pcflow"]``; the official loader
 ignores both.
 
 Random access: the official loader decodes the whole TIFF stacks for every
-sample. :class:`PaperFormat` memory-maps them (uncompressed TIFFs, which is
+sample. ``PaperFormat`` memory-maps them (uncompressed TIFFs, which is
 what ``tifffile.imwrite`` writes) and reads only the frames asked for; the
 video is decoded once per episode and kept in a small per-process cache.
 """
@@ -238,7 +238,7 @@ class _TiffStack:
 
 
 def _check_layout(path: Path, name: str, stack: _TiffStack, expected, what: str) -> None:
-    """A TIFF stack's shape must match its :func:`field_layouts` entry (dtypes are checked by the caller)."""
+    """A TIFF stack's shape must match its ``field_layouts`` entry (dtypes are checked by the caller)."""
     problem = layout_mismatch(name, stack.shape, stack.dtype, expected, check_dtype=False)
     if problem:
         _fail(path, f"does not fit the episode: {problem} ({what})")
@@ -395,7 +395,7 @@ class _PaperEpisode:
 
 
 def read_paper_episode(folder: str | Path, flow_frame: FlowFrame = "world", require_flow: bool = True) -> Episode:
-    """Read one paper-format episode folder as an :class:`Episode` (flow in the camera frame of t).
+    """Read one paper-format episode folder as an ``Episode`` (flow in the camera frame of t).
 
     ``require_flow=False`` also reads a folder without ``flow.tiff`` (``flow_valid`` all False).
     """

@@ -1,7 +1,7 @@
 """Episodes of a ray-cast tabletop (no physics), with exact ground-truth scene flow.
 
 A stand-in data source that needs only Open3D: the objects of
-:func:`pcflow.data.synthetic.tabletop_scene` move by random planar pushes, the
+``pcflow.data.synthetic.tabletop_scene`` move by random planar pushes, the
 action is the push of object 1. It exercises the store, the collection
 machinery and the flow estimator without a simulator; the task name is
 ``raycast-tabletop``.

@@ -16,7 +16,7 @@ Layout (one folder per episode; ``T`` actions, ``T + 1`` frames of ``H x W``)::
 * Frames are numbered from 0 without gaps (``000000.png``, ``000001.png``,
   ...; any zero padding). ``depth/`` holds PNGs or NPYs, not both.
 * Without split folders the episodes (sorted by name) are split by
-  :func:`~pcflow.data.store.assign_splits` (``split_fractions``, default
+  ``assign_splits`` (``split_fractions``, default
   80/10/10): add later episodes under names that sort after the earlier ones
   and no episode changes split.
 * ``metadata`` is copied into the episode; ``action_low`` / ``action_high``
@@ -24,17 +24,17 @@ Layout (one folder per episode; ``T`` actions, ``T + 1`` frames of ``H x W``)::
   actions by (else the training actions' min/max).
 * A recording has no scene flow: its episodes have ``flow_valid`` all False
   (``metadata["flow_source"] = "none"``) until flow is estimated
-  (:func:`pcflow.data.estimate.estimate_episode_flow`, ``pcflow convert
+  (``pcflow.data.estimate.estimate_episode_flow``, ``pcflow convert
   --estimate-flow``).
 * **No depth sensor**: leave out ``depth/`` and pass a local Depth Anything
   (V2, *metric*) model folder as ``depth_model`` (``pcflow convert
   --depth-model DIR``): depth is predicted per frame
-  (:class:`~pcflow.data.depth_model.DepthAnythingEstimator`,
+  (``DepthAnythingEstimator``,
   ``metadata["depth_source"] = "model"``). Nothing is ever downloaded.
 
 Every problem of an episode folder (a missing or unreadable file, the wrong
 number of frames, a wrong dtype or size, depth that looks like the wrong unit)
-raises :class:`~pcflow.data.store.EpisodeStoreError` naming the file and the fix.
+raises ``EpisodeStoreError`` naming the file and the fix.
 """
 
 from __future__ import annotations
@@ -90,7 +90,7 @@ def check_depth_model(path: str | Path) -> Path:
     """Check ``path`` is a local transformers model folder (``config.json`` + safetensors weights); returns it.
 
     Raises ``FileNotFoundError`` for a missing folder or file and
-    :class:`~pcflow.data.store.EpisodeStoreError` for pickled-only weights or a
+    ``EpisodeStoreError`` for pickled-only weights or a
     relative-depth Depth Anything model (its output is not metres).
     pcflow never downloads a model: the fix says how to get one yourself.
     """
@@ -117,7 +117,7 @@ def check_depth_model(path: str | Path) -> Path:
 
 
 class _DepthModel:
-    """A :class:`~pcflow.data.depth_model.DepthAnythingEstimator` loaded on first use, run in batches."""
+    """A ``DepthAnythingEstimator`` loaded on first use, run in batches."""
 
     def __init__(self, path: str | Path):
         self.path = check_depth_model(path)
@@ -253,7 +253,7 @@ def _intrinsics(path: Path, value, width: int, height: int) -> CameraIntrinsics:
 
 
 def read_recording_episode(folder: str | Path, depth_model: str | Path | _DepthModel | None = None) -> Episode:
-    """One episode folder of the layout in the module docstring, as an :class:`Episode` without flow.
+    """One episode folder of the layout in the module docstring, as an ``Episode`` without flow.
 
     Args:
         folder: the episode folder.

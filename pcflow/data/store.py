@@ -24,9 +24,9 @@ written (also all-zero ones), so a missing chunk file is detected by count
 instead of silently reading as zeros.
 
 **Complete and consistent**: every read opens an episode through
-:meth:`EpisodeStore.check_episode` (metadata and every array present, each of
+``EpisodeStore.check_episode`` (metadata and every array present, each of
 the shape and dtype its ``T``, ``H``, ``W`` imply, every chunk file there,
-finite actions, rigid poses); anything less raises :class:`EpisodeStoreError`
+finite actions, rigid poses); anything less raises ``EpisodeStoreError``
 naming the episode and the fix, and ``pcflow collect`` rewrites such an episode
 on resume.
 
@@ -34,7 +34,7 @@ on resume.
 renamed into ``root/<split>/<episode_id>`` only when complete (one
 ``rename(2)``, atomic on a local POSIX filesystem). A process killed mid-write
 leaves a stale folder under ``.partial`` and nothing else; readers never see
-it and :meth:`EpisodeStore.clean_partial` removes it. (The rename protects
+it and ``EpisodeStore.clean_partial`` removes it. (The rename protects
 against a killed process, not against power loss: files are not fsynced.)
 """
 
@@ -86,7 +86,7 @@ _COLLECT_FLAGS = {"num_steps": "--steps", "image_size": "--image-size", "split_f
 class EpisodeStoreError(PcflowError):
     """A store or episode on disk that cannot be read: missing, corrupt, partial, inconsistent or too new.
 
-    Also raised for paper-format folders. A :class:`~pcflow.errors.PcflowError`
+    Also raised for paper-format folders. A ``PcflowError``
     (so a ``ValueError``): the message names the episode or file and the fix.
     """
 
@@ -228,7 +228,7 @@ class EpisodeStore:
         collection: with ``mode="a"``, the collection config (task, seed,
             ...). A new store records it; an existing store must have been
             made with the same config (so a resumed collection cannot mix two
-            configs), else :class:`EpisodeStoreError`.
+            configs), else ``EpisodeStoreError``.
 
     Example::
 
@@ -332,7 +332,7 @@ class EpisodeStore:
         return [(split, eid) for split in SPLITS for eid in self.episode_ids(split)]
 
     def has_episode(self, split: str, episode_id: str) -> bool:
-        """Whether ``split/episode_id`` is there and complete (see :meth:`check_episode`)."""
+        """Whether ``split/episode_id`` is there and complete (see ``check_episode``)."""
         try:
             self.check_episode(split, episode_id)
         except EpisodeStoreError:
@@ -340,11 +340,11 @@ class EpisodeStore:
         return True
 
     def check_episode(self, split: str, episode_id: str) -> None:
-        """Raise :class:`EpisodeStoreError` unless the episode is complete and consistent.
+        """Raise ``EpisodeStoreError`` unless the episode is complete and consistent.
 
         Complete: its metadata (``zarr.json`` with the intrinsics, step count,
         chunk counts and metadata) and every array are present, each array has
-        the shape and dtype of :func:`~pcflow.data.episode.field_layouts` for
+        the shape and dtype of ``field_layouts`` for
         its ``T``, ``H``, ``W``, every chunk file is there, its actions are
         finite and its camera poses rigid. Reads the metadata and the two small
         arrays, not the frames (zstd checksums guard those when they are read).
@@ -371,7 +371,7 @@ class EpisodeStore:
     def write_episode(self, split: str, episode_id: str, episode: Episode, overwrite: bool = False) -> Path:
         """Write ``episode`` atomically as ``split/episode_id``; returns its folder.
 
-        Raises :class:`EpisodeStoreError` if it exists, unless ``overwrite``.
+        Raises ``EpisodeStoreError`` if it exists, unless ``overwrite``.
         """
         if self.mode != "a":
             raise ValueError("the store is open read-only; open it with mode='a' to write")
@@ -436,7 +436,7 @@ class EpisodeStore:
         return opened
 
     def _verify(self, split: str, episode_id: str) -> _OpenEpisode:
-        """Open one episode, checking it is complete and consistent (:meth:`check_episode`)."""
+        """Open one episode, checking it is complete and consistent (``check_episode``)."""
         zarr = _zarr()
         folder = self._episode_dir(split, episode_id)
         name = self._name(split, episode_id)

@@ -3,7 +3,7 @@
 A small, exact renderer (Open3D's ``RaycastingScene``) for scenes of rigid
 bodies given as trimesh meshes. Depth is exact along each pixel's ray, so it is
 the reference that the geometry core and the demo are checked against. Physics
-simulation lives in :mod:`pcflow.sim` (MuJoCo); this module needs none.
+simulation lives in ``pcflow.sim`` (MuJoCo); this module needs none.
 """
 
 from __future__ import annotations
@@ -96,7 +96,7 @@ class MeshScene:
             T_world_camera: ``(4, 4)`` camera-to-world pose (OpenCV frame).
 
         Returns:
-            a one-sample :class:`RGBDFrame` (Lambertian-shaded colours, exact z
+            a one-sample ``RGBDFrame`` (Lambertian-shaded colours, exact z
             depth, 0 where a ray hits nothing) and ``(1, 1, H, W)`` int64 body id
             per pixel (``-1`` for background).
         """

@@ -1,7 +1,7 @@
 """A window of ``L`` consecutive transitions of one episode, as episode sources return it.
 
-Every source (the zarr :class:`~pcflow.data.store.EpisodeStore`, the paper's
-folder format :class:`~pcflow.data.paper.PaperFormat`) reads windows through
+Every source (the zarr ``EpisodeStore``, the paper's
+folder format ``PaperFormat``) reads windows through
 one method, ``read_window(split, episode_id, start, length)``, so the torch
 datasets work on either. A transition ``(t, t+1)`` is a window of length 1.
 """
@@ -32,9 +32,9 @@ class Window:
         intrinsics: the episode's camera.
         episode_id, start: where the window comes from.
         past_actions: ``(k, A)`` float32 the ``k`` actions before ``start``, oldest first, zeros before
-            the episode's start (:func:`~pcflow.data.actions.previous_actions`); None when not asked for.
+            the episode's start (``previous_actions``); None when not asked for.
         previous_flow: ``(L, H, W, 3)`` float32 metres: for each transition ``t``, the ground-truth flow of
-            transition ``t - 1`` carried onto frame ``t``'s pixels (:func:`~pcflow.data.datasets.carried_flows`; zeros before the
+            transition ``t - 1`` carried onto frame ``t``'s pixels (``carried_flows``; zeros before the
             episode's start); None when not asked for.
     """
 

@@ -18,7 +18,7 @@ Two things decide their speed here, both measured in ``benchmarks/geometry.py``:
 * **Recycled output memory.** Pages fresh from the OS cost a fault and a
   zero-fill each: for a 16 x 256 x 256 batch that was 3x the kernel itself,
   because glibc hands buffers this large back to the OS on free. Outputs are
-  carved from :class:`BufferPool` buffers that return to the pool when the
+  carved from ``BufferPool`` buffers that return to the pool when the
   last tensor viewing them dies.
 """
 
@@ -49,7 +49,7 @@ KERNEL_DTYPES = (torch.float32, torch.float64, torch.int64, torch.int32, torch.i
 
 def available(*tensors: torch.Tensor) -> bool:
     """Whether the fused kernels can serve these tensors (CPU, no autograd, a dtype in
-    :data:`KERNEL_DTYPES`, numba present); if not, callers use the torch twins."""
+    ``KERNEL_DTYPES``, numba present); if not, callers use the torch twins."""
     return numba is not None and all(
         t.device.type == "cpu" and not t.requires_grad and t.dtype in KERNEL_DTYPES for t in tensors)
 

@@ -59,7 +59,7 @@ class CameraIntrinsics:
         The principal point must lie on the image (``-0.5 <= cx <= width - 0.5``,
         likewise ``cy``): a K of a real camera always has it there, so one outside
         means swapped ``width``/``height`` or a K for another resolution. (Crops
-        may move it off the image: build those with :meth:`crop`.)
+        may move it off the image: build those with ``crop``.)
         """
         K = np.asarray(K.detach().cpu() if isinstance(K, torch.Tensor) else K, dtype=np.float64)
         if K.shape != (3, 3):
@@ -110,7 +110,7 @@ class CameraIntrinsics:
 
     @property
     def K_inv(self) -> torch.Tensor:
-        """``(3, 3)`` float64 inverse of :attr:`K`, in closed form."""
+        """``(3, 3)`` float64 inverse of ``K``, in closed form."""
         return torch.tensor(
             [
                 [1.0 / self.fx, 0.0, -self.cx / self.fx],
@@ -158,7 +158,7 @@ class CameraIntrinsics:
     def flip_horizontal(self) -> CameraIntrinsics:
         """The camera of ``image[..., ::-1]`` (columns reversed): pixel ``u`` becomes ``width - 1 - u``, so
         ``cx`` becomes ``width - 1 - cx`` (a centred camera keeps its ``K``). Its camera frame is this one's
-        with ``x`` negated (:meth:`~pcflow.geometry.frames.RGBDFrame.mirror`)."""
+        with ``x`` negated (``mirror``)."""
         return CameraIntrinsics(fx=self.fx, fy=self.fy, cx=self.width - 1 - self.cx, cy=self.cy,
                                 width=self.width, height=self.height)
 
@@ -184,7 +184,7 @@ def check_intrinsics(
     size_of: str = "the frame",
     single: bool = False,
 ) -> CameraIntrinsics | tuple[CameraIntrinsics, ...]:
-    """Check ``intrinsics`` is one :class:`CameraIntrinsics` or a non-empty sequence of them.
+    """Check ``intrinsics`` is one ``CameraIntrinsics`` or a non-empty sequence of them.
 
     A sequence becomes a tuple (returned), of ``batch_size`` cameras if given.
     Every camera must be of image size ``size`` ``(H, W)`` if given (``size_of``
@@ -246,7 +246,7 @@ def unproject_depth(depth: torch.Tensor, intrinsics: CameraIntrinsics) -> torch.
     """Dense unprojection: ``(..., H, W)`` depth to ``(..., H, W, 3)`` camera-frame points.
 
     Invalid pixels (depth 0) unproject to the camera centre; mask them yourself
-    or use :meth:`pcflow.RGBDFrame.to_points`, which drops them.
+    or use ``pcflow.RGBDFrame.to_points``, which drops them.
     """
     check_intrinsics("intrinsics", intrinsics, single=True)
     if not isinstance(depth, torch.Tensor):
@@ -300,7 +300,7 @@ def world_reflection(world_normal) -> torch.Tensor:
 
 
 def flip_horizontal(intrinsics: CameraIntrinsics | tuple[CameraIntrinsics, ...]):
-    """:meth:`CameraIntrinsics.flip_horizontal` of one camera or of each of a tuple of them."""
+    """``CameraIntrinsics.flip_horizontal`` of one camera or of each of a tuple of them."""
     if isinstance(intrinsics, CameraIntrinsics):
         return intrinsics.flip_horizontal()
     return tuple(c.flip_horizontal() for c in intrinsics)
@@ -309,7 +309,7 @@ def flip_horizontal(intrinsics: CameraIntrinsics | tuple[CameraIntrinsics, ...])
 def mirror_poses(T_world_camera: torch.Tensor, world_normal) -> torch.Tensor:
     """``(..., 4, 4)`` camera-to-world poses reflected in the world plane ``n . x = 0``: ``M T F``, with ``M``
     the world's reflection and ``F = diag(-1, 1, 1, 1)`` the camera's ``x`` negated, so each is a rotation
-    again (the camera of :meth:`~pcflow.geometry.frames.RGBDFrame.mirror`). Same dtype and device."""
+    again (the camera of ``mirror``). Same dtype and device."""
     M = torch.eye(4, dtype=torch.float64, device=T_world_camera.device)
     M[:3, :3] = world_reflection(world_normal)
     F = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64, device=T_world_camera.device))

@@ -1,6 +1,6 @@
 """Next depth ``D_{t+1}`` for autoregressive rollouts, and the pixels a step's motion touches.
 
-Default, geometric (:func:`geometric_next_depth`): move frame t's points by the
+Default, geometric (``geometric_next_depth``): move frame t's points by the
 predicted flow and z-buffer them into the (static) camera. Forward splatting
 leaves two kinds of holes, filled in this order:
 
@@ -18,10 +18,10 @@ Why geometric by default: it needs no training, is exact for rigid motion
 wherever the surface was seen, keeps metric scale, and ties the depth to the
 same flow that conditions the image, so the rollout stays self-consistent.
 The paper instead runs a fine-tuned Depth Anything v2 on each decoded frame;
-:class:`pcflow.data.depth_model.DepthAnythingEstimator` is that model (weights
+``pcflow.data.depth_model.DepthAnythingEstimator`` is that model (weights
 from a local path only), which pcflow uses to give RGB-only recordings a depth.
 
-:func:`motion_footprint` is where a flow says the image can change: the
+``motion_footprint`` is where a flow says the image can change: the
 pixels of the points that move, in frame t and where they land in frame t+1.
 Outside it a static camera sees the same surfaces, so a world model may copy
 frame t there (``WorldModelConfig.copy_static_threshold_m``) rather than let
@@ -72,7 +72,7 @@ def geometric_next_depth(frame: RGBDFrame, points: PointCloud, flow: torch.Tenso
 def carry_colors(points: PointCloud, flow: torch.Tensor, fallback: torch.Tensor, fill_radius: int = 0) -> torch.Tensor:
     """The colours of ``points`` carried to frame t+1 by per-point ``flow``, ``(B, 3, H, W)``.
 
-    The points are moved and z-buffered exactly as :func:`geometric_next_depth` moves them, so each
+    The points are moved and z-buffered exactly as ``geometric_next_depth`` moves them, so each
     pixel takes the colour of the point whose depth it takes; a pixel nothing lands on (a
     disocclusion, a pixel without depth) takes ``fallback``'s colour.
 
@@ -82,7 +82,7 @@ def carry_colors(points: PointCloud, flow: torch.Tensor, fallback: torch.Tensor,
         fallback: ``(B, 3, H, W)`` the colours of the pixels no point lands on.
         fill_radius: > 0 first fills the pixels a point of frame t left and none arrived at (what a moving
             body uncovers) with the colour of the deepest landed point within that many pixels: the
-            background next to the hole (:func:`~pcflow.geometry.splat.fill_from_background`). 0: none.
+            background next to the hole (``fill_from_background``). 0: none.
     """
     if "colors" not in points.attributes:
         raise ValueError("carry_colors needs a cloud with colors (RGBDFrame.to_points(with_colors=True))")
@@ -95,7 +95,7 @@ def carry_flow(points: PointCloud, flow: torch.Tensor) -> torch.Tensor:
     step's motion as frame t+1 sees it (a stage 1 with ``use_previous_flow`` reads it).
 
     Each point carries its own ``flow`` vector to where ``flow`` moves it, z-buffered as
-    :func:`geometric_next_depth` moves the points (a static camera, so the vector needs no rotation);
+    ``geometric_next_depth`` moves the points (a static camera, so the vector needs no rotation);
     a pixel nothing lands on (what a moving body uncovers, a pixel without depth) gets zero: the
     background behind a body is still.
 
@@ -109,7 +109,7 @@ def carry_flow(points: PointCloud, flow: torch.Tensor) -> torch.Tensor:
 def _carry(points: PointCloud, flow: torch.Tensor, values: torch.Tensor, fallback: torch.Tensor,
            fill_radius: int) -> torch.Tensor:
     """``values`` ``(P, C)`` of ``points`` moved by ``flow`` and z-buffered onto the next frame's pixels,
-    ``fallback`` ``(B, C, H, W)`` where nothing lands (see :func:`carry_colors`)."""
+    ``fallback`` ``(B, C, H, W)`` where nothing lands (see ``carry_colors``)."""
     check_tensor("flow", flow, (points.num_points, 3), floating=True)
     fill_radius = check_int("fill_radius", fill_radius, minimum=0)
     moved = _moved_in_front(points.with_attributes(carried=values), flow)

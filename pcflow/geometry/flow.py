@@ -130,7 +130,7 @@ def flow_to_rgb(flow: torch.Tensor, max_magnitude: float | None = None, channel_
 
     Returns:
         ``rgb`` of the same shape in ``[0, 1]``, and the magnitude used (the
-        legend: :func:`rgb_to_flow` inverts it).
+        legend: ``rgb_to_flow`` inverts it).
     """
     if not isinstance(flow, torch.Tensor):
         check_tensor("flow", flow, ("...",))
@@ -146,7 +146,7 @@ def flow_to_rgb(flow: torch.Tensor, max_magnitude: float | None = None, channel_
 
 
 def rgb_to_flow(rgb: torch.Tensor, max_magnitude: float) -> torch.Tensor:
-    """Invert :func:`flow_to_rgb` (exact for unclamped colours)."""
+    """Invert ``flow_to_rgb`` (exact for unclamped colours)."""
     if not isinstance(rgb, torch.Tensor):
         check_tensor("rgb", rgb, ("...",))
     max_magnitude = _check_magnitude(max_magnitude)

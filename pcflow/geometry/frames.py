@@ -55,7 +55,7 @@ def unproject_valid_torch(
 
 
 def mirror_vector_image(vectors: torch.Tensor) -> torch.Tensor:
-    """A ``(..., 3, H, W)`` image of camera-frame vectors (scene flow) as :meth:`RGBDFrame.mirror`'s camera
+    """A ``(..., 3, H, W)`` image of camera-frame vectors (scene flow) as ``RGBDFrame.mirror``'s camera
     sees it: columns reversed and ``x`` negated (the mirrored camera's frame is this one's with ``x``
     negated, whatever the world's mirror plane)."""
     if vectors.ndim < 3 or vectors.shape[-3] != 3:
@@ -94,15 +94,15 @@ class RGBDFrame:
             which turns it into 0. Depth whose median valid value exceeds
             ``pcflow._checks.MAX_MEDIAN_DEPTH_M`` (20 m) is refused as probably
             millimetres, unless ``check_depth_range=False``.
-        intrinsics: one :class:`CameraIntrinsics` shared by the batch, or a
+        intrinsics: one ``CameraIntrinsics`` shared by the batch, or a
             tuple of ``B`` (all of size ``H x W``).
         T_world_camera: ``(B, 4, 4)`` camera-to-world poses (OpenCV camera
             frame); identity if not given. Each must be rigid (orthonormal
-            rotation, ``det = +1``; see :func:`pcflow._checks.check_rigid`)
+            rotation, ``det = +1``; see ``pcflow._checks.check_rigid``)
             unless ``check_rigid=False``.
         check_rigid, check_depth_range: keyword-only opt-outs of those two
             checks, for callers that know their poses or depths are meant so;
-            kept by indexing, :meth:`to` and :meth:`to_points`.
+            kept by indexing, ``to`` and ``to_points``.
 
     Example::
 
@@ -285,9 +285,9 @@ class RGBDFrame:
 
         A reflected camera is right-handed again once its ``x`` axis is negated, so it sees the image with
         its columns reversed: ``rgb`` and ``depth`` are flipped left to right, the intrinsics by
-        :meth:`CameraIntrinsics.flip_horizontal`, and ``T_world_camera`` becomes ``M T F`` (``M`` the
+        ``CameraIntrinsics.flip_horizontal``, and ``T_world_camera`` becomes ``M T F`` (``M`` the
         world's reflection, ``F = diag(-1, 1, 1, 1)``), a rotation again. Every point's camera-frame
-        coordinates have ``x`` negated (:func:`mirror_vector_image` does the same to flow), and its world
+        coordinates have ``x`` negated (``mirror_vector_image`` does the same to flow), and its world
         position is reflected by ``M``. A camera on the plane, looking along it (its ``x`` axis the plane's
         normal), keeps its pose and, centred, its ``K``. Mirroring twice gives the frames back.
         """
@@ -296,7 +296,7 @@ class RGBDFrame:
 
     def crop(self, left, top, width: int, height: int) -> RGBDFrame:
         """Each frame cut to its own ``width x height`` box at column ``left[i]``, row ``top[i]``
-        (:func:`crop_images`), seen by its camera cropped alike (:meth:`CameraIntrinsics.crop`): every
+        (``crop_images``), seen by its camera cropped alike (``CameraIntrinsics.crop``): every
         kept pixel unprojects to the point it did in the whole frame; the poses are unchanged."""
         depth = crop_images(self.depth, left, top, width, height)  # checks the boxes first
         cameras = tuple(self.camera(i).crop(int(x), int(y), width, height) for i, (x, y) in enumerate(zip(left, top)))
@@ -307,7 +307,7 @@ class RGBDFrame:
     def to_points(self, with_colors: bool = True) -> PointCloud:
         """Unproject every valid pixel: ``[x y z] = D(u, v) K^-1 [u v 1]``.
 
-        Returns a packed :class:`PointCloud` in the camera frame of each frame,
+        Returns a packed ``PointCloud`` in the camera frame of each frame,
         points in row-major pixel order within each cloud, with ``pixel_idx``,
         ``intrinsics``, ``T_world_camera`` and (by default) ``colors`` ``(P, 3)``.
         """

@@ -11,7 +11,7 @@ Layout (``P`` points in all, ``B`` clouds):
   ``(P, 3)`` in ``[0, 1]``, ``flow`` ``(P, 3)`` metres, ``features`` ``(P, F)``.
 
 The padded form ``(B, N_max, C)`` with a ``(B, N_max)`` mask is available from
-:meth:`PointCloud.padded`.
+``PointCloud.padded``.
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ class PointCloud:
     """A batch of ``B`` point clouds, packed. See the module docstring for layouts.
 
     ``intrinsics`` and ``T_world_camera`` are carried along when the cloud came
-    from an :class:`~pcflow.RGBDFrame`: positions are then in that camera's frame.
+    from an ``RGBDFrame``: positions are then in that camera's frame.
 
     ``check_invariants=False`` skips the checks that read the data (finite
     positions, ``batch_idx`` sorted and in range, ``pixel_idx`` in range,
@@ -83,9 +83,9 @@ class PointCloud:
     more than unprojection itself). Shapes, dtypes and the camera metadata's
     types and sizes are always checked.
 
-    ``T_world_camera`` must be rigid (see :func:`pcflow._checks.check_rigid`)
+    ``T_world_camera`` must be rigid (see ``pcflow._checks.check_rigid``)
     unless the keyword-only ``check_rigid=False``, which the cloud keeps (in
-    :meth:`replace`, indexing, :meth:`to_world`).
+    ``replace``, indexing, ``to_world``).
     """
 
     positions: torch.Tensor
@@ -281,10 +281,10 @@ class PointCloud:
         return PointCloud(**fields, check_invariants=geometry_changed)
 
     def mirror(self, world_normal) -> PointCloud:
-        """This cloud as the reflected cameras of :meth:`~pcflow.geometry.frames.RGBDFrame.mirror` see it: the
+        """This cloud as the reflected cameras of ``mirror`` see it: the
         world reflected in the plane ``n . x = 0``. Camera-frame ``x`` is negated, ``pixel_idx`` moves to
         the mirrored column ``W - 1 - u``, the intrinsics flip (``CameraIntrinsics.flip_horizontal``) and
-        ``T_world_camera`` becomes :func:`~pcflow.geometry.camera.mirror_poses`'s (kept None when None). The
+        ``T_world_camera`` becomes ``mirror_poses``'s (kept None when None). The
         point order and the attributes are kept as they are: reflect a vector attribute (flow) yourself."""
         world_reflection(world_normal)  # refuses a bad plane even for a cloud without poses
         positions = self.positions * self.positions.new_tensor([-1.0, 1.0, 1.0])
@@ -405,7 +405,7 @@ class PointCloud:
 
     # -------------------------------------------------------------- splatting
     def sample_image(self, image: torch.Tensor) -> torch.Tensor:
-        """An image's values at each point's source pixel, ``(P, C)``: the inverse of :meth:`splat`.
+        """An image's values at each point's source pixel, ``(P, C)``: the inverse of ``splat``.
 
         ``image``: ``(B, C, H, W)`` on this cloud's image grid (a flow image, colours).
         """

@@ -2,10 +2,10 @@
 
 Two cases:
 
-* :func:`splat_pixels` writes each point into the pixel it came from
+* ``splat_pixels`` writes each point into the pixel it came from
   (``pixel_idx``), exactly. This is how per-point flow predicted on a point
   cloud reaches the image-space diffusion stage.
-* :func:`splat_zbuffer` projects points into a (possibly different) camera and
+* ``splat_zbuffer`` projects points into a (possibly different) camera and
   keeps, per pixel, the nearest point (a z-buffer). This is how depth is
   propagated in rollouts: move the points by the flow, splat their z.
 """
@@ -59,7 +59,7 @@ def splat_pixels(
     Returns:
         ``image`` ``(B, C, H, W)`` and ``mask`` ``(B, 1, H, W)`` bool (pixels hit).
         If two points share a pixel, one of them wins (unspecified which); use
-        :func:`splat_zbuffer` when points can collide.
+        ``splat_zbuffer`` when points can collide.
     """
     # index ranges are checked below, in the same pass as the writes where possible
     _check_indices(values, batch_idx, batch_size, check_range=False)
@@ -81,7 +81,7 @@ def splat_pixels_torch(
     values: torch.Tensor, batch_idx: torch.Tensor, pixel_idx: torch.Tensor, batch_size: int, height: int, width: int,
     fill: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`splat_pixels` in torch ops (any device, differentiable in ``values``); no argument checks."""
+    """``splat_pixels`` in torch ops (any device, differentiable in ``values``); no argument checks."""
     B, C, HW = batch_size, values.shape[1], height * width
     flat = batch_idx * HW + pixel_idx
     image = torch.full((B * HW, C), fill, dtype=values.dtype, device=values.device)

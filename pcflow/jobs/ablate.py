@@ -46,6 +46,7 @@ from pcflow.jobs.evaluate import (
 from pcflow.locks import writer_lock
 from pcflow.metrics import MOVING_THRESHOLD_M, FeatureMetricPaths, pearson_r
 from pcflow.models.variants import VARIANTS, VariantName, get_variant
+from pcflow.sim import TaskName
 from pcflow.training.trainer import MODEL_DIR, REUSE_MAY_CHANGE, RUN_CONFIG, TrainConfig, changed_options, model_changes, train
 
 __all__ = ["AblationConfig", "ablate"]
@@ -54,7 +55,7 @@ __all__ = ["AblationConfig", "ablate"]
 
 @dataclass
 class AblationConfig:
-    """Options of :func:`ablate` (``pcflow ablate --help``); the defaults fit a 2-core CPU.
+    """Options of ``ablate`` (``pcflow ablate --help``); the defaults fit a 2-core CPU.
 
     Attributes:
         data: the episode store; collected first if it does not exist (default:
@@ -109,7 +110,7 @@ class AblationConfig:
 
     data: Path | None = None
     out: Path = Path("outputs/ablation")
-    task: str = "push"
+    task: TaskName = "push"
     episodes: int = 100
     episode_steps: int = 30
     image_size: int = 64
@@ -253,7 +254,7 @@ def _run(config: AblationConfig, variant: str, seed: int) -> dict[str, Any] | No
 
 
 def _learning_curve(config: AblationConfig, seed: int):
-    """``(rows, step_callback)``: the callback appends :func:`score_next_frame` rows on fixed ``val``
+    """``(rows, step_callback)``: the callback appends ``score_next_frame`` rows on fixed ``val``
     transitions ``curve_points`` times in a run (a resumed run has the rows of its last invocation)."""
 
     rows: list[dict[str, Any]] = []
@@ -350,7 +351,7 @@ def _scatter(path: Path, points: dict[str, tuple[list[float], list[float], list[
 
 def ablate(config: AblationConfig) -> dict[str, Any]:
     """Run the ablation of the module docstring; returns ``results.json``'s content. Holds the writer lock
-    of ``config.out`` (:mod:`pcflow.locks`) throughout."""
+    of ``config.out`` (``pcflow.locks``) throughout."""
     check_output_dir(config.out)
     with writer_lock(config.out, "pcflow ablate"):
         return _ablate(config)

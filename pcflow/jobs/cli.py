@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import sys
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -239,7 +240,7 @@ def _missing_dependency(error: ImportError) -> bool:
 
 
 def _user_error(error: BaseException) -> bool:
-    """Errors the CLI reports as one line: see :func:`main`."""
+    """Errors the CLI reports as one line: see ``main``."""
     if isinstance(error, (PcflowError, FileNotFoundError, NotADirectoryError, IsADirectoryError)):
         return True
     if isinstance(error, ImportError):
@@ -247,11 +248,18 @@ def _user_error(error: BaseException) -> bool:
     return isinstance(error, ValueError) and _raised_by_pcflow(error)
 
 
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    """pcflow's own warnings as ``pcflow: warning: ...`` lines; other libraries' keep where they come from."""
+    if os.path.abspath(filename).startswith(_OWN_CODE):
+        return f"pcflow: warning: {message}\n"
+    return f"{filename}:{lineno}: {category.__name__}: {message}\n"
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``pcflow`` console script.
 
     User errors end with a one-line message (``pcflow: error: ...``) and exit
-    status 2 instead of a traceback: every :class:`~pcflow.errors.PcflowError`
+    status 2 instead of a traceback: every ``PcflowError``
     (bad files, checkpoints, output folders, a folder another job writes; the
     base class of pcflow's user errors), a ``ValueError`` raised by pcflow's own
     argument checks, a missing file, an ``ImportError`` for a missing optional
@@ -261,9 +269,10 @@ def main(argv: list[str] | None = None) -> None:
 
     SIGINT (Ctrl-C) and SIGTERM stop a job with one line and the shell's exit
     status (130, 143); ``pcflow train`` first finishes its step and writes a
-    checkpoint (:mod:`pcflow.signals`).
+    checkpoint (``pcflow.signals``).
     """
     job = (argv if argv is not None else sys.argv[1:])[:1]
+    warnings.formatwarning = _one_line_warning
     try:
         with raise_on_signals():
             tyro.extras.subcommand_cli_from_dict(SUBCOMMANDS, args=argv, prog="pcflow",

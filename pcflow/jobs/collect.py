@@ -1,14 +1,14 @@
 """Collecting episodes into a store with worker processes, resumably; converting layouts (your own data too).
 
 Episode ``i`` of a run with ``seed`` is generated from
-:func:`~pcflow.data.store.episode_seed` ``(seed, i)``, goes to split
-:func:`~pcflow.data.store.assign_splits` ``(N, split_fractions)[i]`` and is named
+``episode_seed`` ``(seed, i)``, goes to split
+``assign_splits`` ``(N, split_fractions)[i]`` and is named
 ``f"{i:06d}"``: the data depend only on the options, never on the number of
 workers or on interruptions. Re-running the same command skips the finished
 episodes, deletes half-written ones (killed writers) and writes the rest.
 
 An episode counts as finished only when it is complete and consistent
-(:meth:`~pcflow.data.store.EpisodeStore.check_episode`: its metadata and
+(``check_episode``: its metadata and
 every array present, of the shapes its ``T``, ``H``, ``W`` imply) and holds
 what this collection writes there (task, seed, steps, image size); an
 incomplete one is the job's own and is rewritten, a complete one that holds
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import multiprocessing
 import signal
+import warnings
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
@@ -42,6 +43,10 @@ from pcflow.locks import writer_lock
 from pcflow.progress import progress_bar
 
 __all__ = ["CollectConfig", "CollectReport", "ConvertConfig", "collect", "convert", "known_tasks", "make_episode"]
+
+
+#: what ``pcflow collect --task`` takes: the simulator's tasks and the ray-cast tabletop
+CollectTask = Literal[(*sim.TASKS.names(), RAYCAST_TASK)]
 
 
 def known_tasks() -> list[str]:
@@ -107,7 +112,7 @@ def _finished(store: EpisodeStore, job: _Job, config: dict) -> bool:
 
 @dataclass
 class CollectReport:
-    """What :func:`collect` did."""
+    """What ``collect`` did."""
 
     root: Path
     requested: int
@@ -124,12 +129,12 @@ class CollectReport:
 
 @dataclass
 class CollectConfig:
-    """Options of :func:`collect` (``pcflow collect``).
+    """Options of ``collect`` (``pcflow collect``).
 
     Attributes:
         out: the store folder (created; an existing store must have been collected
             with the same task, steps, seed, image size, policy, fractions).
-        task: a simulator task (:data:`pcflow.sim.TASKS`, e.g. push) or raycast-tabletop (no MuJoCo).
+        task: a simulator task (``pcflow.sim.TASKS``, e.g. push) or raycast-tabletop (no MuJoCo).
         episodes: total episodes the store should hold.
         steps: transitions per episode.
         seed: base seed (see the module doc).
@@ -144,13 +149,13 @@ class CollectConfig:
     """
 
     out: Path = Path("data/push")
-    task: str = "push"
+    task: CollectTask = "push"
     episodes: int = 10
     steps: int = 50
     seed: int = 0
     workers: int = 1
     image_size: int = 128
-    policy: str = "mixed"
+    policy: sim.PolicyName = "mixed"
     split_fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)
     task_options: dict[str, int | float | str] = field(default_factory=dict)
     start_method: Literal["spawn", "fork", "forkserver"] = "spawn"
@@ -215,6 +220,11 @@ def collect(config: CollectConfig) -> CollectReport:
     episodes, task, seed, workers = config.episodes, config.task, config.seed, config.workers
     fractions = list(config.split_fractions)
     splits = assign_splits(episodes, fractions)  # also validates the fractions before anything is written
+    empty = [split for split, share in zip(SPLITS, fractions, strict=True) if share > 0 and split not in splits]
+    if empty:
+        warnings.warn(f"{episodes} episodes at --split-fractions {' '.join(map(str, fractions))} leave the "
+                      f"{' and '.join(empty)} split{'s' * (len(empty) > 1)} empty (pcflow eval scores the test split, "
+                      "model selection the val split): collect more episodes, or change the fractions", stacklevel=2)
     # the store records these (under their original names, so stores collected before keep resuming)
     recorded = {"task": task, "num_steps": config.steps, "seed": seed, "image_size": config.image_size,
                 "policy": config.policy, "split_fractions": fractions, "task_kwargs": config.task_options}
@@ -241,7 +251,7 @@ def collect(config: CollectConfig) -> CollectReport:
 
 @dataclass
 class ConvertConfig:
-    """Options of :func:`convert` (``pcflow convert SRC DST``).
+    """Options of ``convert`` (``pcflow convert SRC DST``).
 
     Attributes:
         src: an episode store, a paper-format root (``train/val/test/<episode>/``) or a recording
@@ -251,7 +261,7 @@ class ConvertConfig:
         flow_frame: the frame of the paper-format flow, read or written (the official data is world-frame).
         video: rgb.mp4 encoding when writing the paper format (lossless is bit-exact).
         estimate_flow: replace every episode's flow by one estimated from its RGB-D frames
-            (:func:`~pcflow.data.estimate.estimate_episode_flow`; ``metadata["flow_source"] =
+            (``estimate_episode_flow``; ``metadata["flow_source"] =
             "estimated"``). Only when writing a store: the paper format has no flow mask to keep the
             invalid pixels out.
         flow_method: the estimate's optical flow (``dis``: more accurate; ``farneback``: a little faster).
@@ -282,7 +292,7 @@ def convert(config: ConvertConfig) -> int:
 
     The direction follows ``config.src``, detected from its files: an episode
     store (written as the paper format), the paper format (``flow.tiff``
-    optional) or a recording of your own robot (:mod:`pcflow.data.recording`),
+    optional) or a recording of your own robot (``pcflow.data.recording``),
     both written as a store. Episodes without flow get ``flow_valid`` all False
     unless ``estimate_flow``. Episodes already in ``dst`` are skipped, so an
     interrupted conversion resumes; a store records the conversion's options

@@ -1,5 +1,5 @@
-"""The demos: the end-to-end world-model demo (:func:`run_world_model_demo`, ``pcflow demo``) and the
-geometry demo (:func:`run_demo`, ``pcflow demo --geometry-only``, also a part of the first).
+"""The demos: the end-to-end world-model demo (``run_world_model_demo``, ``pcflow demo``) and the
+geometry demo (``run_demo``, ``pcflow demo --geometry-only``, also a part of the first).
 
 World model: collect a small push data set in MuJoCo, train the default
 FlowDreamer briefly, evaluate it by the paper's protocol and write a report
@@ -167,7 +167,7 @@ class DemoConfig:
             more than this many millimetres touch (``pcflow eval --copy-static-mm``; the row "FlowDreamer,
             static copied"); None: not.
         geometry_only: run only the geometry demo (ray-cast RGB-D -> point clouds -> ground-truth scene
-            flow -> splatting, checked physically against the next frame's depth; :func:`run_demo`).
+            flow -> splatting, checked physically against the next frame's depth; ``run_demo``).
     """
 
     out: Path = Path("outputs/demo")
@@ -193,15 +193,15 @@ class DemoConfig:
 
 
 def _evaluate_with_threads(config: EvalConfig, threads: int) -> dict:
-    """:func:`evaluate` in a worker process with ``threads`` torch threads (0: torch's default)."""
+    """``evaluate`` in a worker process with ``threads`` torch threads (0: torch's default)."""
     if threads:
         torch.set_num_threads(threads)
     return evaluate(config)
 
 
 def run_world_model_demo(config: DemoConfig) -> dict:
-    """Collect -> train -> evaluate -> report (see :class:`DemoConfig`), in under 8 minutes on 2 CPU cores (3.7-3.9 min
-    measured over seeds 0-2). Holds the writer lock of ``config.out`` (:mod:`pcflow.locks`) throughout.
+    """Collect -> train -> evaluate -> report (see ``DemoConfig``), in under 8 minutes on 2 CPU cores (3.7-3.9 min
+    measured over seeds 0-2). Holds the writer lock of ``config.out`` (``pcflow.locks``) throughout.
 
     Returns:
         the report (also ``out/report.json``).

@@ -6,14 +6,14 @@ is rolled out autoregressively from **one** ground-truth context frame (its
 first frame) and its actions; the predicted frames ``1 .. L`` are compared
 with the ground truth: PSNR, SSIM, the 3D flow end-point error of stage 1,
 and LPIPS / FID / FVD / DINOv2 / CLIP where local weights are given
-(:class:`~pcflow.metrics.FeatureMetricPaths`). ``gtflow`` is fed the
+(``FeatureMetricPaths``). ``gtflow`` is fed the
 ground-truth flow of every step (it is the upper bound, not a world model).
 
 Little of a tabletop frame moves, so full-frame PSNR and all-points EPE mostly
 measure the static scene. Beside them: PSNR / SSIM on the moving region of
-each step (:func:`~pcflow.metrics.moving_region`), the EPE on moving points
+each step (``moving_region``), the EPE on moving points
 beside the zero-flow EPE on the same points
-(:class:`~pcflow.metrics.FlowErrors`), and the copy-the-context-frame
+(``FlowErrors``), and the copy-the-context-frame
 reference on the same windows.
 
 Writes to ``out``: ``metrics.json`` (means, per-step PSNR/SSIM, per-window
@@ -25,7 +25,7 @@ copying the frame),
 frames, depths and flows: ``pcflow view OUT/rollouts``).
 
 Each run replaces ``rollouts/`` only when it is eval's own store (marked with
-:data:`ROLLOUT_STORE_MARK`) and refuses an ``out`` that is a file, a
+``ROLLOUT_STORE_MARK``) and refuses an ``out`` that is a file, a
 ``rollouts/`` that is anything else, or report files it did not write
 (``docs/reliability.md``, "What jobs write and never delete").
 """
@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -50,7 +51,17 @@ from pcflow.data.episode import Episode
 from pcflow.data.store import EpisodeStore, replace_job_store
 from pcflow.errors import OutputFolderError
 from pcflow.geometry.flow import flow_to_rgb
-from pcflow.io import atomic_write_bytes, check_output_dir, markdown_table, read_json, save_gif, save_png, to_uint8
+from pcflow.io import (
+    atomic_write_bytes,
+    check_output_dir,
+    markdown_table,
+    read_json,
+    save_gif,
+    save_png,
+    to_uint8,
+    trained_on,
+    training_differences,
+)
 from pcflow.locks import writer_lock
 from pcflow.metrics import (
     PSNR_CAP_DB,
@@ -64,7 +75,7 @@ from pcflow.metrics import (
     ssim,
 )
 from pcflow.progress import progress_bar
-from pcflow.training.checkpoints import load_model
+from pcflow.training.checkpoints import load_model, model_folder
 from viz import save_flow_legend
 
 __all__ = ["EvalConfig", "evaluate", "flow_valid", "rollout_windows", "metrics_table", "METRIC_COLUMNS", "score_next_frame"]
@@ -99,7 +110,7 @@ _REPORT_FILES = ("metrics.json", "metrics.md", "flow_legend.png")
 
 @dataclass
 class EvalConfig:
-    """Options of :func:`evaluate` (``pcflow eval --help``).
+    """Options of ``evaluate`` (``pcflow eval --help``).
 
     Attributes:
         ckpt: a run folder of ``pcflow train`` (its ``model/`` or latest checkpoint) or a model folder.
@@ -163,13 +174,13 @@ class EvalConfig:
 def rollout_windows(model, windows, seed: int, num_inference_steps: int | None = None,
                     scheduler: str | None = None, reverse_flow: bool = False,
                     copy_static_threshold_m: float | None = None, carry_stage1_colors: bool | None = None):
-    """Roll a :class:`~pcflow.data.datasets.WindowBatch` out from its first frame only.
+    """Roll a ``WindowBatch`` out from its first frame only.
 
     The model sees frame 0 (RGB, depth, camera), the ``L`` actions (and the window's
     ``past_actions``, for a model with an action history, and the flow of the step before frame 0,
     for a stage 1 that reads it); frames
     ``1 .. L`` are never passed, except that ``gtflow`` is given the
-    ground-truth flows. Returns the :class:`~pcflow.models.Rollout`.
+    ground-truth flows. Returns the ``Rollout``.
     """
     device = model.device
     flows = (windows.flow * windows.flow_valid).to(device) if model.spec.gt_flow else None
@@ -250,7 +261,7 @@ def _moving_regions(windows) -> torch.Tensor:
 
 def _image_metrics(pred: torch.Tensor, gt: torch.Tensor, regions: torch.Tensor) -> dict[str, torch.Tensor]:
     """``{key of IMAGE_METRICS: (B, L)}`` for ``(B, L, 3, H, W)`` predicted and ground-truth frames and
-    ``(B, L, 1, H, W)`` moving regions; PSNRs capped at :data:`PSNR_CAP_DB`, NaN where a region is empty."""
+    ``(B, L, 1, H, W)`` moving regions; PSNRs capped at ``PSNR_CAP_DB``, NaN where a region is empty."""
     B, L = gt.shape[:2]
     pred, gt, regions = pred.flatten(0, 1).clamp(0, 1), gt.flatten(0, 1), regions.flatten(0, 1)
     values = {"psnr": psnr(pred, gt).clamp(max=PSNR_CAP_DB), "ssim": ssim(pred, gt),
@@ -260,7 +271,7 @@ def _image_metrics(pred: torch.Tensor, gt: torch.Tensor, regions: torch.Tensor) 
 
 
 def _copy_frame_metrics(windows, regions: torch.Tensor) -> dict[str, torch.Tensor]:
-    """:func:`_image_metrics` of predicting "nothing moves": each window's context frame repeated."""
+    """``_image_metrics`` of predicting "nothing moves": each window's context frame repeated."""
     gt = windows.rgb[:, 1:]
     return _image_metrics(windows.rgb[:, :1].expand_as(gt), gt, regions)
 
@@ -305,7 +316,7 @@ def _per_step_table(name: str, metrics: dict[str, Any], copy_frame: dict[str, An
 @torch.no_grad()
 def score_next_frame(model, batch, seed: int = 0, num_inference_steps: int | None = None,
                      scheduler: str | None = None) -> dict[str, float | None]:
-    """Teacher-forced one-step scores of ``model`` on a :class:`~pcflow.data.batch.TransitionBatch`.
+    """Teacher-forced one-step scores of ``model`` on a ``TransitionBatch``.
 
     Cheap enough to call during training (a learning curve) or per sampler
     setting: full-frame and moving-region PSNR / SSIM of the predicted frame
@@ -333,7 +344,7 @@ def score_next_frame(model, batch, seed: int = 0, num_inference_steps: int | Non
 @torch.no_grad()
 def copy_frame_baseline(data: str | Path, window: int, split: str = "test") -> dict[str, Any]:
     """Full-frame and moving-region PSNR / SSIM (means and ``<key>_per_step``) of predicting "nothing moves"
-    (the context frame repeated) on the windows :func:`evaluate` rolls out: the level a world model must beat
+    (the context frame repeated) on the windows ``evaluate`` rolls out: the level a world model must beat
     to have learned anything (as ``copy_frame`` of metrics.json). Also ``windows``, their number."""
 
     dataset = WindowDataset(open_source(data), split, length=window, stride=window)
@@ -342,7 +353,7 @@ def copy_frame_baseline(data: str | Path, window: int, split: str = "test") -> d
 
 
 def _is_earlier_rollout_store(store) -> bool:
-    """Stores of versions before :data:`ROLLOUT_STORE_MARK`: eval's when every episode says ``"predicted": True``."""
+    """Stores of versions before ``ROLLOUT_STORE_MARK``: eval's when every episode says ``"predicted": True``."""
     return all(store.metadata(split, eid).get("predicted") is True for split, eid in store.episodes())
 
 
@@ -384,7 +395,7 @@ def _windows(config: EvalConfig, action_history: int, previous_flow: bool) -> tu
 def _update_groups(errors: dict[tuple[str, bool], FlowErrors], flows: torch.Tensor, targets: torch.Tensor,
                    valid: torch.Tensor, groups: torch.Tensor) -> None:
     """Add ``(B, L, 3, H, W)`` predicted and true flows on ``(B, L, 1, H, W)`` ``valid`` pixels to the
-    :data:`~pcflow.data.bodies.BODY_GROUPS` errors of every step (``(name, False)``) and of the first
+    ``BODY_GROUPS`` errors of every step (``(name, False)``) and of the first
     (``(name, True)``), the pixels told apart by ``(B, L, H, W)`` group codes."""
     for code, name in enumerate(BODY_GROUPS, start=1):
         mask = valid & (groups[:, :, None] == code).to(valid.device)
@@ -394,7 +405,7 @@ def _update_groups(errors: dict[tuple[str, bool], FlowErrors], flows: torch.Tens
 
 def _group_reports(errors: dict[tuple[str, bool], FlowErrors], every_step: str = "",
                    first_step: str | None = "_first_step") -> dict[str, float | None]:
-    """metrics.json's per-body flow keys of :func:`_update_groups`' errors, every step's under
+    """metrics.json's per-body flow keys of ``_update_groups``' errors, every step's under
     ``flow_moving_ratio{every_step}_effector`` etc., the first step's under ``first_step``'s suffix (None:
     left out)."""
     report: dict[str, float | None] = {}
@@ -417,12 +428,12 @@ def _body_table(metrics: dict[str, Any], columns: tuple[tuple[str, str], ...]) -
 
 @torch.no_grad()
 def evaluate_stage1(config: EvalConfig, backbone, progress: bool = True) -> dict[str, Any]:
-    """Stage 1 trained alone (a :class:`~backbones.FlowBackbone`), on the windows :func:`evaluate` rolls out.
+    """Stage 1 trained alone (a ``FlowBackbone``), on the windows ``evaluate`` rolls out.
 
     Scores its flow on moving points beside zero flow, for all of them and per body group
-    (:mod:`pcflow.data.bodies`): on the true frame of every step (``_true_frames``: teacher forced, each
+    (``pcflow.data.bodies``): on the true frame of every step (``_true_frames``: teacher forced, each
     test transition once), on each window's first step, and rolled out alone over the window from its
-    first frame (:func:`backbones.own_rollout`: its flow moves the depth and carries the colours, as a
+    first frame (``backbones.own_rollout``: its flow moves the depth and carries the colours, as a
     world model's rollout with ``carry_stage1_colors``; the keys without a suffix, and per step). A stage
     1 that reads the previous flow starts each window from the true one. Writes ``metrics.json`` and
     ``metrics.md``; ``progress``: show a progress bar.
@@ -487,12 +498,29 @@ def evaluate_stage1(config: EvalConfig, backbone, progress: bool = True) -> dict
 def evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     """Run the protocol of the module docstring; returns the metrics (also in ``out/metrics.json``).
 
-    ``model`` (a :class:`~pcflow.models.WorldModel`) is used instead of loading ``config.ckpt``. Holds the
-    writer lock of ``config.out`` (:mod:`pcflow.locks`) while it writes.
+    ``model`` (a ``WorldModel``) is used instead of loading ``config.ckpt``. Holds the
+    writer lock of ``config.out`` (``pcflow.locks``) while it writes.
     """
     check_output_dir(config.out)
+    if model is None:
+        _warn_if_trained_elsewhere(config)
     with writer_lock(config.out, "pcflow eval"):
         return _evaluate(config, model)
+
+
+def _warn_if_trained_elsewhere(config: EvalConfig) -> None:
+    """Warn (scoring on other data can be the point) when the data differ from what the model trained on."""
+    source = open_source(config.data)
+    ids = source.episode_ids(config.split)
+    if not ids:
+        return  # _windows names the empty split
+    metadata = source.metadata(config.split, ids[0])
+    size = metadata.get("image_size")
+    differences = training_differences(trained_on(model_folder(config.ckpt)), metadata.get("task"),
+                                       metadata.get("config"), None if size is None else (size, size))
+    if differences:
+        warnings.warn(f"--ckpt {config.ckpt} was trained on other episodes than --data {config.data} holds "
+                      f"({'; '.join(differences)}): its scores here say how it transfers", stacklevel=3)
 
 
 def _evaluate(config: EvalConfig, model=None) -> dict[str, Any]:

@@ -2,8 +2,8 @@
 
 Every model card (``pcflow/zoo/<name>/card.json``) records a check: a few episodes collected
 from a seed none of its training episodes used, the metrics the model scored on them when it was
-shipped, and how far a rerun may stray (:data:`CHECK_TOLERANCE`). Collection is deterministic by
-seed, so :func:`check_shipped_model` on any machine collects the same episodes and scores the same
+shipped, and how far a rerun may stray (``CHECK_TOLERANCE``). Collection is deterministic by
+seed, so ``check_shipped_model`` on any machine collects the same episodes and scores the same
 model on them; only floating-point rounding differs between CPUs.
 """
 
@@ -24,9 +24,9 @@ CHECK_TOLERANCE = {"ratio": 0.05, "psnr_db": 0.2}
 
 
 def score_fresh_episodes(model: str | Path, check: dict, work: Path) -> dict[str, float]:
-    """Collect ``check["collect"]`` (the options of :class:`~pcflow.jobs.collect.CollectConfig`) into
+    """Collect ``check["collect"]`` (the options of ``CollectConfig``) into
     ``work/episodes``, score ``model`` on their test split with ``check["eval"]`` (options of
-    :class:`~pcflow.jobs.evaluate.EvalConfig`) and return the metrics named in ``check["metrics"]``."""
+    ``EvalConfig``) and return the metrics named in ``check["metrics"]``."""
     work = Path(work)
     collect(CollectConfig(out=work / "episodes", workers=1, progress=False, **check["collect"]))
     metrics = evaluate(EvalConfig(ckpt=Path(model), data=work / "episodes", out=work / "eval", gifs=0, device="cpu",
@@ -35,7 +35,7 @@ def score_fresh_episodes(model: str | Path, check: dict, work: Path) -> dict[str
 
 
 def check_failures(expected: dict[str, float], scored: dict[str, float]) -> list[str]:
-    """What of ``scored`` strays from ``expected`` beyond :data:`CHECK_TOLERANCE` (empty: the check passes)."""
+    """What of ``scored`` strays from ``expected`` beyond ``CHECK_TOLERANCE`` (empty: the check passes)."""
     failures = []
     for key, value in expected.items():
         got = scored.get(key)

@@ -1,10 +1,10 @@
-"""Video-prediction metrics in pure torch: images (:mod:`~pcflow.metrics.image`), flow
-(:mod:`~pcflow.metrics.flow`), statistics (:mod:`~pcflow.metrics.stats`) and learned features from local
-weights (:mod:`~pcflow.metrics.features`).
+"""Video-prediction metrics in pure torch: images (``image``), flow
+(``flow``), statistics (``stats``) and learned features from local
+weights (``features``).
 
 Most of a tabletop scene is static, so the image and flow metrics also come
-restricted to what moves: :func:`moving_region` with :func:`masked_psnr` /
-:func:`masked_ssim`, and :class:`FlowErrors` (moving-point EPE beside the
+restricted to what moves: ``moving_region`` with ``masked_psnr`` /
+``masked_ssim``, and ``FlowErrors`` (moving-point EPE beside the
 zero-flow EPE).
 """
 

@@ -1,6 +1,6 @@
 """Learned metrics (LPIPS, FID, FVD, DINOv2, CLIP) from weights the user has on disk; never downloaded.
 
-:class:`FeatureMetrics` loads them from local paths:
+``FeatureMetrics`` loads them from local paths:
 
 * LPIPS: a TorchScript module ``(x, y) -> (B,)`` or ``(B, 1, 1, 1)`` distances
   on images in ``[-1, 1]`` (e.g. a traced AlexNet-LPIPS).
@@ -85,10 +85,10 @@ class FeatureMetricPaths:
 
 
 class FeatureMetrics:
-    """The learned metrics of :class:`FeatureMetricPaths`, accumulated over a whole evaluation.
+    """The learned metrics of ``FeatureMetricPaths``, accumulated over a whole evaluation.
 
-    Call :meth:`update` with each batch of predicted and ground-truth videos
-    ``(B, T, 3, H, W)`` in ``[0, 1]``, then :meth:`compute` for the means (LPIPS,
+    Call ``update`` with each batch of predicted and ground-truth videos
+    ``(B, T, 3, H, W)`` in ``[0, 1]``, then ``compute`` for the means (LPIPS,
     DINOv2 L2, CLIP cosine) and the set-level distances (FID, FVD).
     """
 

@@ -1,8 +1,8 @@
 """Image metrics in pure torch: PSNR, SSIM, and both restricted to the region that moves.
 
 Most of a tabletop scene is static, so the image metrics also come restricted
-to what moves: :func:`moving_region` with :func:`masked_psnr` /
-:func:`masked_ssim`. Every image metric takes ``(B, 3, H, W)`` floats in
+to what moves: ``moving_region`` with ``masked_psnr`` /
+``masked_ssim``. Every image metric takes ``(B, 3, H, W)`` floats in
 ``[0, 1]`` and returns one value per image ``(B,)``.
 """
 
@@ -42,7 +42,7 @@ def _gaussian_window(size: int, sigma: float, device, dtype) -> torch.Tensor:
 
 def _ssim_map(pred: torch.Tensor, target: torch.Tensor, data_range: float, sigma: float, k1: float,
               k2: float) -> torch.Tensor:
-    """The SSIM map of :func:`ssim`, float64 ``(B, C, H - size + 1, W - size + 1)`` ('valid': only where the
+    """The SSIM map of ``ssim``, float64 ``(B, C, H - size + 1, W - size + 1)`` ('valid': only where the
     whole ``size x size`` window fits, ``size = 2 * round(3.5 sigma) + 1``)."""
     _check_images(pred, target)
     size = 2 * int(3.5 * sigma + 0.5) + 1
@@ -104,8 +104,8 @@ def moving_region(rgb_prev: torch.Tensor, rgb_next: torch.Tensor, flow: torch.Te
         flow: ``(B, 3, H, W)`` ground-truth scene flow of frame t (metres), or None (colours only).
         flow_valid: ``(B, 1, H, W)`` bool, where ``flow`` is defined (None: everywhere).
         color_threshold: per-channel change that counts as a difference.
-        moving_threshold_m: flow magnitude that counts as motion (:data:`MOVING_THRESHOLD_M`, as
-            :class:`FlowErrors`).
+        moving_threshold_m: flow magnitude that counts as motion (``MOVING_THRESHOLD_M``, as
+            ``FlowErrors``).
         dilation: pixels the region is grown by (0: not grown).
     """
     _check_images(rgb_prev, rgb_next)
@@ -152,7 +152,7 @@ def masked_psnr(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, da
                 ) -> torch.Tensor:
     """PSNR (dB) over the pixels of ``mask`` only, ``(B,)``: the MSE is averaged over the masked pixels
     and the channels. ``pred``, ``target`` ``(B, C, H, W)``, ``mask`` ``(B, 1, H, W)`` bool; an image
-    with an empty mask gives NaN, an exact one ``inf`` (as :func:`psnr`)."""
+    with an empty mask gives NaN, an exact one ``inf`` (as ``psnr``)."""
     _check_images(pred, target)
     _check_mask(mask, pred)
     mse = _masked_mean((pred.double() - target.double()).square(), mask)
@@ -161,7 +161,7 @@ def masked_psnr(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, da
 
 def masked_ssim(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, data_range: float = 1.0,
                 sigma: float = 1.5, k1: float = 0.01, k2: float = 0.03) -> torch.Tensor:
-    """Mean of :func:`ssim`'s map over the pixels of ``mask``, ``(B,)``, averaged over channels.
+    """Mean of ``ssim``'s map over the pixels of ``mask``, ``(B,)``, averaged over channels.
 
     The map is 'valid' (``size - 1`` pixels smaller than the image), so the ``(B, 1, H, W)`` bool mask is
     centre-cropped by ``(size - 1) / 2`` on each side to match it: each map value is the SSIM of the

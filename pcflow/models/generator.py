@@ -4,10 +4,10 @@ The denoiser is a diffusers ``UNet2DConditionModel`` whose input is the
 channel concatenation ``[z^k_{t+1}, z_t, c_t]``:
 
 * ``z^k_{t+1}``: the noisy latent of the next frame at diffusion step ``k``;
-* ``z_t``: the latent of the current frame (the codec of :mod:`pcflow.models.latents`);
+* ``z_t``: the latent of the current frame (the codec of ``pcflow.models.latents``);
 * ``c_t``: depth (metres) and splatted scene flow (``x flow_scale``, centimetres
   by default, as stage 1 regresses it) at image resolution, brought to latent
-  size by :class:`ConditioningEmbedding`, a ControlNet-style conv stack with one
+  size by ``ConditioningEmbedding``, a ControlNet-style conv stack with one
   stride-2 step per halving.
 
 The action enters twice: as ``num_action_tokens`` cross-attention tokens (one
@@ -19,7 +19,7 @@ The official code never builds the depth/flow embedding, so its denoiser
 ignores depth and flow; here ``c_t`` is always built and always concatenated,
 and the tests check that changing either changes the output.
 
-Two ways to build one (:class:`GeneratorConfig`):
+Two ways to build one (``GeneratorConfig``):
 
 * from config (the built-in default, no weights): a small UNet, a pixel-space
   or small-VAE latent;
@@ -211,7 +211,7 @@ PIXEL_SCHEDULE: dict[str, Any] = {
 
 @dataclass
 class GeneratorConfig:
-    """Options of :class:`FlowConditionedGenerator`.
+    """Options of ``FlowConditionedGenerator``.
 
     Attributes:
         pretrained_path: a local Stable Diffusion diffusers folder (``unet/``,
@@ -255,7 +255,7 @@ class GeneratorConfig:
             makes short CPU training budgets usable. Off for Stable Diffusion
             (the paper's formulation, whose prior is over whole latents).
         warped_context: also condition on the context frame carried along the flow (its colours moved
-            and z-buffered as the next depth is, :func:`~pcflow.geometry.depth.carry_colors`), encoded
+            and z-buffered as the next depth is, ``carry_colors``), encoded
             like ``z_t`` and stacked with it at the UNet's input; with ``residual`` the change is taken
             from that warped latent, so an under-trained denoiser degrades towards the flow-warped frame
             instead of the still one. Variants with flow only. Off: the paper (flow enters through
@@ -376,16 +376,16 @@ def _load_stable_diffusion(path: str | Path):
 
 
 class FlowConditionedGenerator(nn.Module):
-    """Denoiser + codec + noise schedule: trains with :meth:`loss`, samples with :meth:`sample`.
+    """Denoiser + codec + noise schedule: trains with ``loss``, samples with ``sample``.
 
     Args:
         unet: a ``UNet2DConditionModel`` (``conv_in`` is widened to
-            :meth:`GeneratorConfig.unet_in_channels` if narrower).
-        latent: a :class:`PixelLatent` or :class:`VAELatent`.
+            ``GeneratorConfig.unet_in_channels`` if narrower).
+        latent: a ``PixelLatent`` or ``VAELatent``.
         scheduler: the noise-schedule config (diffusers scheduler kwargs).
         action_dim: ``A``.
         use_flow: whether ``c_t`` includes flow (False: depth only, Vanilla).
-        config: the :class:`GeneratorConfig` it came from (for the rest of the options).
+        config: the ``GeneratorConfig`` it came from (for the rest of the options).
     """
 
     def __init__(self, unet, latent: nn.Module, scheduler: dict[str, Any], action_dim: int, use_flow: bool,
@@ -535,7 +535,7 @@ class FlowConditionedGenerator(nn.Module):
     def make_scheduler(self, kind: str = "pndm"):
         """A fresh sampler (PNDM keeps state between steps, so one per sampling run).
 
-        A ``"sample"``-predicting model's samplers take noise: :meth:`sample` converts.
+        A ``"sample"``-predicting model's samplers take noise: ``sample`` converts.
         """
         diffusers = _import_diffusers()
         config = dict(self.scheduler_config)

@@ -3,11 +3,11 @@
 Two codecs share one interface (``encode(rgb) -> z``, ``decode(z) -> rgb``,
 ``channels``, ``factor``):
 
-* :class:`PixelLatent` — space-to-depth (pixel-unshuffle) of the image in
+* ``PixelLatent`` — space-to-depth (pixel-unshuffle) of the image in
   ``[-1, 1]``: lossless, no parameters, no training; an ``f x f`` block of RGB
   pixels becomes ``3 f^2`` channels at ``H/f x W/f``, so the denoiser runs at
   latent resolution exactly as with a VAE. The built-in CPU default.
-* :class:`VAELatent` — a frozen diffusers ``AutoencoderKL`` (Stable Diffusion's,
+* ``VAELatent`` — a frozen diffusers ``AutoencoderKL`` (Stable Diffusion's,
   or a small one), ``z = scaling_factor * E(2 I - 1)``. The posterior *mean* is
   used (not a sample) so that encoding is deterministic and a seed fixes a
   prediction completely.

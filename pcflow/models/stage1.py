@@ -2,11 +2,11 @@
 
 A world model's stage 1 predicts per-point scene flow from an RGB-D frame and an action; trained
 alone on flow it is what 3-D flow planning uses (``pcflow plan --model RUN --cost flow``) and what
-SepTrain freezes. :class:`Stage1Model` gives a :class:`~backbones.FlowBackbone` the interface the
-trainer drives a :class:`~pcflow.models.WorldModel` through (``training_step``, ``save_pretrained``,
+SepTrain freezes. ``Stage1Model`` gives a ``FlowBackbone`` the interface the
+trainer drives a ``WorldModel`` through (``training_step``, ``save_pretrained``,
 ``architecture``, ``load_weights``), so stage 1 alone is a run like any other: the same run folder,
 checkpoints, exact resume and log. Its ``model/`` folder is the backbone's own
-``save_pretrained`` folder, which :func:`backbones.load_backbone` reads::
+``save_pretrained`` folder, which ``backbones.load_backbone`` reads::
 
     model = Stage1Model(make_backbone("unet2d", "small", action_dim=2))
     losses = model.training_step(batch)          # {"loss", "flow", "flow_epe_moving_mm", ...}
@@ -49,7 +49,7 @@ class Stage1Model(nn.Module):
     def training_step(self, batch: TransitionBatch | WindowBatch,
                       generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         """``{"loss": L_flow, "flow": L_flow}`` and, for the log, the batch's moving-point EPE and that of
-        zero flow (mm; NaN when nothing moves). A :class:`WindowBatch` of ``K`` steps trains on stage 1's
+        zero flow (mm; NaN when nothing moves). A ``WindowBatch`` of ``K`` steps trains on stage 1's
         own rollouts too, as a world model's jointly trained stage 1 does (``generator`` draws the step)."""
         if isinstance(batch, WindowBatch):
             device = generator.device if generator is not None else "cpu"
@@ -71,9 +71,9 @@ class Stage1Model(nn.Module):
         """What decides the function stage 1 computes: its backbone's whole config."""
         return self.backbone.config.to_dict()
 
-    def save_pretrained(self, path: str | Path) -> Path:
-        """The backbone's ``save_pretrained`` folder (:func:`backbones.load_backbone` reads it)."""
-        return self.backbone.save_pretrained(path)
+    def save_pretrained(self, path: str | Path, trained_on: dict | None = None) -> Path:
+        """The backbone's ``save_pretrained`` folder (``backbones.load_backbone`` reads it)."""
+        return self.backbone.save_pretrained(path, trained_on)
 
     @classmethod
     def from_pretrained(cls, path: str | Path, map_location: str | torch.device = "cpu") -> Stage1Model:
@@ -81,7 +81,7 @@ class Stage1Model(nn.Module):
 
     def load_weights(self, state: dict[str, torch.Tensor], source: str = "state dict") -> None:
         """Load a state of this module (``backbone.*`` keys) strictly; a mismatch raises
-        :class:`~pcflow.errors.CheckpointError`."""
+        ``CheckpointError``."""
         try:
             self.load_state_dict(state)
         except RuntimeError as e:

@@ -64,7 +64,7 @@ VariantName = Literal[tuple(VARIANTS)]  # type: ignore[valid-type]
 
 
 def get_variant(name: str) -> Variant:
-    """The :class:`Variant` called ``name``, or a ``ValueError`` listing the variants."""
+    """The ``Variant`` called ``name``, or a ``ValueError`` listing the variants."""
     if name not in VARIANTS:
         raise ValueError(f"unknown world-model variant {name!r}; variants: {list(VARIANTS)}")
     return VARIANTS[name]

@@ -1,7 +1,7 @@
 """The FlowDreamer world model and its variants: stage 1 (flow) + stage 2 (flow-conditioned diffusion).
 
-One class, :class:`WorldModel`, built from a :class:`WorldModelConfig`;
-named variants (:func:`world_model_config`):
+One class, ``WorldModel``, built from a ``WorldModelConfig``;
+named variants (``world_model_config``):
 
 ===============  =============================  ===========================================
 variant          stage 1                        stage 2 is fed             loss
@@ -10,7 +10,7 @@ variant          stage 1                        stage 2 is fed             loss
                                                 (not detached)             so ``L_diff`` trains stage 1
 ``minknet``      ``minkunet34b``, jointly       the predicted flow         as flowdreamer
 ``septrain``     trained alone first           its predicted flow         ``L_diff`` (stage 1 frozen,
-                 (:meth:`WorldModel.train_stage1`), frozen                   no gradient reaches it)
+                 (``WorldModel.train_stage1``), frozen                   no gradient reaches it)
 ``vanilla``      none                           depth only                 ``L_diff``
 ``gtflow``       none                           ground-truth flow          ``L_diff`` (the upper bound)
 ===============  =============================  ===========================================
@@ -26,11 +26,11 @@ Usage::
 
 Actions are always in the robot's units: a config with ``action_low`` /
 ``action_high`` (``pcflow train`` sets them from the data) maps them to
-``[-1, 1]`` inside both stages (:mod:`pcflow.data.actions`; the backbone is
+``[-1, 1]`` inside both stages (``pcflow.data.actions``; the backbone is
 built with the same bounds, so it stays usable on its own); a config without them (checkpoints from before
 normalisation) feeds them raw.
 
-Next depth in rollouts: geometric by default (:mod:`pcflow.geometry.depth`);
+Next depth in rollouts: geometric by default (``pcflow.geometry.depth``);
 ``set_depth_estimator`` plugs in a learned one (e.g. Depth Anything v2 from a local folder).
 """
 
@@ -82,37 +82,37 @@ FORMAT = "pcflow.world_model"
 
 @dataclass
 class WorldModelConfig:
-    """Options of :class:`WorldModel` (JSON round-trips through :meth:`to_dict` / :meth:`from_dict`).
+    """Options of ``WorldModel`` (JSON round-trips through ``to_dict`` / ``from_dict``).
 
     Attributes:
-        variant: a name in :data:`~pcflow.models.variants.VARIANTS`.
+        variant: a name in ``VARIANTS``.
         action_dim: ``A``.
         backbone: stage-1 registry name (``unet2d``, ``minkunet34b``); None for
             ``vanilla`` / ``gtflow``.
         backbone_preset: the backbone's named preset (e.g. ``"tiny"``).
         backbone_options: further backbone config overrides.
-        generator: stage 2 (:class:`~pcflow.models.generator.GeneratorConfig`).
+        generator: stage 2 (``GeneratorConfig``).
         alpha: weight of ``L_flow`` in the joint loss (paper 1).
         num_inference_steps: sampler steps (paper 20; the pixel presets of
-            :func:`world_model_config` use 2, measured to match 20).
+            ``world_model_config`` use 2, measured to match 20).
         scheduler: ``"pndm"`` (paper) or ``"ddim"`` (the pixel presets').
         depth_fill_iterations: hole-fill rounds of the geometric next depth.
         action_low, action_high: ``A`` floats each: actions in ``[low, high]``
             reach both stages as ``[-1, 1]`` (None: raw, the official code's
             behaviour and that of checkpoints written before this option).
         action_history: ``k``, the earlier actions both stages also see (``past_actions``,
-            oldest first; :mod:`pcflow.data.actions`). 0, the paper's set-up, for every
+            oldest first; ``pcflow.data.actions``). 0, the paper's set-up, for every
             built-in preset; checkpoints written before this option load with 0.
         copy_static_threshold_m: outside the pixels the step's flow touches (the points moving by more
             than this many metres, where they are and where they land:
-            :func:`~pcflow.geometry.depth.motion_footprint`), the next frame copies frame t instead of
+            ``motion_footprint``), the next frame copies frame t instead of
             stage 2's sample, and the points below the threshold keep their depth, so a rollout's static
             scene cannot drift. None (the paper's): stage 2 paints every pixel. Variants with flow only;
             it acts at sampling time, so a trained checkpoint can switch it on (``predict``/``rollout``'s
             argument of that name, ``pcflow eval --copy-static-mm``).
         copy_static_dilation: pixels that footprint is grown by (its edges, shadows, a flow a little off).
         carry_stage1_colors: in a rollout, stage 1 reads the context frame's colours carried along by its
-            own flow, z-buffered as the next depth is (:func:`~pcflow.geometry.depth.carry_colors`; stage 2's
+            own flow, z-buffered as the next depth is (``carry_colors``; stage 2's
             sample where no point lands), instead of stage 2's sample (False, the paper's). Stage 2 always
             reads its own sample. Variants with a stage 1 only; it acts at sampling time (``rollout``'s
             argument of that name, ``pcflow eval --carry-stage1-colors``).
@@ -174,7 +174,7 @@ class WorldModelConfig:
 
     def build_backbone(self):
         """Stage 1 as this config describes it, freshly initialised (None for a variant without one): what
-        :class:`WorldModel` holds, and what ``pcflow train --stage1-only`` trains alone."""
+        ``WorldModel`` holds, and what ``pcflow train --stage1-only`` trains alone."""
         if self.backbone is None:
             return None
         return make_backbone(self.backbone, self.backbone_preset, action_dim=self.action_dim,
@@ -183,7 +183,7 @@ class WorldModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> WorldModelConfig:
-        """The config of :meth:`to_dict`'s ``data``; an unknown or mistyped field raises ``ValueError`` naming it
+        """The config of ``to_dict``'s ``data``; an unknown or mistyped field raises ``ValueError`` naming it
         (``generator.<field>`` for the generator's)."""
         _check_fields(cls, data, "")
         if isinstance(data.get("generator"), dict):
@@ -284,7 +284,7 @@ def world_model_config(variant: str = "flowdreamer", size: str = "small", pretra
     """A named preset: ``variant`` x ``size`` (``tiny`` for tests, ``small`` the CPU default, ``sd21``).
 
     ``size="sd21"`` needs ``pretrained_path``, a local SD 2.1(-base) diffusers
-    folder. ``overrides`` set :class:`WorldModelConfig` fields; a ``generator``
+    folder. ``overrides`` set ``WorldModelConfig`` fields; a ``generator``
     dict there updates the preset's generator fields.
     """
     backbone = get_variant(variant).backbone
@@ -363,12 +363,12 @@ class WorldModel(nn.Module):
     # ---------------------------------------------------------------- properties
     @property
     def variant(self) -> str:
-        """The variant's name (:attr:`spec` has what it is)."""
+        """The variant's name (``spec`` has what it is)."""
         return self.config.variant
 
     @property
     def spec(self) -> Variant:
-        """The variant's record in :data:`~pcflow.models.variants.VARIANTS`."""
+        """The variant's record in ``VARIANTS``."""
         return VARIANTS[self.config.variant]
 
     @property
@@ -395,7 +395,7 @@ class WorldModel(nn.Module):
 
     def normalize_actions(self, actions: torch.Tensor, past_actions: torch.Tensor | None = None) -> torch.Tensor:
         """``(B, A)`` robot-unit actions (and their ``(B, k, A)`` history) as stage 2 sees them: ``[-1, 1]`` at
-        the config's bounds, the history appended (:func:`~pcflow.data.actions.network_actions`; the backbone
+        the config's bounds, the history appended (``network_actions``; the backbone
         applies the same map itself)."""
         return network_actions(actions, past_actions, self.config.action_history, self.config.action_low,
                                self.config.action_high)
@@ -444,11 +444,11 @@ class WorldModel(nn.Module):
         SepTrain ``flow`` is reported but not in ``loss`` (stage 1 is frozen).
         ``generator`` seeds the diffusion noise and timesteps.
 
-        A :class:`TransitionBatch` is teacher-forced (the paper). A :class:`WindowBatch` of ``K`` steps
+        A ``TransitionBatch`` is teacher-forced (the paper). A ``WindowBatch`` of ``K`` steps
         (a jointly trained stage 1 only) also trains stage 1 on its own rollouts: a step ``k`` is drawn
         from ``[0, K)`` (``generator``), the losses above are those of the true transition ``k``, and
         ``L_flow`` is the mean of stage 1's loss on true frame ``k`` and on its own ``k``-step rollout
-        from frame 0 (:func:`backbones.own_rollout`, the frames a world-model rollout with
+        from frame 0 (``backbones.own_rollout``, the frames a world-model rollout with
         ``carry_stage1_colors`` gives it; the logged moving-point errors stay those on the true frame).
         """
         if isinstance(batch, WindowBatch):
@@ -623,11 +623,11 @@ class WorldModel(nn.Module):
         (required for ``gtflow``). One random stream drives all steps, so a
         seed fixes the whole rollout. ``past_actions`` ``(B, k, A)``: the actions
         before ``actions[:, 0]`` (None: zeros); each step's action then joins the history.
-        ``copy_static_threshold_m``: as :meth:`predict`, at every step. ``carry_stage1_colors``: override the
-        config's (None: the config's), see :class:`WorldModelConfig`. ``previous_flow`` ``(B, 3, H, W)``: the
+        ``copy_static_threshold_m``: as ``predict``, at every step. ``carry_stage1_colors``: override the
+        config's (None: the config's), see ``WorldModelConfig``. ``previous_flow`` ``(B, 3, H, W)``: the
         flow of the step before ``frame0`` on its pixels, for a stage 1 with ``use_previous_flow`` (None:
         zeros); each step's predicted flow is then carried onto the next frame as the next one's
-        (:func:`~pcflow.geometry.depth.carry_flow`, static points held still as in the depth).
+        (``carry_flow``, static points held still as in the depth).
         """
         if not isinstance(frame0, RGBDFrame):
             raise ValueError(f"frame0 must be an RGBDFrame, got {type(frame0).__name__}")
@@ -678,12 +678,12 @@ class WorldModel(nn.Module):
 
     # ----------------------------------------------------------- checkpoints
     def exported_config(self) -> WorldModelConfig:
-        """The config :meth:`save_pretrained` writes: the whole architecture, a pretrained folder's own configs
+        """The config ``save_pretrained`` writes: the whole architecture, a pretrained folder's own configs
         written in, so that no pretrained path is needed to rebuild it."""
         return dataclasses.replace(self.config, generator=self.generator.export_config())
 
     def architecture(self) -> dict[str, Any]:
-        """What decides the function this model computes, every default filled in: :meth:`exported_config`
+        """What decides the function this model computes, every default filled in: ``exported_config``
         with the backbone's whole config in place of its preset and overrides. Two models with equal
         architectures and equal weights compute the same thing; a field added to a config later appears
         in both with its default, so it does not tell a model saved before from one built today."""
@@ -692,14 +692,15 @@ class WorldModel(nn.Module):
         architecture["backbone_config"] = None if self.backbone is None else self.backbone.config.to_dict()
         return architecture
 
-    def save_pretrained(self, path: str | Path) -> Path:
-        """Write ``config.json`` (:meth:`exported_config`) and ``model.safetensors``."""
-        return write_pretrained(path, FORMAT, self.exported_config().to_dict(), self)
+    def save_pretrained(self, path: str | Path, trained_on: dict | None = None) -> Path:
+        """Write ``config.json`` (``exported_config``, and ``trained_on``: what the data was,
+        ``pcflow.io.trained_on``) and ``model.safetensors``."""
+        return write_pretrained(path, FORMAT, self.exported_config().to_dict(), self, trained_on)
 
     @classmethod
     def from_pretrained(cls, path: str | Path, map_location: str | torch.device = "cpu") -> WorldModel:
-        """Load a folder written by :meth:`save_pretrained`, or a shipped model by name (``"push64"``,
-        :mod:`pcflow.zoo`). Safetensors only; pickles are refused."""
+        """Load a folder written by ``save_pretrained``, or a shipped model by name (``"push64"``,
+        ``pcflow.zoo``). Safetensors only; pickles are refused."""
         fix = "undo the hand edit, or re-save the checkpoint (WorldModel.save_pretrained)"
         document, weights = read_pretrained(path, FORMAT, "world-model", "pass the model/ folder of a pcflow run", fix,
                                             error=CheckpointError)
@@ -720,7 +721,7 @@ class WorldModel(nn.Module):
         return model.to(map_location)
 
     def load_weights(self, state: dict[str, torch.Tensor], source: str = "state dict") -> None:
-        """Load ``state`` strictly; a mismatch raises :class:`~pcflow.errors.CheckpointError` naming ``source``
+        """Load ``state`` strictly; a mismatch raises ``CheckpointError`` naming ``source``
         and what does not match."""
         if not isinstance(state, dict) or not all(torch.is_tensor(v) for v in state.values()):
             raise CheckpointError(f"{source} must be a dict of tensors, got {type(state).__name__}"
@@ -743,9 +744,9 @@ class WorldModel(nn.Module):
 def train_world_model(model: WorldModel, batches: Iterable[TransitionBatch], steps: int, lr: float = 1e-4,
                       weight_decay: float = 1e-2, grad_clip_norm: float | None = 1.0,
                       seed: int = 0) -> list[dict[str, float]]:
-    """Train ``model`` in place with AdamW on :meth:`WorldModel.training_step` (the paper: lr 1e-4 constant).
+    """Train ``model`` in place with AdamW on ``WorldModel.training_step`` (the paper: lr 1e-4 constant).
 
-    For SepTrain, call :meth:`WorldModel.train_stage1` first. ``seed`` fixes
+    For SepTrain, call ``WorldModel.train_stage1`` first. ``seed`` fixes
     the diffusion noise and timesteps. Returns every step's losses as floats.
     """
     rng = torch.Generator(device=model.device).manual_seed(seed)

@@ -7,11 +7,11 @@ Example::
     report = run_planning(PlanConfig(model="simulator", task="push", episodes=5, seeds=(0, 1, 2)))
     report["success_mean"], report["seconds_per_step"]
 
-Pieces: :mod:`~pcflow.planning.planners` (MPPI, CEM),
-:mod:`~pcflow.planning.costs` (pixel MSE, per-body 3-D cost),
-:mod:`~pcflow.planning.models` (simulator oracle, world-model rollouts, stage-1
-point advection), :mod:`~pcflow.planning.goals` (goal rendering),
-:mod:`~pcflow.planning.runner` (episodes, report). See ``docs/planning.md``.
+Pieces: ``planners`` (MPPI, CEM),
+``costs`` (pixel MSE, per-body 3-D cost),
+``models`` (simulator oracle, world-model rollouts, stage-1
+point advection), ``goals`` (goal rendering),
+``runner`` (episodes, report). See ``docs/planning.md``.
 Importing this package imports neither MuJoCo nor diffusers.
 """
 

@@ -1,6 +1,6 @@
 """Planning costs on imagined futures: VP2's pixel MSE, and 3-D costs on predicted scene flow.
 
-Every cost maps an :class:`~pcflow.planning.models.Imagination` of ``N``
+Every cost maps an ``Imagination`` of ``N``
 sequences to ``(N,)`` costs, averaged over the ``T`` imagined steps (so
 sequences that get there sooner cost less, as VP2 sums over its horizon).
 """
@@ -21,7 +21,7 @@ __all__ = ["COSTS", "BodyCost", "BodyCostConfig", "Cost", "CostConfig", "CostNam
 
 
 class Cost:
-    """Interface: ``requires`` (an :class:`Imagination` field) and ``__call__(imagination) -> (N,)``."""
+    """Interface: ``requires`` (an ``Imagination`` field) and ``__call__(imagination) -> (N,)``."""
 
     requires: frozenset[str] = frozenset()
 
@@ -113,7 +113,7 @@ COSTS: Registry[CostConfig] = Registry("cost")
 
 @dataclass(frozen=True)
 class CostConfig:
-    """A cost's options (none yet for the built-in ones); :meth:`build` makes the cost toward a goal."""
+    """A cost's options (none yet for the built-in ones); ``build`` makes the cost toward a goal."""
 
     name: ClassVar[str] = ""
     PRESETS: ClassVar[dict[str, dict]] = {}
@@ -125,7 +125,7 @@ class CostConfig:
 @COSTS.register("pixel")
 @dataclass(frozen=True)
 class PixelCostConfig(CostConfig):
-    """``pixel``: VP2's MSE of the predicted frames to the goal image (:class:`PixelCost`)."""
+    """``pixel``: VP2's MSE of the predicted frames to the goal image (``PixelCost``)."""
 
     def build(self, goal: Goal) -> PixelCost:
         return PixelCost(goal)
@@ -134,7 +134,7 @@ class PixelCostConfig(CostConfig):
 @COSTS.register("flow")
 @dataclass(frozen=True)
 class BodyCostConfig(CostConfig):
-    """``flow``: the 3-D per-body cost (:class:`BodyCost`) on the bodies a flow model tracks by advecting
+    """``flow``: the 3-D per-body cost (``BodyCost``) on the bodies a flow model tracks by advecting
     their points (or the simulator's true poses)."""
 
     def build(self, goal: Goal) -> BodyCost:

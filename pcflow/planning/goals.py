@@ -6,7 +6,7 @@ goal point cloud are rendered from a copy of the current state with the
 objects moved to their goals and the end-effector where a straight push or
 pull would leave it (VP2's goal images likewise come from the end of a
 scripted episode, robot included). The task defines that configuration
-(:meth:`~pcflow.sim.MujocoTaskEnv.goal_state`, ``goal_body_names``); this
+(``goal_state``, ``goal_body_names``); this
 module only renders it. The real state is restored afterwards, exactly.
 """
 
@@ -30,12 +30,12 @@ class Observation:
     """What a planning model sees at one step.
 
     Attributes:
-        frame: the rendered :class:`~pcflow.sim.SimFrame` (rgb, depth, segmentation, camera).
+        frame: the rendered ``SimFrame`` (rgb, depth, segmentation, camera).
         state: ``(S,)`` the simulator state; only the simulator oracle reads it.
         past_actions: ``(t, A)`` the actions executed so far in the episode, oldest first (None: none);
             models with an action history start their imagined sequences from them.
         previous_flow: ``(H, W, 3)`` metres, the last executed step's motion on ``frame``'s pixels
-            (:func:`observed_previous_flow`; None: nothing moved); a stage 1 with ``use_previous_flow``
+            (``observed_previous_flow``; None: nothing moved); a stage 1 with ``use_previous_flow``
             starts its imagined sequences from it.
     """
 
@@ -51,7 +51,7 @@ class Goal:
 
     Attributes:
         rgb: ``(3, H, W)`` float goal image in ``[0, 1]``.
-        frame: the goal :class:`~pcflow.sim.SimFrame`.
+        frame: the goal ``SimFrame``.
         body_ids: ``(K,)`` the bodies the 3-D cost tracks: the goal objects, then the effector.
         body_weights: ``(K,)`` their weights in the 3-D cost.
         body_positions: ``(K, 3)`` world positions of those bodies in the goal state (the oracle's target).
@@ -61,7 +61,7 @@ class Goal:
         push_offset: for pushing tasks, how far behind an object (away from its goal, in
             the table plane) the effector should be to push it there, metres; None
             (drawer): the effector is drawn toward its place beside the object in the goal
-            configuration, carried along with the object (see :class:`~pcflow.planning.costs.BodyCost`).
+            configuration, carried along with the object (see ``BodyCost``).
     """
 
     rgb: torch.Tensor
@@ -75,9 +75,9 @@ class Goal:
 
 
 def observed_previous_flow(previous_frame, frame) -> np.ndarray:
-    """``(H, W, 3)`` float32 metres: the motion between two consecutive renders (:class:`~pcflow.sim.SimFrame`,
+    """``(H, W, 3)`` float32 metres: the motion between two consecutive renders (``SimFrame``,
     one static camera) on the later one's pixels, the simulator's counterpart of a flow estimated from the
-    last two camera frames (:func:`~pcflow.sim.scene_flow` carried by :func:`~pcflow.geometry.depth.carry_flow`)."""
+    last two camera frames (``scene_flow`` carried by ``carry_flow``)."""
     flow, valid = scene_flow(previous_frame, frame)
     rgbd = to_rgbd(previous_frame)
     points = rgbd.to_points(with_colors=False)
@@ -86,7 +86,7 @@ def observed_previous_flow(previous_frame, frame) -> np.ndarray:
 
 
 def to_rgbd(frame) -> RGBDFrame:
-    """A one-sample :class:`RGBDFrame` from a :class:`~pcflow.sim.SimFrame`."""
+    """A one-sample ``RGBDFrame`` from a ``SimFrame``."""
     return RGBDFrame.from_numpy(frame.rgb, frame.depth, frame.intrinsics, frame.T_world_camera)
 
 
@@ -116,8 +116,8 @@ def _from_task(env, what: str, get):
 def goal_bodies(env) -> tuple[np.ndarray, np.ndarray]:
     """``(body_ids, weights)`` the 3-D cost tracks for a built-in task: its objects (weight 1), the effector.
 
-    The objects are the task's :attr:`~pcflow.sim.MujocoTaskEnv.goal_body_names`.
-    The effector's term (see :class:`~pcflow.planning.costs.BodyCost`) guides it
+    The objects are the task's ``goal_body_names``.
+    The effector's term (see ``BodyCost``) guides it
     to where it can move an object while no sampled sequence moves one yet, as
     the robot in a VP2 goal image does; weight 0.5 keeps it below the objects'.
     """
@@ -129,7 +129,7 @@ def goal_bodies(env) -> tuple[np.ndarray, np.ndarray]:
 def goal_state(env) -> np.ndarray:
     """``(S,)`` the current state with the task's objects at their goals and the effector beside them.
 
-    See :meth:`~pcflow.sim.MujocoTaskEnv.goal_state`; ``env``'s state is left untouched.
+    See ``goal_state``; ``env``'s state is left untouched.
     """
     return _from_task(env, "goal configuration", env.goal_state)
 
@@ -159,5 +159,5 @@ def render_goal(env) -> Goal:
 
 
 def _push_offset(env) -> float | None:
-    """A pushing task's contact distance (see :attr:`Goal.push_offset`); None for other tasks."""
+    """A pushing task's contact distance (see ``Goal.push_offset``); None for other tasks."""
     return getattr(env, "push_contact_distance", None)

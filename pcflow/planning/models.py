@@ -3,17 +3,17 @@
 ``model.predict_batch(observation, actions (N, T, A), body_ids) -> Imagination``
 returns what the costs need for each of ``N`` action sequences:
 
-* :class:`SimulatorModel` -- the simulator itself (VP2's oracle row): restore
+* ``SimulatorModel`` -- the simulator itself (VP2's oracle row): restore
   the state, step each sequence, read the true body positions (and render if a
   pixel cost asks for frames).
-* :class:`WorldModelPixels` -- any trained :class:`~pcflow.models.WorldModel`
+* ``WorldModelPixels`` -- any trained ``WorldModel``
   variant: batched autoregressive diffusion rollouts -> predicted frames.
-* :class:`FlowAdvection` -- stage 1 only (no diffusion): the current point
+* ``FlowAdvection`` -- stage 1 only (no diffusion): the current point
   cloud is advected by the backbone's predicted per-point flow, step after
   step, re-rendered with a z-buffer as the next input frame; the tracked points
   give per-body centroids for the 3-D cost.
 
-Random actions (the floor) need no model: see :class:`pcflow.planning.runner.RandomController`.
+Random actions (the floor) need no model: see ``pcflow.planning.runner.RandomController``.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ class Imagination:
 class PlanningModel:
     """Interface: ``outputs`` it can produce, ``reset(seed)``, ``predict_batch``."""
 
-    #: what :meth:`predict_batch` can return
+    #: what ``predict_batch`` can return
     outputs: frozenset[str] = frozenset()
     name: str = "model"
 
@@ -71,7 +71,7 @@ class PlanningModel:
 
     def predict_batch(self, observation: Observation, actions: np.ndarray, body_ids: np.ndarray,
                       outputs: frozenset[str]) -> Imagination:
-        """Imagine ``actions`` ``(N, T, A)`` from ``observation``; ``outputs`` from :attr:`outputs`."""
+        """Imagine ``actions`` ``(N, T, A)`` from ``observation``; ``outputs`` from ``outputs``."""
         raise NotImplementedError
 
     def check(self, actions: np.ndarray, action_dim: int, outputs: frozenset[str]) -> np.ndarray:
@@ -88,7 +88,7 @@ class SimulatorModel(PlanningModel):
     """The simulator as its own model: exact futures, the planning upper bound.
 
     It steps the live environment and restores its state afterwards (exactly:
-    :meth:`~pcflow.sim.MujocoTaskEnv.set_state` includes the solver warm start).
+    ``set_state`` includes the solver warm start).
     """
 
     outputs = frozenset({"rgb", "bodies"})
@@ -159,7 +159,7 @@ class WorldModelPixels(PlanningModel):
     """A trained world model's batched diffusion rollouts (pixel costs).
 
     Args:
-        model: a :class:`~pcflow.models.WorldModel` (any variant but ``gtflow``, which needs true flow).
+        model: a ``WorldModel`` (any variant but ``gtflow``, which needs true flow).
         num_inference_steps: sampler steps per predicted frame (the CPU preset uses few).
         scheduler: ``"ddim"`` (few steps) or ``"pndm"``.
         batch_size: sequences per model call (memory bound).
@@ -217,15 +217,15 @@ class FlowAdvection(PlanningModel):
     Two corrections keep a learned flow from falling apart over a horizon
     (measured in docs/notes/2026-12-15-visual-planning.md): each body's predicted
     flow is replaced by the rigid motion that fits it best
-    (:func:`~pcflow.geometry.flow.fit_segment_motion`), so bodies stay whole and the
+    (``fit_segment_motion``), so bodies stay whole and the
     static scene stays put; and the surface a moved body uncovers is filled
-    from the background side (:func:`~pcflow.geometry.splat.fill_from_background`)
+    from the background side (``fill_from_background``)
     instead of keeping the body's old colour there, which the next step would
     read as a second body. Without either, pixels nothing lands on keep the
     previous frame's colour and depth.
 
     Args:
-        backbone: a :class:`~backbones.FlowBackbone` (e.g. a world model's ``.backbone``).
+        backbone: a ``FlowBackbone`` (e.g. a world model's ``.backbone``).
         batch_size: sequences per backbone call.
         rigid_bodies: fit each segmented body's flow with one rigid motion per step.
         fill_uncovered: fill uncovered pixels from the background side.

@@ -2,7 +2,7 @@
 
 A planner minimises a batched cost ``cost_fn(actions (N, H, A)) -> (N,)`` over
 action sequences inside box bounds. It keeps a warm-start mean plan between
-calls: :meth:`Planner.plan` returns the ``(H, A)`` plan for the current step,
+calls: ``Planner.plan`` returns the ``(H, A)`` plan for the current step,
 the caller executes its first action and calls ``plan`` again at the next step
 (replanning every step, as VP2); the kept mean is shifted by one step first.
 
@@ -181,7 +181,7 @@ class Planner:
 
 
 class MPPI(Planner):
-    """MPPI with time-correlated noise around the warm-start mean (see :class:`MPPIConfig`)."""
+    """MPPI with time-correlated noise around the warm-start mean (see ``MPPIConfig``)."""
 
     config: MPPIConfig
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -35,6 +36,8 @@ from pcflow.io import (
     markdown_table,
     save_gif,
     to_uint8_image,
+    trained_on,
+    training_differences,
 )
 from pcflow.locks import writer_lock
 from pcflow.planning.costs import COSTS, Cost, CostName
@@ -42,8 +45,8 @@ from pcflow.planning.goals import Observation, goal_bodies, observed_previous_fl
 from pcflow.planning.models import FlowAdvection, PlanningModel, SimulatorModel, WorldModelPixels
 from pcflow.planning.planners import PLANNERS, Planner, PlannerName
 from pcflow.progress import progress_bar
-from pcflow.sim import TASKS, make_env, record_episode
-from pcflow.training.checkpoints import load_model
+from pcflow.sim import TASKS, TaskName, make_env, record_episode
+from pcflow.training.checkpoints import load_model, model_folder
 
 __all__ = [
     "EPISODE_STORE_MARK", "Imagined", "PlanConfig", "PlanningController", "RandomController", "load_planning_model",
@@ -77,7 +80,7 @@ class PlanConfig:
         batch_size: sequences per model call.
         rigid_bodies: the 3-D flow cost's model fits each body's predicted flow with one rigid motion per step.
         fill_uncovered: ... and fills the pixels a moved body uncovers from the background
-            (see :class:`~pcflow.planning.models.FlowAdvection`).
+            (see ``FlowAdvection``).
         gif_episodes: GIFs for this many episodes of the first seed.
         label: the row name in the table (default: from the model and cost).
         out: output folder.
@@ -85,7 +88,7 @@ class PlanConfig:
     """
 
     model: str = "simulator"
-    task: str = "push"
+    task: TaskName = "push"
     cost: CostName = "flow"
     planner: PlannerName = "mppi"
     preset: Literal["cpu", "vp2"] = "cpu"
@@ -205,14 +208,22 @@ def load_planning_model(name: str, cost: str, env, config: PlanConfig) -> Planni
         return None
     if name == "simulator":
         return SimulatorModel(env)
-    path = Path(name)
-    if not path.is_dir():
-        raise ValueError(f"--model must be 'simulator', 'random', a run folder of pcflow train or a model folder; "
-                         f"{name!r} is none of these")
-    model = load_model(path, map_location=config.device)  # a world model, or stage 1 trained alone
+    try:
+        model = load_model(name, map_location=config.device)  # a world model, or stage 1 trained alone
+    except FileNotFoundError as e:
+        raise ValueError(f"--model must be 'simulator', 'random', a run folder of pcflow train, a model folder or "
+                         f"a shipped model: {e}") from e
     if model.config.action_dim != env.action_dim:
         raise ValueError(f"{name!r} takes {model.config.action_dim}-D actions but task {config.task!r} "
                          f"has {env.action_dim}-D actions")
+    differences = training_differences(trained_on(model_folder(name)), config.task, dataclasses.asdict(env.config),
+                                       (config.image_size, config.image_size))
+    if differences and differences[0].startswith("task:"):
+        raise ValueError(f"--model {name} was trained on another task than --task {config.task} "
+                         f"({'; '.join(differences)}): plan with a model trained on {config.task} episodes")
+    if differences:
+        warnings.warn(f"--model {name} was trained on other {config.task} episodes than it plans on "
+                      f"({'; '.join(differences)}): it may plan poorly", stacklevel=2)
     if isinstance(model, FlowBackbone):
         if cost != "flow":
             raise ValueError(f"{name!r} is a flow backbone (stage 1 alone): it plans with --cost flow only")

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 from importlib.metadata import PackageNotFoundError, version
+from typing import Literal
 
 import numpy as np
 
@@ -30,7 +31,7 @@ from pcflow.sim.push import PushConfig, PushEnv
 __all__ = [
     "SIM_VERSION", "TASKS", "DrawerConfig", "DrawerEnv", "ExpertPolicy", "MixedPolicy", "MujocoRGBDCamera",
     "MujocoTaskEnv", "POLICIES", "PushConfig", "PushEnv", "RandomPolicy", "SimFrame", "TaskConfig",
-    "body_poses", "collect_episode", "record_episode", "make_env", "make_policy", "scene_flow",
+    "PolicyName", "TaskName", "body_poses", "collect_episode", "record_episode", "make_env", "make_policy", "scene_flow",
 ]
 
 #: Version of the task definitions (scenes, randomisation, policies). Bump it
@@ -41,6 +42,10 @@ SIM_VERSION = 1
 # only when an env is built
 from pcflow.sim.robosuite import RobosuiteConfig, RobosuitePushConfig  # noqa: E402, F401
 
+#: the registered tasks and policies as types, so that a command line lists them and names a typo
+TaskName = Literal[tuple(TASKS.names())]
+PolicyName = Literal[tuple(POLICIES)]
+
 # Independent random streams derived from one episode seed.
 _POLICY_STREAM = 1
 
@@ -49,7 +54,7 @@ def make_env(task: str, seed: int = 0, image_size: int = 128, **task_kwargs) -> 
     """Build a built-in task's environment, reset to ``seed``.
 
     Args:
-        task: a name in :data:`TASKS` (``"push"``, ``"drawer"``).
+        task: a name in ``TASKS`` (``"push"``, ``"drawer"``).
         seed: layout, colours and goal of the first episode.
         image_size: square render size in pixels.
         **task_kwargs: fields of the task's config, e.g. ``num_blocks=3`` for push.
@@ -68,23 +73,23 @@ def _package_version(name: str) -> str:
 
 def collect_episode(task: str, seed: int, num_steps: int, image_size: int = 128, policy: str = "mixed",
                     **task_kwargs) -> Episode:
-    """Run a scripted policy in a built-in task and record an :class:`~pcflow.data.Episode`.
+    """Run a scripted policy in a built-in task and record an ``Episode``.
 
     Deterministic: the same arguments give bitwise identical arrays. The
     episode's ``seed`` sets the layout and goal; the policy's noise comes from
     an independent stream of the same seed.
 
     Args:
-        task: a name in :data:`TASKS`.
+        task: a name in ``TASKS``.
         seed: episode seed.
         num_steps: ``T``, the number of actions (``T + 1`` frames).
         image_size: square image size in pixels.
-        policy: ``"mixed"`` (default), ``"expert"`` or ``"random"`` (see :data:`POLICIES`).
+        policy: ``"mixed"`` (default), ``"expert"`` or ``"random"`` (see ``POLICIES``).
         **task_kwargs: fields of the task's config.
 
     Returns:
         the episode, flow in the camera frame of t; ``states`` is the oracle
-        simulator state (:meth:`MujocoTaskEnv.get_state`), ``metadata`` holds
+        simulator state (``MujocoTaskEnv.get_state``), ``metadata`` holds
         task, seed, version, config, policy, goal, success and body names.
     """
     num_steps, seed = check_int("num_steps", num_steps), check_int("seed", seed, 0)
@@ -106,7 +111,7 @@ def collect_episode(task: str, seed: int, num_steps: int, image_size: int = 128,
 
 def record_episode(env: MujocoTaskEnv, frames: list[SimFrame], states: list[np.ndarray], actions: list[np.ndarray],
                    metadata: dict) -> Episode:
-    """The :class:`~pcflow.data.Episode` of ``T`` executed ``actions`` in ``env`` (a policy's or a planner's).
+    """The ``Episode`` of ``T`` executed ``actions`` in ``env`` (a policy's or a planner's).
 
     Args:
         env: the environment, as it is after the last action (success and goal distance are read from it).
@@ -114,7 +119,7 @@ def record_episode(env: MujocoTaskEnv, frames: list[SimFrame], states: list[np.n
         states: the ``T + 1`` simulator states beside them.
         actions: the ``T`` actions.
         metadata: what produced the episode (at least ``task`` and ``seed``); the task's config, goal,
-            success, body names, bounds, mirror symmetry (:meth:`~pcflow.data.augment.Mirror.from_metadata`)
+            success, body names, bounds, mirror symmetry (``from_metadata``)
             and versions are added.
     """
     if not (len(frames) == len(states) == len(actions) + 1):

@@ -1,7 +1,7 @@
 """Lazy, headless import of MuJoCo.
 
 ``pcflow`` must import without MuJoCo, so every sim module gets the module
-from :func:`import_mujoco` at call time. ``MUJOCO_GL`` must be set before
+from ``import_mujoco`` at call time. ``MUJOCO_GL`` must be set before
 MuJoCo is first imported; OSMesa renders without a display or GPU. It is set
 when ``pcflow.sim`` is imported, so ``import pcflow.sim; import mujoco`` works.
 """

@@ -8,7 +8,7 @@ Conventions (docs/geometry.md):
 * ``model.cam_fovy`` is the vertical field of view and pixels are square, so
   ``K = CameraIntrinsics.from_fov(fovy, W, H)`` with principal point
   ``((W-1)/2, (H-1)/2)``.
-* MuJoCo's depth buffer, linearised by :class:`mujoco.Renderer`, is the
+* MuJoCo's depth buffer, linearised by ``mujoco.Renderer``, is the
   distance along the optical axis in metres, i.e. pcflow's depth. Pixels at the
   far clipping plane (nothing hit) become 0 (invalid).
 * Scene flow of a pixel of frame t is the motion of the body it shows,

@@ -22,7 +22,7 @@ MAX_OPENING = 0.16
 @TASKS.register("drawer")
 @dataclass(frozen=True)
 class DrawerConfig(TaskConfig):
-    """``drawer`` task options (and those of :class:`TaskConfig`).
+    """``drawer`` task options (and those of ``TaskConfig``).
 
     Actions are ``(dx, dy, dz)`` displacements of a spherical end-effector, in
     metres, clipped to ``[-max_delta, max_delta]``. The drawer opens along -y

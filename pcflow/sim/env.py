@@ -58,7 +58,7 @@ class TaskConfig:
 
     @property
     def mirror(self) -> Mirror | None:
-        """The task's reflection symmetry as a data augmentation (:mod:`pcflow.data.augment`), or None
+        """The task's reflection symmetry as a data augmentation (``pcflow.data.augment``), or None
         when its scene or physics are not mirror-symmetric."""
         return None
 
@@ -70,13 +70,13 @@ class TaskConfig:
 class MujocoTaskEnv:
     """A built-in task. Subclasses define the scene, its randomisation, the goal and an expert.
 
-    Use :func:`pcflow.sim.make_env` to build one. ``step`` does not render:
-    call :meth:`render` for a frame (it costs far more than the physics).
+    Use ``pcflow.sim.make_env`` to build one. ``step`` does not render:
+    call ``render`` for a frame (it costs far more than the physics).
 
     Attributes:
         config: the task's config dataclass.
         model, data: the MuJoCo model and data.
-        camera: the :class:`MujocoRGBDCamera` that renders :attr:`config.camera`.
+        camera: the ``MujocoRGBDCamera`` that renders ``config.camera``.
         action_dim: length of an action; ``action_low`` / ``action_high`` its bounds.
         effector_low, effector_high: ``(action_dim,)`` bounds of the end-effector position.
     """
@@ -104,9 +104,9 @@ class MujocoTaskEnv:
 
     @property
     def effector_bodies(self) -> list[str]:
-        """The bodies that move with the actions (names in :attr:`body_names`): the mocap effector here;
+        """The bodies that move with the actions (names in ``body_names``): the mocap effector here;
         recorded in each episode's metadata, so metrics and training tell the effector from the objects
-        (:mod:`pcflow.data.bodies`)."""
+        (``pcflow.data.bodies``)."""
         return [self.effector_body]
 
     # ------------------------------------------------------------ to override
@@ -143,14 +143,14 @@ class MujocoTaskEnv:
 
     @property
     def goal_body_names(self) -> tuple[str, ...]:
-        """The bodies :meth:`goal_distance` measures, in its order (names in :attr:`body_names`)."""
+        """The bodies ``goal_distance`` measures, in its order (names in ``body_names``)."""
         raise NotImplementedError(f"{type(self).__name__} defines no goal bodies")
 
     def goal_state(self) -> np.ndarray:
         """``(S,)`` the current state with the task's objects at their goals, velocities zero, the
-        effector where a straight push/pull would leave it; feed it to :meth:`set_state`.
+        effector where a straight push/pull would leave it; feed it to ``set_state``.
 
-        The live state is left untouched (build it with :meth:`_state_with`).
+        The live state is left untouched (build it with ``_state_with``).
         """
         raise NotImplementedError(f"{type(self).__name__} defines no goal configuration")
 
@@ -202,7 +202,7 @@ class MujocoTaskEnv:
         return self.camera.render(self.data)
 
     def _state_slices(self) -> dict[str, slice]:
-        """Where each part of :meth:`get_state` sits, keyed by its ``MjData`` field, in order."""
+        """Where each part of ``get_state`` sits, keyed by its ``MjData`` field, in order."""
         m = self.model
         sizes = {"time": 1, "qpos": m.nq, "qvel": m.nv, "act": m.na, "qacc_warmstart": m.nv, "ctrl": m.nu,
                  "mocap_pos": 3 * m.nmocap, "mocap_quat": 4 * m.nmocap}
@@ -215,14 +215,14 @@ class MujocoTaskEnv:
     def get_state(self) -> np.ndarray:
         """``(S,)`` float64 full simulator state: time, qpos, qvel, act, warm start, ctrl, mocap.
 
-        The solver's warm start is included so :meth:`set_state` reproduces
+        The solver's warm start is included so ``set_state`` reproduces
         the following steps bitwise.
         """
         d = self.data
         return np.concatenate([np.ravel(getattr(d, name)) for name in self._state_slices()]).astype(np.float64)
 
     def set_state(self, state) -> None:
-        """Restore a state from :meth:`get_state` (of an env of the same task and config)."""
+        """Restore a state from ``get_state`` (of an env of the same task and config)."""
         state = np.asarray(state, dtype=np.float64)
         m, d = self.model, self.data
         where = self._state_slices()
@@ -239,7 +239,7 @@ class MujocoTaskEnv:
     def _state_with(self, qpos: dict | None = None, effector=None) -> np.ndarray:
         """``(S,)`` the current state with the velocities zeroed and the given positions set.
 
-        The helper of :meth:`goal_state`; the live state is left untouched.
+        The helper of ``goal_state``; the live state is left untouched.
 
         Args:
             qpos: ``{address: values}``: ``qpos[address : address + len(values)] = values`` (a

@@ -24,7 +24,7 @@ PUSHER_RADIUS = 0.015
 @TASKS.register("push")
 @dataclass(frozen=True)
 class PushConfig(TaskConfig):
-    """``push`` task options (and those of :class:`TaskConfig`).
+    """``push`` task options (and those of ``TaskConfig``).
 
     Actions are ``(dx, dy)`` pusher displacements in metres, clipped to
     ``[-max_delta, max_delta]``; the pusher stays inside a board margin wide

@@ -1,7 +1,7 @@
 """robosuite (Panda arm) scenes as pcflow tasks: ``robosuite-lift`` (any robosuite environment) and ``robosuite-push``.
 
 robosuite builds and steps the scene (its robot models, its controllers); pcflow
-renders it with :class:`~pcflow.sim.MujocoRGBDCamera` straight from robosuite's
+renders it with ``MujocoRGBDCamera`` straight from robosuite's
 MuJoCo ``MjModel``/``MjData``, so frames carry depth, body segmentation and
 ground-truth flow like the built-in tasks. robosuite 1.5 needs MuJoCo 3.x
 (``pip install 'pcflow[robosuite]'``); it is imported on first use only.
@@ -69,7 +69,7 @@ _FINGER_REACH = 0.02
 
 @dataclass(frozen=True)
 class _RobosuiteOptions(TaskConfig):
-    """Options shared by the robosuite tasks (and :class:`~pcflow.sim.TaskConfig`'s).
+    """Options shared by the robosuite tasks (and ``TaskConfig``'s).
 
     Attributes:
         robot: a robosuite robot with one arm (``robosuite.ALL_ROBOTS``), e.g. ``"Panda"``, ``"Sawyer"``.
@@ -126,11 +126,11 @@ class _RobosuiteOptions(TaskConfig):
 @TASKS.register("robosuite-lift")
 @dataclass(frozen=True)
 class RobosuiteConfig(_RobosuiteOptions):
-    """``robosuite-lift``: any robosuite environment as a pcflow task (and :class:`_RobosuiteOptions`).
+    """``robosuite-lift``: any robosuite environment as a pcflow task (and ``_RobosuiteOptions``).
 
     Attributes:
         env_name: a robosuite environment (``robosuite.ALL_ENVIRONMENTS``), ``"Lift"`` by default.
-            ``Lift`` has a goal (the cube :attr:`lift_height` above its start), success (robosuite's)
+            ``Lift`` has a goal (the cube ``lift_height`` above its start), success (robosuite's)
             and a scripted pick; other environments record robosuite's success and have no
             goal objects or expert.
         lift_height: ``Lift``'s goal height of the cube above its start, metres.
@@ -156,7 +156,7 @@ class RobosuiteConfig(_RobosuiteOptions):
 @TASKS.register("robosuite-push")
 @dataclass(frozen=True)
 class RobosuitePushConfig(_RobosuiteOptions):
-    """``robosuite-push``: VP2's robosuite push task (and :class:`_RobosuiteOptions`).
+    """``robosuite-push``: VP2's robosuite push task (and ``_RobosuiteOptions``).
 
     A Panda pushes one of ``num_blocks`` coloured blocks; the others must stay put. As in
     VP2, each task starts part-way into a scripted push (the gripper behind the block) and
@@ -269,14 +269,14 @@ def _register_push_env() -> None:
 
 
 class RobosuiteEnv(MujocoTaskEnv):
-    """A robosuite environment behind pcflow's task interface (see :class:`~pcflow.sim.MujocoTaskEnv`).
+    """A robosuite environment behind pcflow's task interface (see ``MujocoTaskEnv``).
 
     It reuses the base class's state vector, renderer and goal-state helper on
     robosuite's MuJoCo model; it does not call its ``__init__``, which builds a
     pcflow MJCF scene with a mocap effector: robosuite builds the scene and its
     controller moves the arm. The state adds the gripper's command memory to
     MuJoCo's (robosuite's grippers integrate the sign of the gripper action), so
-    :meth:`set_state` restores a step exactly.
+    ``set_state`` restores a step exactly.
 
     Attributes:
         suite_env: the robosuite environment (``suite.make``).
@@ -389,11 +389,11 @@ class RobosuiteEnv(MujocoTaskEnv):
         self._mujoco.mj_forward(self.model, self.data)
 
     def get_state(self) -> np.ndarray:
-        """``(S,)`` float64: MuJoCo's state (:meth:`MujocoTaskEnv.get_state`), then the gripper's command memory."""
+        """``(S,)`` float64: MuJoCo's state (``MujocoTaskEnv.get_state``), then the gripper's command memory."""
         return np.concatenate([super().get_state(), np.asarray(self.gripper.current_action, dtype=np.float64)])
 
     def set_state(self, state) -> None:
-        """Restore a state from :meth:`get_state` (of an env of the same task and config)."""
+        """Restore a state from ``get_state`` (of an env of the same task and config)."""
         state = np.asarray(state, dtype=np.float64)
         dof = len(self.gripper.current_action)
         size = self._state_slices()["mocap_quat"].stop + dof
@@ -408,7 +408,7 @@ class RobosuiteEnv(MujocoTaskEnv):
         self.suite_env.close()
 
     # ------------------------------------------------------------ goals
-    #: the bodies the goal is about (names in :attr:`body_names`)
+    #: the bodies the goal is about (names in ``body_names``)
     _goal_bodies: tuple[str, ...] = ()
 
     @property
@@ -416,12 +416,12 @@ class RobosuiteEnv(MujocoTaskEnv):
         return self._goal_bodies
 
     def _goal_body_positions(self) -> np.ndarray:
-        """``(K, 3)`` world positions of :attr:`goal_body_names`."""
+        """``(K, 3)`` world positions of ``goal_body_names``."""
         ids = [self.body_names.index(name) for name in self._goal_bodies]
         return self.data.xpos[ids].copy()
 
     def goal(self) -> np.ndarray:
-        """``(K, 3)`` goal positions of :attr:`goal_body_names` (none for a generic environment)."""
+        """``(K, 3)`` goal positions of ``goal_body_names`` (none for a generic environment)."""
         return np.empty((0, 3))
 
     def goal_distance(self) -> np.ndarray:
@@ -441,7 +441,7 @@ class RobosuiteEnv(MujocoTaskEnv):
         """``(4,)`` the action moving the effector straight toward ``target`` (``(3,)``), shortened to fit
         ``max_delta`` with its direction kept, and the gripper command ``grip``.
 
-        The displacement is commanded :data:`_REACH_GAIN` times over: the controller covers only a
+        The displacement is commanded ``_REACH_GAIN`` times over: the controller covers only a
         fraction of it per step, and near the target, joint friction would stall a plain one.
         """
         delta = _REACH_GAIN * (target - self.data.site_xpos[self._eef_site])
@@ -526,7 +526,7 @@ class RobosuitePushEnv(RobosuiteEnv):
         """Try the block's face normals in seeded order; keep the first whose scripted push makes a task.
 
         A push makes a task when the block and the arm behind it stay on the table, and the push
-        moves the block ``min_goal_distance``, leaves it upright and in view (:meth:`_in_view`).
+        moves the block ``min_goal_distance``, leaves it upright and in view (``_in_view``).
         Sets the start state (the arm behind the block), the goal state and the goal; returns
         whether a push made a task (if none did, the last one tried is kept).
         """

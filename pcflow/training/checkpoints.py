@@ -3,9 +3,9 @@
 A run folder holds ``model/`` (the final ``save_pretrained`` folder) and
 ``checkpoints/step_*/`` (each with ``model/``, ``trainer_state.json`` and
 ``trainer_state.safetensors``; ``checkpoints/latest`` names the newest).
-:func:`model_folder` finds the model in any of: a run folder, a checkpoint
-folder, a ``save_pretrained`` folder; :func:`load_model` loads what it holds (a world model, or
-stage 1 trained alone), :func:`load_checkpoint_model` a world model. Training
+``model_folder`` finds the model in any of: a run folder, a checkpoint
+folder, a ``save_pretrained`` folder; ``load_model`` loads what it holds (a world model, or
+stage 1 trained alone), ``load_checkpoint_model`` a world model. Training
 (``pcflow.training.trainer``), evaluation, planning and the viewer all find models through them.
 """
 
@@ -62,8 +62,8 @@ def latest_checkpoint(out: Path) -> Path | None:
 
 def model_folder(path: str | Path) -> Path:
     """The ``save_pretrained`` folder a run folder (its final ``model/``, else its latest checkpoint's),
-    a checkpoint folder, a model folder or a shipped model's name (:mod:`pcflow.zoo`) holds. A file raises
-    :class:`~pcflow.errors.CheckpointError`, a folder without a model or an unknown name ``FileNotFoundError``."""
+    a checkpoint folder, a model folder or a shipped model's name (``pcflow.zoo``) holds. A file raises
+    ``CheckpointError``, a folder without a model or an unknown name ``FileNotFoundError``."""
     path = resolve_model(path)
     if path.is_file():
         raise CheckpointError(f"--ckpt {path} is a file: pass the run folder of pcflow train (or its model/ folder)",
@@ -77,10 +77,10 @@ def model_folder(path: str | Path) -> Path:
 
 
 def load_checkpoint_model(path: str | Path, map_location: str | torch.device = "cpu"):
-    """A :class:`~pcflow.models.WorldModel` from a run folder (its final ``model/`` or latest checkpoint),
-    a checkpoint folder, or a ``save_pretrained`` folder (:func:`model_folder`).
+    """A ``WorldModel`` from a run folder (its final ``model/`` or latest checkpoint),
+    a checkpoint folder, or a ``save_pretrained`` folder (``model_folder``).
 
-    A damaged checkpoint raises :class:`~pcflow.errors.CheckpointError` naming the file; a folder without
+    A damaged checkpoint raises ``CheckpointError`` naming the file; a folder without
     a model ``FileNotFoundError``.
     """
     from pcflow.models.world_model import WorldModel
@@ -89,8 +89,8 @@ def load_checkpoint_model(path: str | Path, map_location: str | torch.device = "
 
 
 def load_model(path: str | Path, map_location: str | torch.device = "cpu"):
-    """What a run of ``pcflow train`` made, from any folder :func:`model_folder` takes: a
-    :class:`~pcflow.models.WorldModel`, or a :class:`~backbones.FlowBackbone` for stage 1 trained alone
+    """What a run of ``pcflow train`` made, from any folder ``model_folder`` takes: a
+    ``WorldModel``, or a ``FlowBackbone`` for stage 1 trained alone
     (``--stage1-only``), by the format its ``config.json`` records."""
     folder = model_folder(path)
     if pretrained_format(folder) == BACKBONE_FORMAT:

@@ -12,9 +12,9 @@ A recipe has one set of values for stage 1 trained alone and one for the world m
 measured differently (crops, for one, are for stage 1 alone: stage 2's latent of a 32x32 crop is
 4x4). An option given on the command line always wins over the recipe. What depends on the task is
 read from the data, not declared here: the mirror symmetry (``mirror`` / ``mirror_average`` apply
-where the episodes record one, :meth:`~pcflow.data.augment.Mirror.from_metadata`) and which bodies
+where the episodes record one, ``from_metadata``) and which bodies
 are objects (``object_oversample`` draws the transitions in which one moves more often,
-:mod:`pcflow.data.bodies`; data in which none moves is drawn uniformly).
+``pcflow.data.bodies``; data in which none moves is drawn uniformly).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ RecipeName = Literal["pcflow", "paper"]
 
 @dataclass(frozen=True)
 class Recipe:
-    """The values of the options a recipe sets (see :class:`~pcflow.training.trainer.TrainConfig`, where
+    """The values of the options a recipe sets (see ``TrainConfig``, where
     each option is documented)."""
 
     steps: int
@@ -80,8 +80,8 @@ TASK_CHANGES: dict[str, dict[str, object]] = {"robosuite-push": {"action_history
 
 
 def recipe(name: str, stage1_only: bool, task: str | None = None) -> Recipe:
-    """The :class:`Recipe` called ``name`` for stage 1 alone or for the world model, with the
-    :data:`TASK_CHANGES` of ``task`` for the ``pcflow`` recipe (the paper's is one set-up for every task)."""
+    """The ``Recipe`` called ``name`` for stage 1 alone or for the world model, with the
+    ``TASK_CHANGES`` of ``task`` for the ``pcflow`` recipe (the paper's is one set-up for every task)."""
     if (name, bool(stage1_only)) not in RECIPES:
         raise ValueError(f"unknown recipe {name!r}; recipes: {sorted({n for n, _ in RECIPES})}")
     changes = TASK_CHANGES.get(task, {}) if name == "pcflow" else {}

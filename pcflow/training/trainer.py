@@ -1,12 +1,12 @@
 """Training world models: ``pcflow train`` (AdamW, mixed precision, logs, atomic checkpoints, exact resume, DDP).
 
-One job, :func:`train`, configured by :class:`TrainConfig`::
+One job, ``train``, configured by ``TrainConfig``::
 
     pcflow train --preset flowdreamer --data data/push --out runs/fd --steps 2000
     torchrun --nproc-per-node 2 -m pcflow train --preset flowdreamer --data data/push --out runs/fd
 
 Determinism and resume. Everything random in a step is a function of
-``(seed, step)``: the data order comes from :class:`StepBatchSampler` (a seeded
+``(seed, step)``: the data order comes from ``StepBatchSampler`` (a seeded
 permutation per epoch, indexed by step), and the diffusion noise and timesteps
 of every micro-batch come from a generator seeded by ``(seed, step, global
 micro-batch index)``. A checkpoint therefore needs only the step, the weights,
@@ -87,7 +87,7 @@ _CHECKPOINT_FIX = ("the checkpoint is damaged: delete this step_* folder to resu
                    "(or re-copy the run)")
 
 
-#: recipe options whose value depends on the data (:meth:`TrainConfig.for_data`)
+#: recipe options whose value depends on the data (``TrainConfig.for_data``)
 _DATA_DEPENDENT = ("mirror", "mirror_average", "stage1_unroll", "action_history")
 
 #: Options that name files: a relative and an absolute spelling of one path are the same option.
@@ -96,12 +96,12 @@ _PATH_OPTIONS = ("data", "pretrained_path")
 
 @dataclass
 class TrainConfig:
-    """Options of :func:`train` (``pcflow train --help``).
+    """Options of ``train`` (``pcflow train --help``).
 
-    Options marked *(recipe)* default to None, which :attr:`recipe` fills in (the value for stage 1
-    alone or for the world model: :mod:`pcflow.training.recipe`); giving one sets it. The recipe's
+    Options marked *(recipe)* default to None, which ``recipe`` fills in (the value for stage 1
+    alone or for the world model: ``pcflow.training.recipe``); giving one sets it. The recipe's
     ``mirror``, ``mirror_average``, ``stage1_unroll`` and ``action_history`` depend on the data: they
-    stay None until :meth:`for_data` (which :func:`train` calls) fills them in.
+    stay None until ``for_data`` (which ``train`` calls) fills them in.
 
     Attributes:
         data: an episode store or a paper-format folder (its train split is used).
@@ -110,7 +110,7 @@ class TrainConfig:
             (the FlowDreamer paper's set-up).
         stage1_only: train the preset's stage 1 alone on flow (its ``model/`` is a backbone folder, for
             ``pcflow plan --model OUT --cost flow`` and ``pcflow eval``) instead of the world model.
-        preset: world-model variant (a name in :data:`pcflow.models.variants.VARIANTS`); with
+        preset: world-model variant (a name in ``pcflow.models.variants.VARIANTS``); with
             ``stage1_only``, whose stage 1 (``flowdreamer``: the 2-D U-Net, ``minknet``: MinkUNet34B).
         size: model size (``tiny`` for tests, ``small`` the CPU default, ``sd21`` with ``pretrained_path``).
         pretrained_path: a local Stable Diffusion 2.1 diffusers folder (``size=sd21``).
@@ -133,7 +133,7 @@ class TrainConfig:
             official code). The bounds are saved with the model.
         action_history: the earlier actions both stages also see (0: the paper) *(recipe: 1 for
             robosuite-push, whose arm's velocity carries over between steps, else 0;*
-            :mod:`pcflow.data.actions`).
+            ``pcflow.data.actions``).
         context_noise_max: context-frame noise augmentation of stage 2 (the
             largest noise level on the context latent; 0: off, the paper). Keeps
             autoregressive rollouts from drifting (docs/world_model.md).
@@ -162,18 +162,18 @@ class TrainConfig:
             recipe's, for a world model: 4, or the longest train episode's steps where shorter.
         mirror: mirror each training item with probability 1/2 in the symmetry plane of the task that
             collected ``data`` (recorded in its episodes: ``Mirror.from_metadata``; push: ``x -> -x``, the action
-            ``(-dx, dy)``), for both stages (:mod:`pcflow.data.augment`) *(recipe: for stage 1 alone,
+            ``(-dx, dy)``), for both stages (``pcflow.data.augment``) *(recipe: for stage 1 alone,
             where the data records a symmetry)*. Off: the paper. ``--mirror`` is refused for data without a symmetry.
         mirror_average: stage 1 predicts the mean of its flow on the frame and, reflected back, on the
             frame's mirror image in eval mode (``BackboneConfig.mirror_normal``: exactly equivariant, two
             passes; training runs one), saved with the model *(recipe: for stage 1 alone, where the data
             records a symmetry)*. Off: the paper.
         object_oversample: draw the training items in which an object (a body other than the effector,
-            :mod:`pcflow.data.bodies`) moves this many times as often as the others, with replacement
+            ``pcflow.data.bodies``) moves this many times as often as the others, with replacement
             (1: each item once per epoch) *(recipe)*. Data without recorded body poses, or in which no
             object moves, is drawn uniformly.
         crop_size: train stage 1 alone on square crops of this side around moving pixels
-            (:class:`~pcflow.data.augment.MovingCrops`; 0: whole frames) except for the last
+            (``MovingCrops``; 0: whole frames) except for the last
             ``whole_frame_steps``, on whole frames (GroupNorm calibrated on crops alone is off on whole
             frames) *(recipe)*. With ``stage1_only`` and ``stage1_unroll`` 1 only.
         whole_frame_steps: with ``crop_size``, the steps on whole frames at the end *(recipe)*.
@@ -183,7 +183,7 @@ class TrainConfig:
         threads: CPU threads of torch's intra-op pool (0: torch's default). On a busy or shared
             CPU, 1 thread per process avoids oversubscription (measured here: 10x faster).
         num_workers: data-loader worker processes.
-        cache_data: keep the training samples in memory once read (:class:`~pcflow.data.datasets.WindowDataset`'s
+        cache_data: keep the training samples in memory once read (``WindowDataset``'s
             ``cache``; about 220 KB per 64x64 transition, per worker process), so later epochs read no files
             (halves a 64x64 stage-1 step here). None: when the train split takes under 2 GiB so.
         log_every: steps between log rows.
@@ -313,10 +313,10 @@ class TrainConfig:
 
     def for_data(self, source) -> TrainConfig:
         """This config with the options the recipe leaves to the data filled in from ``source``'s train
-        episodes: the recipe's values for the task they record (:data:`~pcflow.training.recipe.TASK_CHANGES`),
+        episodes: the recipe's values for the task they record (``TASK_CHANGES``),
         ``mirror`` and ``mirror_average`` on only where they record a symmetry, ``stage1_unroll`` no longer
         than the longest episode.
-        :func:`train` runs, records and resumes the config this returns."""
+        ``train`` runs, records and resumes the config this returns."""
         unset = [name for name in _DATA_DEPENDENT if getattr(self, name) is None]
         if not unset:
             return self
@@ -343,7 +343,7 @@ def _resolve_paths(options: dict) -> dict:
 
 @dataclass
 class TrainResult:
-    """What :func:`train` returns (rank 0 has the paths; every rank the same step).
+    """What ``train`` returns (rank 0 has the paths; every rank the same step).
 
     Attributes:
         out: the run folder.
@@ -470,13 +470,14 @@ def _optimizer_from_tensors(tensors: dict[str, torch.Tensor], plain: dict) -> di
     return {"state": state, "param_groups": plain["param_groups"]}
 
 
-def _save_checkpoint(out: Path, step: int, model, optimizer, scheduler, config: TrainConfig, keep: int) -> Path:
+def _save_checkpoint(out: Path, step: int, model, optimizer, scheduler, config: TrainConfig, keep: int,
+                     trained_on: dict | None = None) -> Path:
     """Write ``checkpoints/step_{step:08d}`` atomically (a temp folder renamed), then point ``latest`` at it."""
     root = out / CHECKPOINTS
     name = f"step_{step:08d}"
     tmp = root / f".{name}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
-    model.save_pretrained(tmp / MODEL_DIR)
+    model.save_pretrained(tmp / MODEL_DIR, trained_on)
     tensors, plain = _optimizer_to_tensors(optimizer.state_dict())
     tensors["rng.torch"] = torch.get_rng_state()
     if torch.cuda.is_available():
@@ -567,7 +568,7 @@ def _load_checkpoint(path: Path, model, optimizer, scheduler) -> int:
     """Restore weights, optimiser, scheduler and RNG states from ``path`` into ``model`` (a world model or
     stage 1 alone, as the run trains); returns its step.
 
-    A damaged or foreign file raises :class:`~pcflow.errors.CheckpointError` naming it.
+    A damaged or foreign file raises ``CheckpointError`` naming it.
     """
     document = read_json(path / STATE_JSON, _CHECKPOINT_FIX, keys=("step", "optimizer", "scheduler", "rng"),
                          error=CheckpointError)
@@ -705,8 +706,8 @@ class _Logger:
 
 # ------------------------------------------------------------------ the job
 def _build_model(config: TrainConfig, source, action_dim: int):
-    """The model ``config`` trains, freshly initialised from ``config.seed``: a :class:`~pcflow.models.WorldModel`,
-    or with ``stage1_only`` its stage 1 alone (:class:`~pcflow.models.Stage1Model`)."""
+    """The model ``config`` trains, freshly initialised from ``config.seed``: a ``WorldModel``,
+    or with ``stage1_only`` its stage 1 alone (``Stage1Model``)."""
     from pcflow.models import Stage1Model, WorldModel, world_model_config
 
     config = config.for_data(source)
@@ -742,7 +743,7 @@ def _model_class(config: TrainConfig):
 
 
 def _mirrors(config: TrainConfig, source) -> tuple[Mirror | None, Mirror | None]:
-    """The reflections of ``(mirror, mirror_average)`` of a config :meth:`~TrainConfig.for_data` filled in:
+    """The reflections of ``(mirror, mirror_average)`` of a config ``for_data`` filled in:
     the symmetry the data's task records where an option is on, None where it is off. An option on for
     data without a symmetry is refused."""
     if not (config.mirror or config.mirror_average):
@@ -776,7 +777,7 @@ def _sample_weights(config: TrainConfig, dataset, rank: int) -> torch.Tensor | N
     return weights
 
 
-#: offsets of the mirror and crop draws' seeds from the diffusion noise's (:func:`micro_batch_seed`)
+#: offsets of the mirror and crop draws' seeds from the diffusion noise's (``micro_batch_seed``)
 _MIRROR_STREAM, _CROP_STREAM = 1 << 20, 1 << 21
 
 
@@ -860,6 +861,9 @@ def _train(config: TrainConfig, step_callback: StepCallback | None, rank: int, w
                           "train episodes): collect more episodes, or give the train split a share "
                           "(pcflow collect --split-fractions)", config.data)
     height, width = dataset[0].depth.shape[-2:]
+    # what the model records it was trained on, so that planning and evaluation can name a mismatch
+    first = source.metadata("train", train_ids[0])
+    trained_on = {"task": first.get("task"), "config": first.get("config"), "image_size": [int(height), int(width)]}
     if config.crop_size > min(height, width):
         raise ValueError(f"--crop-size {config.crop_size} exceeds the {width}x{height} frames of {config.data}: "
                          "pass a smaller one, or 0 to train on whole frames")
@@ -940,7 +944,8 @@ def _train(config: TrainConfig, step_callback: StepCallback | None, rank: int, w
                 stop = _stop_reason(config.time_budget_s, t0, request, world_size, device)
                 if step % config.checkpoint_every == 0 or step == end or stop:
                     if rank == 0:
-                        _save_checkpoint(out, step, model, optimizer, scheduler, config, config.keep_checkpoints)
+                        _save_checkpoint(out, step, model, optimizer, scheduler, config, config.keep_checkpoints,
+                                         trained_on)
                     if world_size > 1:
                         dist.barrier()
                 if stop:
@@ -951,7 +956,7 @@ def _train(config: TrainConfig, step_callback: StepCallback | None, rank: int, w
                 logger.close()
     model_dir = None
     if step == config.steps and rank == 0:
-        model_dir = model.save_pretrained(out / MODEL_DIR)
+        model_dir = model.save_pretrained(out / MODEL_DIR, trained_on)
     if world_size > 1:
         dist.barrier()
     return TrainResult(out=out, model_dir=model_dir, step=step, history=history,
@@ -964,7 +969,7 @@ _CACHE_LIMIT_BYTES = 2 << 30
 
 
 def _fits_in_memory(dataset) -> bool:
-    """Whether ``dataset``'s items, held in memory, take under :data:`_CACHE_LIMIT_BYTES` (from its first)."""
+    """Whether ``dataset``'s items, held in memory, take under ``_CACHE_LIMIT_BYTES`` (from its first)."""
     item = dataset[0]
     size = sum(value.nbytes for value in vars(item).values() if isinstance(value, np.ndarray))
     return size * len(dataset) < _CACHE_LIMIT_BYTES

@@ -128,6 +128,17 @@ def test_unknown_task_and_bad_options(tmp_path):
     assert not (tmp_path / "s").exists()  # nothing written on bad input
 
 
+def test_an_empty_split_is_warned_about_at_collection(tmp_path):
+    with pytest.warns(UserWarning, match=r"4 episodes at --split-fractions 0.8 0.1 0.1 leave the test split empty"):
+        collect(CollectConfig(out=tmp_path / "s", task=TASK, episodes=4, steps=1, image_size=16, progress=False))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # every split with a share gets an episode: no warning
+        collect(CollectConfig(out=tmp_path / "t", task=TASK, episodes=4, steps=1, image_size=16, progress=False,
+                              split_fractions=(0.5, 0.25, 0.25)))
+
+
 def test_convert_both_ways(tmp_path):
     collect(CollectConfig(out=tmp_path / "store", task=TASK, episodes=2, steps=2, image_size=32, progress=False))
     main(["convert", str(tmp_path / "store"), str(tmp_path / "paper"), "--video", "lossless"])

@@ -185,7 +185,7 @@ def test_bad_inputs_give_clear_errors(tmp_path, push_env):
         PlanConfig(seeds=())
     with pytest.raises(ValueError, match="num_blocks is a push option"):
         PlanConfig(task="drawer", num_blocks=2)
-    with pytest.raises(ValueError, match="none of these"):
+    with pytest.raises(ValueError, match="a shipped model: no model folder at"):
         load_planning_model(str(tmp_path / "missing"), "pixel", push_env, PlanConfig())
     with pytest.raises(ValueError, match="unknown cost"):
         COSTS.build("lpips", render_goal(push_env))
@@ -257,3 +257,28 @@ def test_simulator_oracle_opens_and_closes_the_drawer(tmp_path):
     opening = [e["success"] for e in episodes if e["layout_seed"] != 1001]
     closing = [e["success"] for e in episodes if e["layout_seed"] == 1001]
     assert sum(opening) >= 2 and all(closing), episodes
+
+
+def test_a_model_trained_on_other_episodes_is_refused_or_warned_about(push_env, tmp_path):
+    """Another task is refused naming both; other task options (3 blocks for the 1-block task) and another image
+    size are warned about, each with both values."""
+    from backbones import make_backbone
+
+    backbone = make_backbone("unet2d", preset="tiny", action_dim=push_env.action_dim)
+    config = PlanConfig(image_size=32)
+    backbone.save_pretrained(tmp_path / "drawer", trained_on={"task": "drawer", "config": {}, "image_size": [32, 32]})
+    with pytest.raises(ValueError, match=r"trained on another task than --task push \(task: drawer \(trained\) vs "
+                                         r"push \(here\)\)"):
+        load_planning_model(str(tmp_path / "drawer"), "flow", push_env, config)
+    backbone.save_pretrained(tmp_path / "three", trained_on={"task": "push", "config": {"num_blocks": 3},
+                                                             "image_size": [64, 64]})
+    with pytest.warns(UserWarning, match=r"num_blocks: 3 \(trained\) vs 1 \(here\); image size: 64x64 \(trained\) "
+                                         r"vs 32x32 \(here\)"):
+        load_planning_model(str(tmp_path / "three"), "flow", push_env, config)
+    backbone.save_pretrained(tmp_path / "same", trained_on={"task": "push", "config": {"num_blocks": 1},
+                                                            "image_size": [32, 32]})
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_planning_model(str(tmp_path / "same"), "flow", push_env, config)

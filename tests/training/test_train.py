@@ -68,6 +68,10 @@ def test_sampler_order_is_a_function_of_the_step():
 def test_resume_after_kill_equals_uninterrupted_run(data, tmp_path):
     reference = train(tiny(data, tmp_path / "reference"))
     assert reference.finished and len(reference.history) == 4
+    from pcflow.io import trained_on
+
+    record = trained_on(reference.model_dir)  # what planning and eval compare their task and data with
+    assert record["task"] == "raycast-tabletop" and record["image_size"] == [32, 32]
 
     killed = tiny(data, tmp_path / "killed")
     env = {**os.environ, "PYTHONPATH": str(REPO)}
