@@ -35,6 +35,12 @@ CASES = [
 ]
 
 
+def assert_same_flow(a: torch.Tensor, b: torch.Tensor) -> None:
+    """Equal flows, up to the round-off (~1e-7 m) of MinkowskiEngine's threaded reductions, which are
+    bit-reproducible only with one OpenMP thread."""
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+
+
 def build(name: str, seed: int = 0, **options) -> FlowBackbone:
     if name == "minkunet34b":
         pytest.importorskip("MinkowskiEngine")
@@ -170,7 +176,7 @@ def test_changing_the_action_changes_the_flow(name, options, pushes):
     backbone = build(name, **options)
     other = -batch.actions
     with torch.no_grad():
-        assert torch.equal(backbone(batch.frame, batch.actions).flow, backbone(batch.frame, other).flow)
+        assert_same_flow(backbone(batch.frame, batch.actions).flow, backbone(batch.frame, other).flow)
     train_backbone(backbone, pushes, steps=3, lr=1e-3)
     with torch.no_grad():
         difference = (backbone(batch.frame, batch.actions).flow - backbone(batch.frame, other).flow).abs().max()
@@ -192,7 +198,7 @@ def test_the_action_history_reaches_the_network(name, options, pushes):
     zeros = torch.zeros_like(batch.past_actions)
     with torch.no_grad():
         at_rest = backbone(batch.frame, batch.actions, past_actions=zeros).flow
-        assert torch.equal(backbone(batch.frame, batch.actions).flow, at_rest)
+        assert_same_flow(backbone(batch.frame, batch.actions).flow, at_rest)
         difference = (backbone.predict_transitions(batch).flow - at_rest).abs().max()
     assert difference > 1e-5  # metres (exactly 0 were the history not wired): it changes the prediction
     with pytest.raises(ValueError, match="past_actions"):
@@ -213,12 +219,12 @@ def test_the_previous_flow_reaches_the_network(name, options, pushes):
     batch = loaded[0]
     with torch.no_grad():
         still = backbone(batch.frame, batch.actions, previous_flow=torch.zeros_like(batch.previous_flow)).flow
-        assert torch.equal(backbone(batch.frame, batch.actions).flow, still)
+        assert_same_flow(backbone(batch.frame, batch.actions).flow, still)
         assert (backbone.predict_transitions(batch).flow - still).abs().max() > 1e-5  # metres
         with pytest.raises(ValueError, match="previous_flow"):
             backbone(batch.frame, batch.actions, previous_flow=batch.previous_flow[:, :2])
         plain = build(name, **options)
-        assert torch.equal(plain(batch.frame, batch.actions).flow, plain.predict_transitions(batch).flow)
+        assert_same_flow(plain(batch.frame, batch.actions).flow, plain.predict_transitions(batch).flow)
 
 
 @pytest.mark.parametrize("name", ["unet2d", pytest.param("minkunet34b", marks=pytest.mark.minkowski)])
@@ -249,9 +255,9 @@ def test_colour_noise_reaches_the_network_in_training_only_and_is_seeded(name, p
             return backbone(batch.frame, batch.actions).flow
 
     clean.eval(), noisy.eval()
-    assert torch.equal(flow(noisy, 0), flow(clean, 0))  # sampling and evaluation read the colours as they are
+    assert_same_flow(flow(noisy, 0), flow(clean, 0))  # sampling and evaluation read the colours as they are
     clean.train(), noisy.train()
-    assert torch.equal(flow(noisy, 5), flow(noisy, 5))
+    assert_same_flow(flow(noisy, 5), flow(noisy, 5))
     assert not torch.allclose(flow(noisy, 5), flow(noisy, 6))
     assert not torch.allclose(flow(noisy, 5), flow(clean, 5))
 
@@ -282,7 +288,7 @@ def test_state_dict_round_trips(name, options, pushes):
     train_backbone(a, pushes[:1], steps=1, lr=1e-2)  # non-zero FiLM weights too
     b.load_state_dict(a.state_dict())
     with torch.no_grad():
-        assert torch.equal(a(batch.frame, batch.actions).flow, b(batch.frame, batch.actions).flow)
+        assert_same_flow(a(batch.frame, batch.actions).flow, b(batch.frame, batch.actions).flow)
 
 
 @pytest.mark.parametrize("name,options", CASES)
@@ -294,7 +300,7 @@ def test_save_pretrained_round_trips(name, options, pushes, tmp_path):
     b = load_backbone(a.save_pretrained(tmp_path / "stage1"))
     assert b.config == a.config and type(b) is type(a)
     with torch.no_grad():
-        assert torch.equal(a(batch.frame, batch.actions).flow, b(batch.frame, batch.actions).flow)
+        assert_same_flow(a(batch.frame, batch.actions).flow, b(batch.frame, batch.actions).flow)
     with pytest.raises(FileNotFoundError, match="no backbone checkpoint folder"):
         load_backbone(tmp_path / "missing")
     (tmp_path / "stage1" / "config.json").write_text('{"format": "pcflow.world_model", "version": 1, "config": {}}')
@@ -401,7 +407,7 @@ def test_mirror_averaging_is_exactly_equivariant_in_eval_and_one_pass_in_trainin
         backbone.train()
         one_pass = backbone.predict_transitions(batch).flow
         backbone.set_mirror_average(None)
-        assert torch.equal(one_pass, backbone.predict_transitions(batch).flow)
+        assert_same_flow(one_pass, backbone.predict_transitions(batch).flow)
     backbone.set_mirror_average(mirror)
     loaded = load_backbone(backbone.save_pretrained(tmp_path / "mirrored"))
     assert loaded.config == backbone.config and loaded.config.mirror == mirror
