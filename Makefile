@@ -52,7 +52,8 @@ test: setup
 # drives MuJoCo too but needs the data extra: its simulator oracle writes an episode store.)
 MUJOCO3 ?= 3.3.7
 VENV_MUJOCO3 ?= .venv-mujoco3
-MUJOCO3_TESTS ?= tests/sim/test_sim.py tests/test_bad_inputs.py::test_bad_input_raises_a_clear_error tests/sim/test_robosuite.py
+MUJOCO3_TESTS ?= tests/sim/test_sim.py tests/test_bad_inputs.py::test_bad_input_raises_a_clear_error tests/sim/test_robosuite.py \
+	"tests/test_zoo.py::test_a_shipped_model_keeps_the_promise_of_its_card[robosuite-push64-stage1]"
 
 $(VENV_MUJOCO3)/.installed-mujoco-$(MUJOCO3): pyproject.toml
 	@test -x $(VENV_MUJOCO3)/bin/python || $(PYTHON) -m venv $(VENV_MUJOCO3)
@@ -60,6 +61,9 @@ $(VENV_MUJOCO3)/.installed-mujoco-$(MUJOCO3): pyproject.toml
 	# torch first and pinned, so no other package can pull a CUDA build in
 	$(VENV_MUJOCO3)/bin/python -m pip install -q torch==2.13.0
 	$(VENV_MUJOCO3)/bin/python -m pip install -q -e '.[sim,robosuite,dev]' mujoco==$(MUJOCO3)
+	# the episode store (zarr 3, numpy 2) for robosuite collection, in a second step: robosuite 1.5.2's mink
+	# pins numpy<2, so pip warns about mink (used only for humanoid IK, never here) instead of refusing
+	$(VENV_MUJOCO3)/bin/python -m pip install -q -e '.[data]'
 	@rm -f $(VENV_MUJOCO3)/.installed-mujoco-*
 	@touch $@
 
