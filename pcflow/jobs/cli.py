@@ -24,6 +24,8 @@ from pcflow.jobs.collect import CollectConfig, ConvertConfig
 from pcflow.jobs.collect import collect as run_collect
 from pcflow.jobs.collect import convert as run_convert
 from pcflow.jobs.demo import DemoConfig, run_demo, run_world_model_demo
+from pcflow.jobs.dream import DreamConfig
+from pcflow.jobs.dream import dream as run_dream
 from pcflow.jobs.evaluate import EvalConfig
 from pcflow.jobs.evaluate import evaluate as run_evaluate
 from pcflow.jobs.view import ViewConfig
@@ -200,6 +202,17 @@ def view(config: tyro.conf.OmitArgPrefixes[ViewConfig]) -> None:
     run_view(config)
 
 
+def dream(config: tyro.conf.OmitArgPrefixes[DreamConfig]) -> None:
+    """Drive a trained model in the browser: choose an action, see what it imagines, beside what the simulator does.
+
+    Starts from frame --t of an episode of PATH with --ckpt (a run, a model folder or a shipped model: the
+    default, push64). Where the episode records its simulator state, the same actions drive the simulator
+    too and each step is scored against it. Save writes the imagined (and real) steps to --out as an episode
+    store (pcflow view / eval read it) and a GIF. Serves on localhost unless --host says otherwise.
+    """
+    run_dream(config)
+
+
 def plan(config: tyro.conf.OmitArgPrefixes[PlanConfig]) -> None:
     """Visual planning (VP2-style MPC): success rate over seeds, final goal distance, planning s/step.
 
@@ -213,7 +226,7 @@ def plan(config: tyro.conf.OmitArgPrefixes[PlanConfig]) -> None:
 
 
 SUBCOMMANDS = {"info": info, "demo": demo, "collect": collect, "train": train, "eval": evaluate, "ablate": ablate,
-               "convert": convert, "view": view, "plan": plan}
+               "convert": convert, "view": view, "dream": dream, "plan": plan}
 
 
 #: Source folders whose ``ValueError`` is a check of pcflow's (a user error), not a library's failure.
@@ -280,7 +293,7 @@ def main(argv: list[str] | None = None) -> None:
                                                              "flow.")
     except (Interrupted, KeyboardInterrupt) as interruption:
         signum = getattr(interruption, "signum", signal.SIGINT)
-        if job == ["view"]:  # Ctrl-C is how a viewer is closed
+        if job in (["view"], ["dream"]):  # Ctrl-C is how a viewer is closed
             raise SystemExit(0) from None
         print(f"pcflow {' '.join(job)}: interrupted by {signal_name(signum)}; what it finished is kept (whole "
               "episodes, checkpoints and reports); the same command resumes", file=sys.stderr)
