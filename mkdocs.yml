@@ -18,6 +18,8 @@ nav:
       - World model: world_model.md
       - Training: training.md
       - Planning: planning.md
+      - Viewer and dream mode: viewer.md
+      - Shipped models: zoo.md
       - Reliability: reliability.md
   - Results:
       - Results: results.md
