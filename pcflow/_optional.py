@@ -30,6 +30,7 @@ OPTIONAL_PACKAGES: dict[str, tuple[str, str]] = {
     "cv2": ("estimated scene flow, paper-format videos", "pip install 'pcflow[data]'"),
     "viser": ("the 3D inspection app", "pip install 'pcflow[viz]'"),
     "matplotlib": ("plots and the flow legend", "pip install 'pcflow[viz]'"),
+    "tensorboard": ("pcflow train --tensorboard", "pip install 'pcflow[tensorboard]'"),
 }
 
 

@@ -46,7 +46,8 @@ def test_a_shipped_model_loads_by_name_everywhere(name):
 
 
 def test_an_unknown_name_lists_the_shipped_models(tmp_path):
-    with pytest.raises(FileNotFoundError, match=r"no model folder at 'push65', nor a shipped model of that name \(shipped models: .*push64"):
+    with pytest.raises(FileNotFoundError,
+                       match=r"no model folder at 'push65', nor a shipped model of that name \(shipped models: .*push64"):
         load_model("push65")
     (tmp_path / "push64").mkdir()
     assert resolve_model(tmp_path / "push64") == tmp_path / "push64"  # a folder that exists wins over a name

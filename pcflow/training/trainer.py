@@ -30,6 +30,7 @@ import math
 import os
 import random
 import shutil
+import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import nullcontext
@@ -45,6 +46,7 @@ from torch.utils.data import DataLoader, Sampler
 
 from backbones import FLOW_LOSSES
 from pcflow._checks import check_int
+from pcflow._optional import require
 from pcflow.data.actions import action_bounds
 from pcflow.data.augment import Mirror, MovingCrops
 from pcflow.data.batch import TransitionBatch
@@ -195,8 +197,10 @@ class TrainConfig:
         time_budget_s: stop (with a checkpoint) once this invocation has trained this many
             seconds, e.g. to compare variants at equal wall-clock; 0: no limit. The run is then
             unfinished: ``pcflow eval`` reads its latest checkpoint, re-running resumes it.
-        progress: show a progress bar (rank 0).
-        tensorboard: also log to TensorBoard when it is installed.
+        progress: show a progress bar (rank 0); where the output is not a terminal (a log file, a
+            scheduler), also one line of every ``log_every`` row's metrics.
+        tensorboard: also log to TensorBoard under ``out/tensorboard`` (opt in; needs
+            ``pcflow[tensorboard]``, and a run that asks for it without it is refused at start).
     """
 
     data: Path = Path("data/push")
@@ -245,7 +249,7 @@ class TrainConfig:
     max_steps_this_run: int = 0
     time_budget_s: float = 0.0
     progress: bool = True
-    tensorboard: bool = True
+    tensorboard: bool = False
 
     def __post_init__(self) -> None:
         self.data, self.out = Path(self.data), Path(self.out)
@@ -672,7 +676,7 @@ class _Logger:
     FIELDS = ("step", "loss", "diffusion", "flow", "flow_epe_moving_mm", "zero_flow_epe_moving_mm", "lr",
               "samples_per_s", "elapsed_s")
 
-    def __init__(self, out: Path, start_step: int, tensorboard: bool) -> None:
+    def __init__(self, out: Path, start_step: int, tensorboard: bool, echo: bool = False) -> None:
         self.path = out / LOG_CSV
         rows = []
         if self.path.is_file() and start_step > 0:
@@ -681,18 +685,21 @@ class _Logger:
         text = ",".join(self.FIELDS) + "\n" + "".join(",".join(r.get(k, "") for k in self.FIELDS) + "\n" for r in rows)
         atomic_write_bytes(self.path, text.encode())
         self.file = self.path.open("a")
+        self.echo = echo
         self.writer = None
         if tensorboard:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
+            require("tensorboard")
+            from torch.utils.tensorboard import SummaryWriter
 
-                self.writer = SummaryWriter(str(out / "tensorboard"), purge_step=start_step + 1)
-            except ImportError:  # tensorboard not installed: the CSV is the log
-                self.writer = None
+            self.writer = SummaryWriter(str(out / "tensorboard"), purge_step=start_step + 1)
 
     def log(self, row: dict[str, float]) -> None:
         self.file.write(",".join("" if row.get(k) is None else f"{row[k]:.6g}" for k in self.FIELDS) + "\n")
         self.file.flush()
+        if self.echo:  # a log file gets the metrics a terminal's bar shows
+            print(f"train step {int(row['step'])}: " + ", ".join(f"{k} {row[k]:.4g}" for k in self.FIELDS[1:]
+                                                                 if row.get(k) is not None), file=sys.stderr,
+                  flush=True)
         if self.writer is not None:
             for key, value in row.items():
                 if key != "step" and value is not None:
@@ -842,6 +849,8 @@ def _train(config: TrainConfig, step_callback: StepCallback | None, rank: int, w
     source = open_source(config.data)
     config = config.for_data(source)
     checkpoint = _check_resume_state(out, config)
+    if config.tensorboard and rank == 0:
+        require("tensorboard")  # asked for: refused now, not silently off
     train_ids = source.episode_ids("train")
     learns_from_flow = config.stage1_only or get_variant(config.preset).uses_flow
     if learns_from_flow and train_ids and all(source.metadata("train", e).get("flow_source") == "none"
@@ -894,7 +903,8 @@ def _train(config: TrainConfig, step_callback: StepCallback | None, rank: int, w
     crops = MovingCrops(config.crop_size) if config.crop_size else None
     loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=dataset.collate, num_workers=config.num_workers,
                         pin_memory=device.type == "cuda")
-    logger = _Logger(out, start, config.tensorboard) if rank == 0 else None
+    logger = (_Logger(out, start, config.tensorboard, echo=config.progress and not sys.stderr.isatty())
+              if rank == 0 else None)
     micro = config.batch_size // config.grad_accum
     history: list[dict[str, float]] = []
     bar = progress_bar(total=config.steps, initial=start, unit="step",

@@ -342,3 +342,17 @@ def test_mirror_trains_on_reflected_push_items_resumes_exactly_and_refuses_asymm
     with pytest.raises(PcflowError, match="no mirror symmetry"):
         train(tiny(data, tmp_path / "raycast", mirror=True))
     assert not (tmp_path / "raycast").exists()
+
+
+def test_a_log_gets_metric_lines_and_a_tracker_asked_for_is_never_silently_off(data, tmp_path, capsys):
+    import importlib.util
+
+    train(tiny(data, tmp_path / "run", steps=2, progress=True))
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("train step")]
+    assert [line.split(":")[0] for line in lines] == ["train step 1", "train step 2"]  # not a terminal: a line a row
+    assert "flow_epe_moving_mm" in lines[0] and "samples_per_s" in lines[-1]
+    if importlib.util.find_spec("tensorboard") is not None:
+        pytest.skip("tensorboard is installed here: nothing is missing")
+    with pytest.raises(ImportError, match=r"pcflow train --tensorboard needs tensorboard: pip install 'pcflow\[tensorboard\]'"):
+        train(tiny(data, tmp_path / "tracked", tensorboard=True))
+    assert not (tmp_path / "tracked").exists()  # refused before anything was written
