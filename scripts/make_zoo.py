@@ -191,6 +191,9 @@ def ship(name: str, plan_seeds: list[int], commit: str) -> None:
 
     spec, run_folder, folder = MODELS[name], run_dir(name), ZOO_DIR / name
     kind = "stage1" if "--stage1-only" in spec.train else "world_model"
+    plan_report = run_folder / "plan" / "results.json"
+    if plan_report.is_file():  # the seeds the planning ran with, whatever this invocation was given
+        plan_seeds = list(_metrics(plan_report)["config"]["seeds"])
     stages = commands(name, plan_seeds)
     trained = _metrics(run_folder / "eval" / "metrics.json")
     log = ROOT / "outputs" / "zoo" / "logs" / f"{name}.log"
@@ -330,6 +333,100 @@ def model_card(card: dict) -> str:
     return "\n".join(lines)
 
 
+ZOO_PAGE_HEAD = """# Shipped models
+
+pcflow ships trained models with the package (`pcflow/zoo/`, about {total_mb:.0f} MB of weights): no
+download, no training before `pcflow eval`, `plan`, `view` or `dream` show something real. Each is
+loaded by name wherever a model is taken, and each has a model card (`pcflow/zoo/NAME/README.md`:
+what it is, its data, the commands and commit that made it, its scores with the command that scores
+them). `pcflow info` lists them with one line each.
+
+```python
+from pcflow.models import WorldModel
+from backbones import load_backbone
+
+world_model = WorldModel.from_pretrained("push64")      # the FlowDreamer world model, both stages
+stage1 = load_backbone("push64-stage1")                 # stage 1 alone, for planning
+```
+
+```bash
+pcflow eval --ckpt push64 --data data/push64 --out outputs/eval_push64
+pcflow plan --model push64-stage1 --task push --cost flow --episodes 8 --seeds 0 1 2
+pcflow view data/push64 --ckpt push64
+pcflow dream data/push64 --ckpt push64
+```
+
+A folder that exists wins over a shipped name (a local `push64/` is loaded from disk); a name
+that is neither fails listing the shipped ones. Loading checks each file's sha256.
+
+## The models
+
+Scores on the held-out test windows of each model's own data (15 steps each, rolled out from one
+context frame); moving-point EPE / zero flow (1 = nothing learnt, lower is better) for all moving
+points, the effector and the objects; PSNR in dB. Planning: MPPI (the `cpu` preset) with the 3-D
+flow cost on layouts 1000-1007.
+
+"""
+
+ZOO_PAGE_TAIL = """
+## How they are made
+
+`scripts/make_zoo.py NAME ...` collects each model's data (seed 10000, apart from the demo's and
+the planning layouts), trains it with `pcflow train` and the `pcflow` recipe, scores it with
+`pcflow eval` and plans with `pcflow plan`, every stage resumable; `--ship` then writes the package
+folder (fp16 weights where the scores show fp16 loses nothing: every headline ratio within 1 %
+and every PSNR within 0.05 dB of fp32; the card gives both), the card, and this page. On 2 CPU
+cores, one thread per run, two runs at a time: about 25 minutes per stage 1 and 55 minutes for the
+world model. The robosuite data is collected (and planned on) in the MuJoCo 3 environment of
+`make test-mujoco3`.
+
+**Their promise is tested.** Each card records a check: 4 fresh episodes collected from seed
+20000 (none trained on) and the scores the shipped model got on them; `tests/test_zoo.py` collects
+the same episodes (collection is deterministic by seed) and requires the same scores within 5 %
+(ratios) and 0.2 dB (PSNR), the slack for another CPU's rounding. The robosuite model's check
+runs in `make test-mujoco3`. Loading and one prediction of each: `benchmarks/zoo.py`
+(docs/benchmarks.md, "Shipped models").
+"""
+
+
+def _page_row(card: dict) -> str:
+    scores, kind = card["scores"]["shipped"], card["kind"]
+    if kind == "stage1":
+        flow = (f"true frames {_ratio(scores, 'flow_moving_ratio_true_frames')} (effector "
+                f"{_ratio(scores, 'flow_moving_ratio_true_frames_effector')}, objects "
+                f"{_ratio(scores, 'flow_moving_ratio_true_frames_objects')}); own 15-step rollouts "
+                f"{_ratio(scores, 'flow_moving_ratio')}")
+        frames = "-"
+    else:
+        flow = (f"first step {_ratio(scores, 'flow_moving_ratio_first_step')}; over the rollout "
+                f"{_ratio(scores, 'flow_moving_ratio')} (effector {_ratio(scores, 'flow_moving_ratio_effector')}, "
+                f"objects {_ratio(scores, 'flow_moving_ratio_objects')})")
+        frames = (f"moving region {scores['psnr_moving']:.2f} (Vanilla {card['vanilla']['psnr_moving']:.2f}, copy "
+                  f"{scores['copy_frame']['psnr_moving']:.2f}); full frame {scores['psnr']:.2f} (Vanilla "
+                  f"{card['vanilla']['psnr']:.2f}, copy {scores['copy_frame']['psnr']:.2f})")
+    plan = card.get("planning")
+    planning = "-" if plan is None else (f"{plan['success_mean']:.2f} [{plan['success_min']:.2f}, "
+                                         f"{plan['success_max']:.2f}] ({len(plan['success_per_seed'])} seed"
+                                         f"{'s' * (len(plan['success_per_seed']) > 1)})")
+    data = card["commands"].get("collect", card["commands"].get("vanilla", "")).split(" && ")[0]
+    return (f"| `{card['name']}` | {'stage 1 alone' if kind == 'stage1' else 'world model'}, "
+            f"{card['parameters'] / 1e6:.1f} M, {card['precision']} | `{data}` | {flow} | {frames} | {planning} |")
+
+
+def write_zoo_page() -> Path:
+    """docs/zoo.md from every shipped card, so the page cannot drift from the cards."""
+    from pcflow.zoo import shipped_card, shipped_models
+
+    cards = [shipped_card(name) for name in shipped_models()]
+    total = sum((folder / "model.safetensors").stat().st_size for folder in shipped_models().values()) / 1e6
+    lines = [ZOO_PAGE_HEAD.format(total_mb=total),
+             "| model | kind | data | stage 1: EPE / zero flow | frames: PSNR | planning success |",
+             "|---|---|---|---|---|---|", *map(_page_row, cards), ZOO_PAGE_TAIL]
+    page = ROOT / "docs" / "zoo.md"
+    page.write_text("\n".join(lines))
+    return page
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("models", nargs="+", choices=sorted(MODELS))
@@ -344,6 +441,8 @@ def main(argv: list[str] | None = None) -> None:
             ship(name, args.plan_seeds, commit)
         else:
             make(name, args.plan_seeds)
+    if args.ship:
+        print(f"[zoo] wrote {write_zoo_page()}")
 
 
 if __name__ == "__main__":
