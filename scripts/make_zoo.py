@@ -170,11 +170,11 @@ def _close(a: dict, b: dict, keys: tuple[str, ...], tolerance: dict) -> bool:
                for k in keys)
 
 
-def _write_model(model, folder: Path, half: bool) -> None:
+def _write_model(model, folder: Path, half: bool, trained_on: dict) -> None:
     """``model`` (in fp16 when ``half``) as ``save_pretrained`` into ``folder``, replacing it whole."""
     staging = folder.with_name(f".{folder.name}.staging")
     shutil.rmtree(staging, ignore_errors=True)
-    (model.half() if half else model).save_pretrained(staging)
+    (model.half() if half else model).save_pretrained(staging, trained_on)
     for kept in ("README.md", "card.json"):
         if (folder / kept).is_file():
             shutil.copy2(folder / kept, staging / kept)
@@ -185,6 +185,7 @@ def _write_model(model, folder: Path, half: bool) -> None:
 def ship(name: str, plan_seeds: list[int], commit: str) -> None:
     """Write ``pcflow/zoo/<name>``: the weights (fp16 where that loses nothing measured), ``card.json``
     and ``README.md``, after scoring the shipped copy on the test split and on fresh check episodes."""
+    from pcflow.data.store import EpisodeStore
     from pcflow.jobs.zoo import CHECK_TOLERANCE, score_fresh_episodes
     from pcflow.training.checkpoints import load_model
     from pcflow.zoo import CARD_JSON, ZOO_DIR
@@ -201,9 +202,13 @@ def ship(name: str, plan_seeds: list[int], commit: str) -> None:
     eval_args = ["eval", "--ckpt", str(folder.relative_to(ROOT)), *stages["eval"][3:-4], "--out",
                  str(shipped_eval.relative_to(ROOT)), "--gifs", "0"]
     half = True
+    store = EpisodeStore(data_dir(name))
+    first = store.metadata("train", store.episode_ids("train")[0])
+    trained_on = {"task": first["task"], "config": first.get("config"), "image_size": [first["image_size"]] * 2}
+    splits = {split: len(store.episode_ids(split)) for split in ("train", "val", "test")}
     for half in (True, False):
         model = load_model(run_folder)
-        _write_model(model, folder, half)
+        _write_model(model, folder, half, trained_on)
         shutil.rmtree(shipped_eval, ignore_errors=True)
         run(MAIN_PYTHON, eval_args, log)
         shipped = _metrics(shipped_eval / "metrics.json")
@@ -216,6 +221,8 @@ def ship(name: str, plan_seeds: list[int], commit: str) -> None:
         "name": name, "kind": kind, "task": spec.task, "precision": "fp16" if half else "fp32",
         "commit": commit, "commands": {stage: f"pcflow {' '.join(args)}" for stage, args in stages.items()},
         "train_seconds": _train_seconds(run_folder), "parameters": sum(p.numel() for p in model.parameters()),
+        "data": {"episodes": splits, "steps": first.get("num_steps") or int(store.read_episode(
+            "train", store.episode_ids("train")[0]).num_steps), "seed": COLLECT_SEED, "trained_on": trained_on},
         "scores": {"trained_fp32": trained, "shipped": shipped},
         "check": check,
     }
@@ -275,10 +282,14 @@ def model_card(card: dict) -> str:
             if kind == "stage1" else
             "The FlowDreamer world model (stage 1 flow backbone + stage 2 flow-conditioned generator, trained end "
             "to end)")
-    data = card["commands"]["collect" if "collect" in card["commands"] else "vanilla"]
+    episodes = card["data"]["episodes"]
+    data = (f"{sum(episodes.values())} episodes of {card['data']['steps']} steps ({episodes['train']} train, "
+            f"{episodes['val']} val, {episodes['test']} test), collected with seed {card['data']['seed']}"
+            + (f"; the task's options: {card['data']['trained_on']['config']}" if card["data"]["trained_on"]["config"]
+               else ""))
     lines = [
         f"# {name}", "",
-        f"{what}, on the `{card['task']}` task at 64x64. {card['summary'].capitalize()}.", "",
+        f"{what}, on the `{card['task']}` task at 64x64. {card['summary'][0].upper()}{card['summary'][1:]}.", "",
         "| | |", "|---|---|",
         f"| kind | {'stage 1 (`backbones.FlowBackbone`)' if kind == 'stage1' else '`pcflow.models.WorldModel`'}, "
         f"{card['parameters'] / 1e6:.2f} M parameters |",
@@ -323,7 +334,7 @@ def model_card(card: dict) -> str:
                       f"distance {plan['final_goal_distance_m']:.3f} m, {plan['seconds_per_step']:.1f} s per step."]
     check = card["check"]
     lines += ["", "## How it was made", "", "```bash", *card["commands"].values(), "```", "",
-              f"Data: `{data}`.", "",
+              f"Data: {data}.", "",
               "## Its check", "",
               f"`tests/test_zoo.py` collects {check['collect']['episodes']} fresh episodes (seed "
               f"{check['collect']['seed']}, none of them trained on) and scores this model on them; it must score "

@@ -30,7 +30,7 @@ def score_fresh_episodes(model: str | Path, check: dict, work: Path) -> dict[str
     work = Path(work)
     collect(CollectConfig(out=work / "episodes", workers=1, progress=False, **check["collect"]))
     metrics = evaluate(EvalConfig(ckpt=Path(model), data=work / "episodes", out=work / "eval", gifs=0, device="cpu",
-                                  **check["eval"]), progress=False)
+                                  **check["eval"]))
     return {key: metrics[key] for key in check["metrics"]}
 
 
