@@ -28,7 +28,10 @@ from pcflow.geometry.frames import RGBDFrame
 from pcflow.io import check_output_dir, save_gif, to_uint8
 from pcflow.locks import writer_lock
 from pcflow.models.dream import Dreamer
+from pcflow.sim import TASKS, make_env, scene_flow
 from pcflow.training.checkpoints import load_model
+from viz.dream import DreamView
+from viz.screenshot import screenshot as take_screenshot
 
 __all__ = ["DreamConfig", "SimulatorTwin", "TrueStep", "dream", "dream_session"]
 
@@ -97,8 +100,6 @@ class SimulatorTwin:
     """
 
     def __init__(self, metadata: dict, state: np.ndarray, image_size: int) -> None:
-        from pcflow.sim import make_env
-
         self.metadata = metadata
         self.env = make_env(metadata["task"], seed=int(metadata["seed"]), image_size=image_size,
                             **metadata.get("config", {}))
@@ -112,8 +113,6 @@ class SimulatorTwin:
         return self.steps[-1].frame if self.steps else _rgbd(self.start_frame)
 
     def step(self, action) -> TrueStep:
-        from pcflow.sim import scene_flow
-
         before = self.steps[-1].sim_frame if self.steps else self.start_frame
         self.env.step(np.asarray(action, np.float64))
         after = self.env.render()
@@ -200,8 +199,6 @@ def dream_session(config: DreamConfig) -> tuple[Dreamer, SimulatorTwin | None, d
                       past_actions=episode.actions[:config.t],
                       action_bounds=None if None in recorded_bounds else recorded_bounds)
     real = None
-    from pcflow.sim import TASKS
-
     metadata = episode.metadata
     states = getattr(episode, "states", None)
     if config.simulator and metadata.get("task") in TASKS.names() and states is not None and len(states):
@@ -214,9 +211,6 @@ def dream_session(config: DreamConfig) -> tuple[Dreamer, SimulatorTwin | None, d
 
 def dream(config: DreamConfig) -> None:
     """Serve the dream app until Ctrl-C (or write the screenshot after one step and return)."""
-    from viz.dream import DreamView
-    from viz.screenshot import screenshot as take_screenshot
-
     check_output_dir(config.out)
     dreamer, real, record = dream_session(config)
     names, unit = (["x", "y", "z"][:dreamer.action_dim], "m") if record["task"] in ("push", "drawer") else (None, "")

@@ -140,3 +140,23 @@ def test_the_app_steps_both_worlds_scores_them_and_saves(push_store, tmp_path):
     finally:
         view.close()
         real.close()
+
+
+def test_pcflow_dream_serves_the_app_and_takes_a_step(push_store, tmp_path):
+    """`pcflow dream STORE --ckpt MODEL`: the command line serves the app (checked through the screenshot path,
+    after one step), holding the writer lock of --out."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    if shutil.which("chromium") is None and not os.environ.get("CI"):
+        pytest.skip("Debian chromium not installed (make setup installs it)")
+    still_backbone(2).save_pretrained(tmp_path / "model")
+    shot = tmp_path / "dream.png"
+    result = subprocess.run([sys.executable, "-m", "pcflow", "dream", str(push_store), "--ckpt", str(tmp_path / "model"),
+                             "--out", str(tmp_path / "out"), "--port", "18720", "--screenshot", str(shot)],
+                            capture_output=True, text=True, timeout=180)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "beside the simulator" in result.stdout and shot.stat().st_size > 10_000
+    assert (tmp_path / "out" / ".pcflow.lock").is_file()
