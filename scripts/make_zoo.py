@@ -59,15 +59,17 @@ MODELS: dict[str, ZooModel] = {
                  "--task-options", "num_blocks", "1"],
         train=["--stage1-only"],
         plan=["--task", "push", "--cost", "flow", "--episodes", "8", "--steps", "30"]),
+    # drawer and robosuite-push: the set-up that planned best (docs/results.md, "Visual planning"): no
+    # previous-step flow (with it the drawer planned 0.00 and 0.25 against 0.50), 2000 steps
     "drawer64-stage1": ZooModel(
         task="drawer",
         collect=["--task", "drawer", "--episodes", "100", "--steps", "30", "--image-size", "64"],
-        train=["--stage1-only"],
+        train=["--stage1-only", "--stage1-previous-flow", "False", "--steps", "2000"],
         plan=["--task", "drawer", "--cost", "flow", "--episodes", "8", "--steps", "30"]),
     "robosuite-push64-stage1": ZooModel(
         task="robosuite-push",
         collect=["--task", "robosuite-push", "--episodes", "80", "--steps", "15", "--image-size", "64"],
-        train=["--stage1-only"],
+        train=["--stage1-only", "--stage1-previous-flow", "False", "--steps", "2000"],
         plan=["--task", "robosuite-push", "--cost", "flow", "--episodes", "8", "--steps", "15"],
         sim_python=MUJOCO3_PYTHON),
     "push64": ZooModel(
