@@ -116,6 +116,12 @@ class DreamView(FlowViewer):
         self.reset_button.on_click(lambda _: self.reset())
         if self.save_button is not None:
             self.save_button.on_click(lambda _: self.save())
+        self.target = None
+        if real is not None and getattr(real, "targetable", False):
+            # a gizmo on the effector: where it is dragged becomes the action (toward it, within the bounds)
+            self.target = scene.add_transform_controls("/dream/effector_target", scale=0.08, active_axes=(True, True, False),
+                                                       disable_rotations=True, position=tuple(real.effector_xyz()))
+            self.target.on_update(lambda _: self.aim(self.target.position))
         self.last_scores: dict[str, float] | None = None
         self._show()
 
@@ -131,6 +137,13 @@ class DreamView(FlowViewer):
         for i, slider in enumerate(self.sliders):
             bound = float(self.dreamer.action_high[i] if sign > 0 else -self.dreamer.action_low[i])
             slider.value = sign * 0.7 * bound if i == dim else 0.0
+
+    def aim(self, target_xyz) -> np.ndarray:
+        """Set the sliders to the action toward ``target_xyz`` (world, metres) that the real twin computes."""
+        action = self.real.action_toward(target_xyz)
+        for slider, value in zip(self.sliders, action, strict=True):
+            slider.value = float(value)
+        return action
 
     def step(self, action=None) -> dict:
         """Imagine one step (the sliders' action unless given), step the real twin too; returns what it shows."""

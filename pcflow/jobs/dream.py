@@ -112,6 +112,23 @@ class SimulatorTwin:
     def frame(self) -> RGBDFrame:
         return self.steps[-1].frame if self.steps else _rgbd(self.start_frame)
 
+    @property
+    def targetable(self) -> bool:
+        """Whether an effector target can become the action: the built-in tasks, whose actions move the
+        effector along its first axes (robosuite's also open and close the gripper)."""
+        return self.metadata["task"] in ("push", "drawer")
+
+    def effector_xyz(self) -> np.ndarray:
+        """``(3,)`` the effector's position in the world, metres."""
+        return self.env.data.mocap_pos[self.env._mocap_id].copy()
+
+    def action_toward(self, target_xyz) -> np.ndarray:
+        """The action that moves the effector toward ``target_xyz`` (world, metres), within the action bounds."""
+        position = self.env.effector_position()
+        delta = np.asarray(target_xyz, np.float64)[: len(position)] - position
+        low, high = (np.asarray(self.metadata[key], np.float64) for key in ("action_low", "action_high"))
+        return np.clip(delta, low, high).astype(np.float32)
+
     def step(self, action) -> TrueStep:
         before = self.steps[-1].sim_frame if self.steps else self.start_frame
         self.env.step(np.asarray(action, np.float64))

@@ -41,15 +41,20 @@ def test_world_model_demo_reports_moving_metrics_beside_the_baselines(tmp_path):
 
     with pytest.raises(ValueError, match="copy_static_mm"):
         DemoConfig(copy_static_mm=-1.0)
-    report = run_world_model_demo(DemoConfig(out=tmp_path / "demo", size=32, episodes=5, episode_steps=4, train_steps=2,
+    # at 64x64, the demo's size, the shipped push64 is scored beside the models it trains
+    report = run_world_model_demo(DemoConfig(out=tmp_path / "demo", size=64, episodes=5, episode_steps=4, train_steps=2,
                                              batch_size=2, warmup_steps=0, model_size="tiny", num_inference_steps=1))
-    assert set(report["t+1"]["psnr_moving"]) == {"flowdreamer", "flowdreamer_static_copied", "vanilla", "copy_frame"}
+    assert set(report["t+1"]["psnr_moving"]) == {"flowdreamer", "flowdreamer_static_copied", "vanilla", "push64",
+                                                 "copy_frame"}
+    assert report["shipped"]["name"] == "push64" and report["shipped"]["flow_moving_ratio"] > 0
+    assert (tmp_path / "demo" / "eval_push64" / "rollout_00.gif").is_file()
     stage1 = report["stage1_first_step"]
     assert stage1["zero_flow_epe_moving_first_step_cm"] > 0 and stage1["flow_moving_ratio_first_step"] > 0
     # copying frame t is exact off the moving region, so it scores higher on the full frame
     assert report["t+1"]["psnr"]["copy_frame"] > report["t+1"]["psnr_moving"]["copy_frame"]
     readme = (tmp_path / "demo" / "README.md").read_text()
     assert "| Vanilla |" in readme and "ratio" in readme and "| FlowDreamer, static copied |" in readme
+    assert "| push64 (shipped) |" in readme and "push64 (shipped): first step" in readme
     assert readme.count("trained 2 steps") == 1 and "flowdreamer and vanilla (tiny) trained" in readme
     assert json.loads((tmp_path / "demo" / "report.json").read_text())["windows"] >= 1
     assert (tmp_path / "demo" / "eval" / "rollout_00.gif").is_file()

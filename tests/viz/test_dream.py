@@ -137,6 +137,13 @@ def test_the_app_steps_both_worlds_scores_them_and_saves(push_store, tmp_path):
         assert (tmp_path / "out" / "dream_000.gif").stat().st_size > 1000
         view.reset()
         assert not dreamer.steps and not real.steps
+        # the effector target: dragged 10 cm along +x, it becomes the largest step toward it
+        assert view.target is not None
+        start = real.effector_xyz()
+        action = view.aim(start + np.array([0.1, 0.0, 0.0]))
+        assert action == pytest.approx([dreamer.action_high[0], 0.0]) and view.action == pytest.approx(action)
+        view.step()
+        assert real.effector_xyz()[0] - start[0] == pytest.approx(dreamer.action_high[0], abs=2e-3)
     finally:
         view.close()
         real.close()
