@@ -232,7 +232,7 @@ def write_pretrained(path: str | Path, format: str, config: dict, module: torch.
                      trained_on: dict | None = None) -> Path:
     """Write a ``save_pretrained`` folder: ``model.safetensors`` (the module's state, CPU, no pickles), then
     ``config.json`` (``{"format", "version", "config", "weights_sha256"}``, and ``"trained_on"``, what the
-    data was: :func:`trained_on`), each atomically."""
+    data was: ``trained_on``), each atomically."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous().cpu().clone() for k, v in module.state_dict().items()}
@@ -296,7 +296,7 @@ def trained_on(path: str | Path) -> dict | None:
 
 def training_differences(record: dict | None, task: str | None, task_config: dict | None,
                          image_size: Sequence[int] | None) -> list[str]:
-    """How the data a model was trained on (``record``, :func:`trained_on`) differs from a task, its options and an
+    """How the data a model was trained on (``record``, ``trained_on``) differs from a task, its options and an
     image size it is used on, one ``"what: trained value vs here value"`` per difference; empty when they agree
     or where either side does not say."""
     if not record:

@@ -128,3 +128,14 @@ def test_the_checker_sees_an_upward_import(tmp_path):
     imports = _project_imports("pcflow.geometry.bad", path)
     assert imports == [("pcflow.jobs.cli", 2, True)]
     assert _layer(imports[0][0]) not in ALLOWED[_layer("pcflow.geometry.bad")]
+
+
+def test_docstrings_carry_no_sphinx_roles():
+    """Terminal help (tyro reads the docstrings) and the API reference (mkdocstrings) show roles such as
+    ``:func:`x``` literally: names are written as code instead."""
+    import re
+
+    role = re.compile(r":(?:func|class|meth|mod|data|attr|exc|obj|ref):`")
+    found = [f"{path.relative_to(REPO)}:{n}" for path in _modules().values()
+             for n, line in enumerate(path.read_text().splitlines(), 1) if role.search(line)]
+    assert not found, found

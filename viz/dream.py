@@ -1,6 +1,6 @@
 """The dream view: drive a trained model from the browser, beside the real simulator when there is one.
 
-:class:`DreamView` serves a viser app around a dreamer (``pcflow.models.dream.Dreamer``: ``step``,
+``DreamView`` serves a viser app around a dreamer (``pcflow.models.dream.Dreamer``: ``step``,
 ``undo``, ``reset``, ``frame``, ``steps``, the action bounds) and, optionally, a real twin with the
 same three verbs (``pcflow.jobs.dream.SimulatorTwin``: the simulator reset to the same state). The
 panel holds one slider per action dimension within the model's bounds, a few canned directions,
@@ -64,7 +64,7 @@ class DreamView(FlowViewer):
         action_unit: the actions' unit, shown with the sliders (e.g. ``m``).
         on_save: ``on_save(dreamer, real) -> str`` writes what was done and returns a line saying where
             (None: no Save button).
-        Other arguments as :class:`~viz.app.FlowViewer`.
+        Other arguments as ``FlowViewer``.
     """
 
     def __init__(self, dreamer, real=None, action_names: Sequence[str] | None = None, action_unit: str = "",
@@ -131,7 +131,7 @@ class DreamView(FlowViewer):
         return np.array([float(s.value) for s in self.sliders], np.float32)
 
     def set_direction(self, direction: str) -> None:
-        """Set the sliders to a canned direction (a label of :attr:`direction_axes`): 70 % of that dimension's
+        """Set the sliders to a canned direction (a label of ``direction_axes``): 70 % of that dimension's
         bound, the others 0."""
         dim, sign = self.direction_axes[direction]
         for i, slider in enumerate(self.sliders):

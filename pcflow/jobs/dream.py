@@ -2,9 +2,9 @@
 
 Opens frame ``--t`` of one episode of a store (or a converted recording) with a world model or a
 stage 1 trained alone (a run folder, a model folder or a shipped model's name) and serves
-:class:`viz.dream.DreamView`. Where the episode comes from a built-in simulated task and records
+``viz.dream.DreamView``. Where the episode comes from a built-in simulated task and records
 its simulator states (``pcflow collect`` episodes do), the same actions also drive the simulator
-from the same state (:class:`SimulatorTwin`), and every step is scored against it. Save writes the
+from the same state (``SimulatorTwin``), and every step is scored against it. Save writes the
 imagined steps (and the real ones) as an episode store and a GIF under ``--out``, which
 ``pcflow view`` and ``pcflow eval`` read.
 """
@@ -95,7 +95,7 @@ def _rgbd(sim_frame) -> RGBDFrame:
 class SimulatorTwin:
     """The real simulator beside a dream: ``metadata``'s task (its recorded config) reset to ``state``.
 
-    ``step(action)`` steps it and returns a :class:`TrueStep`; ``undo`` and ``reset`` restore the state
+    ``step(action)`` steps it and returns a ``TrueStep``; ``undo`` and ``reset`` restore the state
     before the last step and the start state.
     """
 

@@ -1,6 +1,6 @@
 """Driving a trained model step by step from an imagined state: the core of ``pcflow dream``.
 
-A :class:`Dreamer` starts from one frame (a stored frame, a simulator's render) and, for each action
+A ``Dreamer`` starts from one frame (a stored frame, a simulator's render) and, for each action
 it is given, predicts the next frame from the frame it imagined last, never from the truth: a world
 model's predicted next frame and depth, or, for a stage 1 trained alone, frame t's points moved by
 their predicted flow (the depth z-buffered, the colours carried along, as stage 1 rolls out on its own
@@ -109,7 +109,7 @@ class Dreamer:
         return carry_flow(before, before.sample_image(self.steps[-1].flow))
 
     def step(self, action) -> DreamStep:
-        """Imagine the step ``action`` (``(A,)``, the robot's units) takes from :attr:`frame`."""
+        """Imagine the step ``action`` (``(A,)``, the robot's units) takes from ``frame``."""
         action = np.asarray(action, np.float32).reshape(-1)
         if action.shape != (self.action_dim,) or not np.isfinite(action).all():
             raise ValueError(f"action must be {self.action_dim} finite numbers (the robot's units), got {action}")
