@@ -81,7 +81,7 @@ demo: setup
 # Every benchmark, each printing its figures beside a reference run (docs/benchmarks.md).
 bench: setup
 	GOMP_SPINCOUNT=0 $(PY) benchmarks/geometry.py  # all cores: its kernels are threaded
-	for script in backbones world_model data training planning flow_estimation; do \
+	for script in backbones world_model data training planning flow_estimation dream zoo; do \
 		OMP_NUM_THREADS=1 GOMP_SPINCOUNT=0 $(PY) benchmarks/$$script.py; \
 	done
 
