@@ -57,7 +57,8 @@ MODELS: dict[str, ZooModel] = {
         task="push",
         collect=["--task", "push", "--episodes", "160", "--steps", "30", "--image-size", "64",
                  "--task-options", "num_blocks", "1"],
-        train=["--stage1-only"],
+        # explicit: the recipe left the previous-step flow in until this model planned 0.88 without it, 0.42 with
+        train=["--stage1-only", "--stage1-previous-flow", "False"],
         plan=["--task", "push", "--cost", "flow", "--episodes", "8", "--steps", "30"]),
     # drawer and robosuite-push: the set-up that planned best (docs/results.md, "Visual planning"): no
     # previous-step flow (with it the drawer planned 0.00 and 0.25 against 0.50), 2000 steps

@@ -58,10 +58,12 @@ _PAPER = Recipe(steps=1000, batch_size=8, lr=1e-4, warmup_steps=0, lr_decay="con
 #: ``(recipe, stage1_only) -> Recipe``
 RECIPES: dict[tuple[str, bool], Recipe] = {
     # push 64x64, 5 seeds (docs/results.md, "Stage 1 on push: the recipe"): objects 0.27x zero flow,
-    # effector 0.06x, all moving 0.10x
+    # effector 0.06x, all moving 0.10x. No previous-step flow: on the same 160 push episodes it left the
+    # flow on true frames level (0.101x against 0.107x) but planned 0.42 against 0.88 without it
+    # (docs/results.md, "Visual planning"); stage 1 alone is mostly for planning
     ("pcflow", True): Recipe(steps=4500, batch_size=16, lr=1e-3, warmup_steps=100, lr_decay="cosine",
                              flow_loss="balanced", action_normalization="bounds", stage1_xyz=True,
-                             stage1_previous_flow=True, stage1_unroll=1, mirror=True, mirror_average=True,
+                             stage1_previous_flow=False, stage1_unroll=1, mirror=True, mirror_average=True,
                              object_oversample=4.0, crop_size=32, whole_frame_steps=1000),
     # push 64x64, 1200 steps, 3 seeds: stage 1 on its own 4-step rollouts too, rolled out with its own
     # carried colours: 12.67 dB on the moving region against 11.96 (the paper's), Vanilla 11.22

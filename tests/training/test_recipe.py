@@ -131,7 +131,7 @@ def test_a_stage1_run_trains_with_the_recipe_resumes_exactly_and_is_read_by_eval
 
     backbone = load_model(reference.out)
     assert isinstance(backbone, FlowBackbone) and backbone.config.mirror is not None  # push's symmetry, averaged
-    assert backbone.config.use_xyz and backbone.config.use_previous_flow and backbone.config.loss == "balanced"
+    assert backbone.config.use_xyz and not backbone.config.use_previous_flow and backbone.config.loss == "balanced"
     recorded = json.loads((reference.out / "config.json").read_text())  # what the data decided, recorded
     assert recorded["stage1_only"] and recorded["object_oversample"] == 4.0
     assert recorded["mirror"] is True and recorded["mirror_average"] is True and recorded["stage1_unroll"] == 1
