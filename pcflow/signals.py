@@ -25,8 +25,8 @@ import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-__all__ = ["STOP_SIGNALS", "Interrupted", "StopRequest", "exit_code", "raise_on_signals", "signal_name",
-           "stop_requests"]
+__all__ = ["STOP_SIGNALS", "Interrupted", "StopRequest", "exit_code", "raise_if_interrupted", "raise_on_signals",
+           "received_signal", "signal_name", "stop_requests"]
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -86,13 +86,33 @@ def stop_requests() -> Iterator[StopRequest]:
         yield request
 
 
+#: the signals ``raise_on_signals`` received: an exception raised from a handler can be swallowed (raised
+#: inside a ``__del__``, or turned into another error by a C extension's import), so it is also kept here
+_received: list[int] = []
+
+
+def received_signal() -> int | None:
+    """The stop signal received inside the current ``raise_on_signals`` block, if any."""
+    return _received[-1] if _received else None
+
+
+def raise_if_interrupted() -> None:
+    """Raise ``Interrupted`` if a stop signal arrived (call it between a job's items, where stopping is safe):
+    the handler's own exception may have been swallowed where it landed."""
+    if _received:
+        raise Interrupted(_received[-1])
+
+
 @contextlib.contextmanager
 def raise_on_signals() -> Iterator[None]:
-    """SIGINT and SIGTERM raise ``Interrupted`` in the main thread for the ``with`` block."""
+    """SIGINT and SIGTERM raise ``Interrupted`` in the main thread for the ``with`` block (and are
+    remembered: ``received_signal``, ``raise_if_interrupted``)."""
 
     def interrupt(signum, frame) -> None:
         signal.signal(signum, signal.SIG_DFL)  # a second signal while unwinding stops at once
+        _received.append(signum)
         raise Interrupted(signum)
 
+    _received.clear()
     with _handlers(interrupt):
         yield

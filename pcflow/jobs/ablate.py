@@ -34,7 +34,7 @@ from pcflow._checks import check_positive
 from pcflow.data.datasets import TransitionDataset, open_source
 from pcflow.data.store import EpisodeStore, is_store
 from pcflow.io import atomic_write_bytes, check_output_dir, read_json
-from pcflow.jobs.collect import CollectConfig, collect
+from pcflow.jobs.collect import CollectConfig, CollectTask, collect
 from pcflow.jobs.evaluate import (
     COPY_FRAME_NAME,
     EvalConfig,
@@ -46,7 +46,6 @@ from pcflow.jobs.evaluate import (
 from pcflow.locks import writer_lock
 from pcflow.metrics import MOVING_THRESHOLD_M, FeatureMetricPaths, pearson_r
 from pcflow.models.variants import VARIANTS, VariantName, get_variant
-from pcflow.sim import TaskName
 from pcflow.training.trainer import MODEL_DIR, REUSE_MAY_CHANGE, RUN_CONFIG, TrainConfig, changed_options, model_changes, train
 
 __all__ = ["AblationConfig", "ablate"]
@@ -110,7 +109,7 @@ class AblationConfig:
 
     data: Path | None = None
     out: Path = Path("outputs/ablation")
-    task: TaskName = "push"
+    task: CollectTask = "push"
     episodes: int = 100
     episode_steps: int = 30
     image_size: int = 64

@@ -33,7 +33,7 @@ from pcflow.jobs.view import view as run_view
 from pcflow.jobs.zoo import shipped_lines
 from pcflow.planning import planning_table, run_planning
 from pcflow.planning.runner import PlanConfig
-from pcflow.signals import Interrupted, exit_code, raise_on_signals, signal_name
+from pcflow.signals import Interrupted, exit_code, raise_on_signals, received_signal, signal_name
 from pcflow.training.checkpoints import CHECKPOINTS
 from pcflow.training.trainer import TrainConfig
 from pcflow.training.trainer import train as run_train
@@ -299,6 +299,10 @@ def main(argv: list[str] | None = None) -> None:
               "episodes, checkpoints and reports); the same command resumes", file=sys.stderr)
         raise SystemExit(exit_code(signum)) from None
     except Exception as error:
+        if received_signal() is not None:  # the interruption surfaced as another error where it landed
+            print(f"pcflow {' '.join(job)}: interrupted by {signal_name(received_signal())}; what it finished is kept "
+                  "(whole episodes, checkpoints and reports); the same command resumes", file=sys.stderr)
+            raise SystemExit(exit_code(received_signal())) from None
         if os.environ.get("PCFLOW_TRACEBACK") or not (_user_error(error) or is_disk_full(error)):
             raise
         message = str(error) if _user_error(error) else disk_full_message(

@@ -41,6 +41,7 @@ from pcflow.errors import DiskFullError
 from pcflow.io import disk_full_message, is_disk_full
 from pcflow.locks import writer_lock
 from pcflow.progress import progress_bar
+from pcflow.signals import raise_if_interrupted
 
 __all__ = ["CollectConfig", "CollectReport", "ConvertConfig", "collect", "convert", "known_tasks", "make_episode"]
 
@@ -190,6 +191,7 @@ def _run_jobs(store: EpisodeStore, recorded: dict, jobs: list[_Job], workers: in
     try:
         if workers == 1 or len(jobs) <= 1:
             for job in jobs:
+                raise_if_interrupted()
                 transitions += _collect_one(str(store.root), recorded, job)
                 bar.update(1)
             return transitions
@@ -199,6 +201,7 @@ def _run_jobs(store: EpisodeStore, recorded: dict, jobs: list[_Job], workers: in
         try:
             pending = {pool.submit(_collect_one, str(store.root), recorded, job) for job in jobs}
             while pending:
+                raise_if_interrupted()
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for future in finished:
                     transitions += future.result()
@@ -360,5 +363,6 @@ def convert(config: ConvertConfig) -> int:
         todo = [(s, e) for s in SPLITS for e in reader.episode_ids(s) if not exists(s, e)]
         for split, episode_id in progress_bar(todo, desc=f"convert {src.name} -> {dst.name}", unit="episode",
                                               disable=not progress):
+            raise_if_interrupted()
             write(split, episode_id, reader.read_episode(split, episode_id))
     return len(todo)

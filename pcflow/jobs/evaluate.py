@@ -75,6 +75,7 @@ from pcflow.metrics import (
     ssim,
 )
 from pcflow.progress import progress_bar
+from pcflow.signals import raise_if_interrupted
 from pcflow.training.checkpoints import load_model, model_folder
 from viz import save_flow_legend
 
@@ -552,6 +553,7 @@ def _evaluate(config: EvalConfig, model=None) -> dict[str, Any]:
     group_errors = {(name, first): FlowErrors() for name in BODY_GROUPS for first in (False, True)}
     for i, begin in enumerate(progress_bar(range(0, count, config.batch_size), desc=f"eval {model.variant}",
                                           unit="batch")):
+        raise_if_interrupted()
         windows = dataset.collate([dataset[j] for j in range(begin, min(begin + config.batch_size, count))])
         rollout = rollout_windows(model, windows, config.seed + i, config.num_inference_steps, config.scheduler,
                                   config.reverse_flow, copy_static, config.carry_stage1_colors)

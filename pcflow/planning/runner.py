@@ -45,6 +45,7 @@ from pcflow.planning.goals import Observation, goal_bodies, observed_previous_fl
 from pcflow.planning.models import FlowAdvection, PlanningModel, SimulatorModel, WorldModelPixels
 from pcflow.planning.planners import PLANNERS, Planner, PlannerName
 from pcflow.progress import progress_bar
+from pcflow.signals import raise_if_interrupted
 from pcflow.sim import TASKS, TaskName, make_env, record_episode
 from pcflow.training.checkpoints import load_model, model_folder
 
@@ -320,6 +321,7 @@ def _plan(config: PlanConfig, out: Path) -> dict:
         for seed in config.seeds:
             successes = []
             for e in range(config.episodes):
+                raise_if_interrupted()
                 env.reset(config.task_seed + e)
                 goal = render_goal(env)
                 if model is None:
