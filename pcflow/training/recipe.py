@@ -59,7 +59,7 @@ _PAPER = Recipe(steps=1000, batch_size=8, lr=1e-4, warmup_steps=0, lr_decay="con
 RECIPES: dict[tuple[str, bool], Recipe] = {
     # push 64x64, 5 seeds (docs/results.md, "Stage 1 on push: the recipe"): objects 0.27x zero flow,
     # effector 0.06x, all moving 0.10x. No previous-step flow: on the same 160 push episodes it left the
-    # flow on true frames level (0.101x against 0.107x) but planned 0.42 against 0.88 without it
+    # flow on true frames level (0.101x against 0.107x) but planned 0.42 against 0.83 without it
     # (docs/results.md, "Visual planning"); stage 1 alone is mostly for planning
     ("pcflow", True): Recipe(steps=4500, batch_size=16, lr=1e-3, warmup_steps=100, lr_decay="cosine",
                              flow_loss="balanced", action_normalization="bounds", stage1_xyz=True,
