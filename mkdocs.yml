@@ -26,6 +26,7 @@ nav:
       - Benchmarks: benchmarks.md
       - Notes:
           - Index: notes/README.md
+          - "2026-12-24 Earlier results": notes/2026-12-24-earlier-results.md
           - "2026-12-24 Shipped models, and the previous flow in planning": notes/2026-12-24-shipped-models.md
           - "2026-12-24 More tries at the default budget": notes/2026-12-24-more-tries-default-budget.md
           - "2026-12-22 The blocks' transitions drawn more often, on crops": notes/2026-12-22-block-oversampling-on-crops.md
