@@ -25,6 +25,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -41,6 +42,7 @@ from pcflow.io import to_uint8, to_uint8_image
 from pcflow.metrics import MOVING_THRESHOLD_M, FlowErrors
 from pcflow.signals import Interrupted
 from viz.scene import FlowFrame, FlowScene, flow_frame_from_rgbd
+from viz.screenshot import screenshot as take_screenshot
 
 __all__ = ["EpisodeBrowser", "FlowViewer", "StepPrediction", "TrainingView", "body_error_text", "browse_data",
            "flow_error_text",
@@ -113,6 +115,18 @@ class FlowViewer:
             pass
         finally:
             self.close()
+
+    def serve_or_screenshot(self, screenshot: str | Path | None = None) -> None:
+        """Serve until Ctrl-C, or, given a PNG path, write a headless-Chromium screenshot of the app, close it and
+        return (the ``--screenshot`` of ``pcflow view`` and ``pcflow dream``)."""
+        if screenshot is None:
+            self.serve_forever()
+            return
+        try:
+            take_screenshot(self.url, screenshot)
+        finally:
+            self.close()
+        print(f"screenshot written to {screenshot}")
 
     def __enter__(self) -> FlowViewer:
         return self

@@ -31,7 +31,6 @@ from pcflow.models.dream import Dreamer
 from pcflow.sim import TASKS, make_env, scene_flow
 from pcflow.training.checkpoints import load_model
 from viz.dream import DreamView
-from viz.screenshot import screenshot as take_screenshot
 
 __all__ = ["DreamConfig", "SimulatorTwin", "TrueStep", "dream", "dream_session"]
 
@@ -237,16 +236,10 @@ def dream(config: DreamConfig) -> None:
                              on_save=lambda d, r: save_dream(config.out, d, r, record))
             print(f"dreaming with {config.ckpt} from {record['dreamed_from']}"
                   + (" beside the simulator" if real is not None else ""))
-            if config.screenshot is not None:
-                try:
-                    view.set_direction(next(iter(view.direction_axes)))
-                    view.step()
-                    take_screenshot(view.url, config.screenshot)
-                finally:
-                    view.close()
-                print(f"screenshot written to {config.screenshot}")
-                return
-            view.serve_forever()
+            if config.screenshot is not None:  # the screenshot shows a step taken
+                view.set_direction(next(iter(view.direction_axes)))
+                view.step()
+            view.serve_or_screenshot(config.screenshot)
     finally:
         if real is not None:
             real.close()

@@ -10,7 +10,6 @@ import tyro
 from backbones import FlowBackbone
 from pcflow.training.checkpoints import load_model
 from viz.app import browse_data, stage1_predictor, world_model_predictor
-from viz.screenshot import screenshot as take_screenshot
 
 __all__ = ["ViewConfig", "view"]
 
@@ -51,11 +50,4 @@ def view(config: ViewConfig) -> None:
                      world_model_predictor(model, num_inference_steps=config.num_inference_steps))
     browser = browse_data(config.path, predictor=predictor, host=config.host, port=config.port, fps=config.fps,
                           max_arrows=config.max_arrows)
-    if config.screenshot is not None:
-        try:
-            take_screenshot(browser.url, config.screenshot)
-        finally:
-            browser.close()
-        print(f"screenshot written to {config.screenshot}")
-        return
-    browser.serve_forever()
+    browser.serve_or_screenshot(config.screenshot)
